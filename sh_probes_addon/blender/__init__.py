@@ -1,0 +1,1 @@
+"""Blender glue: properties, operators, panels, render orchestration, node groups. Keep it thin."""

@@ -1,0 +1,43 @@
+"""Command line: ``python -m sh_probes_addon COMMAND ...`` and ``blender -c sh_probes COMMAND ...``.
+
+Each command lives in ``commands/<name>.py`` (found by listing the package) with ``HELP``, ``add_arguments(parser)`` and
+``run(args) -> int``. Command modules import bpy only inside ``run``, so ``--help`` and the
+bpy-free commands start fast.
+"""
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from . import commands
+from .errors import SHProbesError
+
+
+def command_names():
+    """CLI names of the shipped commands: module ``project_world`` is command ``project-world``."""
+    return sorted(info.name.replace("_", "-") for info in pkgutil.iter_modules(commands.__path__))
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="sh_probes", description="Bake and query SH light-probe volumes.")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    for name in command_names():
+        module = importlib.import_module(f".commands.{name.replace('-', '_')}", __package__)
+        sub = subparsers.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(sub)
+        sub.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv=None):
+    """Run one command; a domain error becomes one line on stderr and exit status 1."""
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return int(args._run(args) or 0)
+    except SHProbesError as error:
+        print(f"sh_probes: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("sh_probes: cancelled", file=sys.stderr)
+        return 130

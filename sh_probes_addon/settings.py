@@ -1,0 +1,71 @@
+"""Bake settings as a plain dataclass, shared by the UI properties, the CLI and the tests."""
+
+from dataclasses import asdict, dataclass, field, fields
+
+from .errors import BakeError
+
+GRADIENT_MODES = ("NONE", "ANALYTIC", "FINITE_DIFFERENCE")
+WINDOW_KINDS = ("NONE", "HANNING", "LANCZOS", "MIN_RINGING")
+LAMP_MODES = ("AUTO", "BAKED", "ON_THE_FLY")
+
+
+@dataclass
+class BakeSettings:
+    """Everything that decides a bake's result. Defaults are the 'Medium' preset."""
+
+    resolution: tuple = (4, 4, 4)
+    lmax: int = 2
+    samples: int = 64
+    capture_resolution: int = 16  # a probe's tile is capture_resolution x capture_resolution pixels
+    gradient_mode: str = "ANALYTIC"
+    fd_step: float = 0.05  # finite-difference step, as a fraction of the smallest cell size
+    include_lamps: bool = True  # False: indirect only, for engines that add direct light themselves
+    lamp_mode: str = "AUTO"  # AUTO: sun and area baked, point/spot on the fly
+    shadow_rays: int = 16  # rays per probe and soft lamp
+    window: str = "NONE"
+    window_width: float = 0.0  # 0 picks lmax + 1
+    validity_threshold: float = 0.25  # back-face hit fraction over which a probe is invalid
+    dilation_radius: int = 2
+    seed: int = 0
+    memory_budget_mb: int = 1024  # bounds the probes rendered per chunk
+    chunk: tuple = (0, 1)  # (index, count): bake only this part of the probes
+
+    def __post_init__(self):
+        self.resolution = tuple(int(n) for n in self.resolution)
+        self.chunk = tuple(int(n) for n in self.chunk)
+        self.validate()
+
+    def validate(self):
+        """Raise BakeError with the reason when a setting is out of range."""
+        if len(self.resolution) != 3 or min(self.resolution) < 1:
+            raise BakeError(f"resolution must be three integers >= 1, got {self.resolution}")
+        if not 0 <= self.lmax <= 32:
+            raise BakeError(f"SH order must be between 0 and 32, got {self.lmax}")
+        if self.samples < 1:
+            raise BakeError(f"samples must be >= 1, got {self.samples}")
+        if self.capture_resolution < 2:
+            raise BakeError(f"capture resolution must be >= 2, got {self.capture_resolution}")
+        for name, value, allowed in (
+            ("gradient mode", self.gradient_mode, GRADIENT_MODES),
+            ("window", self.window, WINDOW_KINDS),
+            ("lamp mode", self.lamp_mode, LAMP_MODES),
+        ):
+            if value not in allowed:
+                raise BakeError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if not 0.0 < self.fd_step <= 1.0:
+            raise BakeError(f"finite-difference step must be in (0, 1] cells, got {self.fd_step}")
+        if not 0.0 <= self.validity_threshold <= 1.0:
+            raise BakeError(f"validity threshold must be in [0, 1], got {self.validity_threshold}")
+        index, count = self.chunk
+        if count < 1 or not 0 <= index < count:
+            raise BakeError(f"chunk must be I/N with 0 <= I < N, got {index}/{count}")
+
+    def to_dict(self):
+        """JSON-ready dict (tuples become lists)."""
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data):
+        """Inverse of to_dict; unknown keys are ignored so older files still load."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{key: value for key, value in data.items() if key in known})
