@@ -28,6 +28,7 @@ class BakeSettings:
     dilation_radius: int = 2
     seed: int = 0
     memory_budget_mb: int = 1024  # bounds the probes rendered per chunk
+    probes_per_render: int = 0  # 0: as many as the memory budget allows; fixed, so chunk layout never depends on --chunk
     chunk: tuple = (0, 1)  # (index, count): bake only this part of the probes
 
     def __post_init__(self):
