@@ -10,7 +10,7 @@ import sys
 
 import bpy
 
-MODULES = ("props", "operators", "bake_operator", "preview", "panels")
+MODULES = ("props", "operators", "bake_operator", "preview", "world", "panels")
 CLI_COMMAND = "sh_probes"
 
 _cli_handle = None
