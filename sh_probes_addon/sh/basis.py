@@ -19,9 +19,9 @@ def coeff_count(lmax):
 
 def index(l, m):
     """Flat index of coefficient (l, m), -l <= m <= l."""
-    if l < 0 or abs(m) > l:
+    if int(l) != l or int(m) != m or l < 0 or abs(m) > l:
         raise ValueError(f"need l >= 0 and |m| <= l, got l={l}, m={m}")
-    return l * (l + 1) + m
+    return int(l) * (int(l) + 1) + int(m)
 
 
 def degree_order(lmax):
@@ -43,7 +43,9 @@ def evaluate(directions, lmax):
     lmax = band_limit("lmax", lmax)
     d = unit_vectors("directions", directions)
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    out = np.empty(d.shape[:-1] + ((lmax + 1) ** 2,), dtype=np.float64)
+    # Coefficient-major while filling: each write is contiguous, and the returned view lets
+    # projections multiply a contiguous (K, N) matrix.
+    out = np.empty(((lmax + 1) ** 2,) + d.shape[:-1], dtype=np.float64)
 
     # (x + iy)^m = cos_m + i sin_m, scaled by sin^m(theta) implicitly.
     cos_m, sin_m = np.ones_like(x), np.zeros_like(x)
@@ -62,11 +64,11 @@ def evaluate(directions, lmax):
                 b = np.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
                 previous, current = current, a * (z * current - b * previous)
             if m == 0:
-                out[..., index(l, 0)] = current
+                out[index(l, 0)] = current
             else:
-                out[..., index(l, m)] = scale * current * cos_m
-                out[..., index(l, -m)] = scale * current * sin_m
-    return out
+                out[index(l, m)] = scale * current * cos_m
+                out[index(l, -m)] = scale * current * sin_m
+    return np.moveaxis(out, 0, -1)
 
 
 def rotate_zonal(zonal, axis):
@@ -77,8 +79,10 @@ def rotate_zonal(zonal, axis):
     Returns (..., (lmax+1)^2) or (..., (lmax+1)^2, C).
     """
     zonal = finite_array("zonal", zonal)
+    if zonal.ndim not in (1, 2):
+        raise ValueError(f"zonal must have shape (lmax+1,) or (lmax+1, C), got {zonal.shape}")
     lmax = zonal.shape[0] - 1
-    basis = evaluate(axis, lmax)
+    basis = evaluate(unit_vectors("axis", axis), lmax)
     l, _ = degree_order(lmax)
     factor = np.sqrt(4.0 * np.pi / (2.0 * l + 1.0))
     per_coeff = zonal[l] * (factor if zonal.ndim == 1 else factor[:, None])
