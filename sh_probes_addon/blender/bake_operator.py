@@ -1,3 +1,217 @@
-"""Placeholder until its owner fills it in."""
+"""``sh_probes.bake``: bake the active volume.
 
-classes = ()
+From a script, or without a window (``bpy.ops.sh_probes.bake()``, background mode), the bake runs
+synchronously through ``bake.bake_volume``. Invoked from the UI it is modal: one ``Bake.step()``
+(one render chunk) per timer tick, progress in the status bar and the panel, Esc cancels. Either
+way the result and its statistics go into the volume through ``props.store_volume``, and the
+scene's ``bake_running`` flag refuses a second bake meanwhile. An undo, redo or file load during a
+modal bake cancels it first, so the bake never works on datablocks that undo has replaced.
+"""
+
+import importlib
+
+import bpy
+
+from ..errors import SHProbesError
+from . import props
+
+TICK_SECONDS = 0.01  # a chunk renders for much longer; the tick only hands control back to the UI
+
+_running_operator = None  # the modal bake in progress, for the undo/load handlers
+
+
+def bake_module():
+    """``blender.bake``, imported on first use: registration stays light, and tests can substitute it."""
+    return importlib.import_module(".bake", __package__)
+
+
+def poll_can_bake(cls, context):
+    if context.mode != 'OBJECT':
+        cls.poll_message_set("Switch to Object Mode to bake")
+        return False
+    if context.scene.sh_probes.bake_running:
+        cls.poll_message_set("A bake is already running")
+        return False
+    if not props.is_volume_object(context.active_object):
+        cls.poll_message_set("Make an SH probe volume active (add one with Add Volume)")
+        return False
+    return True
+
+
+def result_bake_time(result):
+    """The bake's total wall time from its report, or None to let store_volume use the volume's metadata."""
+    return result.report.get("timings", {}).get("total")
+
+
+class SH_PROBES_OT_bake(bpy.types.Operator):
+    """Bake the active SH probe volume (Esc cancels and restores the scene)"""
+
+    bl_idname = "sh_probes.bake"
+    bl_label = "Bake Probes"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    # Modal state (instance attributes once invoked).
+    _bake = None
+    _timer = None
+    _abort_reason = None
+
+    @classmethod
+    def poll(cls, context):
+        return poll_can_bake(cls, context)
+
+    # --- synchronous: scripts and background mode
+    def execute(self, context):
+        scene, obj = context.scene, context.active_object
+        window_manager = context.window_manager
+        try:
+            settings = props.bake_settings_from_object(obj)
+        except SHProbesError as error:
+            self.report({'ERROR'}, str(error))
+            return {'CANCELLED'}
+        self._begin(context)
+        try:
+            result = bake_module().bake_volume(scene, obj, settings, progress=self._progress_callback(context))
+        except SHProbesError as error:
+            self.report({'ERROR'}, str(error))
+            return {'CANCELLED'}
+        finally:
+            self._end(scene, window_manager, context.workspace)
+        self._store(obj, result)
+        return {'FINISHED'}
+
+    # --- modal: the UI
+    def invoke(self, context, event):
+        if context.window is None:
+            return self.execute(context)
+        scene, obj = context.scene, context.active_object
+        try:
+            settings = props.bake_settings_from_object(obj)
+            bake = bake_module().Bake(scene, obj, settings, progress=self._progress_callback(context))
+            bake.start()
+        except SHProbesError as error:
+            self.report({'ERROR'}, str(error))
+            return {'CANCELLED'}
+        global _running_operator
+        self._bake = bake
+        self._scene_name, self._object_name = scene.name, obj.name
+        self._begin(context)
+        self._timer = context.window_manager.event_timer_add(TICK_SECONDS, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        _running_operator = self
+        return {'RUNNING_MODAL'}
+
+    def modal(self, context, event):
+        if self._abort_reason is not None:
+            return self._stop(context, self._abort_reason, cancel=False, level='WARNING')
+        if event.type == 'ESC' and event.value == 'PRESS':
+            return self._stop(context, "Bake cancelled", cancel=True)
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        try:
+            if not self._bake.step():
+                return {'RUNNING_MODAL'}
+            result = self._bake.finish()
+        except SHProbesError as error:
+            return self._stop(context, str(error), cancel=True, level='ERROR')
+        except Exception:
+            self._stop(context, "Bake failed", cancel=True, level='ERROR')
+            raise
+        self._finish_modal(context)
+        obj = bpy.data.objects.get(self._object_name)
+        if obj is None:
+            self.report({'ERROR'}, f"The volume {self._object_name!r} was deleted during the bake")
+            return {'CANCELLED'}
+        self._store(obj, result)
+        return {'FINISHED'}
+
+    def cancel(self, context):
+        """Blender ends the modal without an event (window closed, file loaded): restore the scene."""
+        if self._bake is not None:
+            self._bake.cancel()
+        self._finish_modal(context)
+
+    def abort(self, reason):
+        """Cancel the bake now (from an undo or load handler); the next event ends the modal."""
+        if self._bake is not None:
+            self._bake.cancel()
+            self._bake = None
+            self._abort_reason = reason
+
+    # --- shared
+    def _begin(self, context):
+        context.scene.sh_probes.bake_running = True
+        context.window_manager.progress_begin(0.0, 1.0)
+
+    @staticmethod
+    def _end(scene, window_manager, workspace):
+        settings = scene.sh_probes
+        settings.bake_running = False
+        settings.bake_progress = 0.0
+        settings.bake_status = ""
+        window_manager.progress_end()
+        if workspace is not None:
+            workspace.status_text_set(None)
+        props.tag_view3d_redraw(context=None)
+
+    def _finish_modal(self, context):
+        """Undo everything invoke set up; safe to call twice."""
+        global _running_operator
+        if _running_operator is self:
+            _running_operator = None
+        self._bake = None
+        if self._timer is None:
+            return
+        context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
+        scene = bpy.data.scenes.get(self._scene_name) or context.scene
+        self._end(scene, context.window_manager, context.workspace)
+
+    def _stop(self, context, message, cancel, level='INFO'):
+        if cancel and self._bake is not None:
+            self._bake.cancel()
+        self._finish_modal(context)
+        self.report({level}, message)
+        return {'CANCELLED'}
+
+    @staticmethod
+    def _progress_callback(context):
+        scene_settings = context.scene.sh_probes
+        window_manager, workspace = context.window_manager, context.workspace
+
+        def progress(fraction, message):
+            scene_settings.bake_progress = fraction
+            scene_settings.bake_status = message
+            window_manager.progress_update(fraction)
+            if workspace is not None:
+                workspace.status_text_set(f"SH Probes: {message} ({fraction:.0%}), Esc to cancel")
+            props.tag_view3d_redraw(context=None)
+
+        return progress
+
+    def _store(self, obj, result):
+        props.store_volume(obj, result.volume, bake_time=result_bake_time(result))
+        stats = obj.sh_probes
+        self.report({'INFO'}, f"Baked {stats.probe_count} probes in {stats.bake_time:.1f} s ({stats.invalid_probes} invalid)")
+
+
+@bpy.app.handlers.persistent
+def _abort_running_bake(*_args):
+    if _running_operator is not None:
+        _running_operator.abort("Bake cancelled: undo, redo or file load during the bake")
+
+
+_ABORT_HANDLERS = ("undo_pre", "redo_pre", "load_pre")
+
+classes = (SH_PROBES_OT_bake,)
+
+
+def register_extras():
+    for name in _ABORT_HANDLERS:
+        getattr(bpy.app.handlers, name).append(_abort_running_bake)
+
+
+def unregister_extras():
+    for name in _ABORT_HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        if _abort_running_bake in handlers:
+            handlers.remove(_abort_running_bake)

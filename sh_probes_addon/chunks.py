@@ -1,0 +1,284 @@
+"""Splitting a bake across machines and merging the parts, bpy-free. See docs/farm.md.
+
+Probes are numbered by their flat index in C order of the grid, ``flat = (i * ny + j) * nz + k``,
+the order of ``ProbeVolume.coefficients.reshape(-1, K, 3)``. The grid is cut into *render chunks*
+of ``probes_per_render`` consecutive probes; render chunk ``r`` is one Cycles image, always with the
+same probes in the same tiles and the same seed, so a probe's result never depends on how the bake
+is split. Bake chunk ``I`` of ``N`` renders the render chunks ``r`` with ``r % N == I``
+(round-robin): neighbouring render chunks, which tend to cost the same, go to different machines.
+
+A *part* is an ordinary ProbeVolume file holding one bake chunk: its probes outside the chunk are
+zero and its metadata carries ``chunk``, ``probes`` and ``scene_hash``. Steps that need neighbouring
+probes (validity dilation) are skipped in a part and run by ``merge`` on the whole grid, through the
+same ``apply_neighbour_steps`` a single-machine bake ends with.
+"""
+
+import numpy as np
+
+from . import validity
+from .errors import BakeError
+from .settings import BakeSettings
+from .volume import ProbeVolume
+
+__all__ = [
+    "PARTITION",
+    "render_chunk_count",
+    "render_chunks",
+    "chunk_render_chunks",
+    "chunk_probes",
+    "part_metadata",
+    "part_file_name",
+    "is_part",
+    "apply_neighbour_steps",
+    "merge",
+]
+
+# Names the partition rule in part files, so parts cut by a different rule are never mixed.
+PARTITION = "round-robin-v1"
+
+# The arrays that hold one value (or block) per probe.
+_PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state", "noise", "lamp_visibility")
+
+# Metadata keys that describe one part's run only; a merged volume drops them.
+_PART_KEYS = ("chunk", "probes", "timings")
+
+
+def _resolution(resolution):
+    values = tuple(resolution)
+    if len(values) != 3 or any(isinstance(n, bool) or int(n) != n or n < 1 for n in values):
+        raise ValueError(f"resolution must be three integers >= 1, got {resolution!r}")
+    return tuple(int(n) for n in values)
+
+
+def _positive_int(name, value):
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _chunk(index, count):
+    count = _positive_int("count", count)
+    if isinstance(index, bool) or int(index) != index or not 0 <= index < count:
+        raise ValueError(f"index must be an integer in [0, {count}), got {index!r}")
+    return int(index), count
+
+
+def render_chunk_count(resolution, probes_per_render):
+    """Number of render chunks of the grid: ceil(nx * ny * nz / probes_per_render)."""
+    nx, ny, nz = _resolution(resolution)
+    return -(-(nx * ny * nz) // _positive_int("probes_per_render", probes_per_render))
+
+
+def render_chunks(resolution, probes_per_render):
+    """The fixed render chunks of a grid: a list of int64 arrays of flat probe indices.
+
+    resolution (nx, ny, nz); probes_per_render >= 1, the already resolved size (never derived from
+    the chunk count or the machine). Chunk r holds probes [r * P, min((r + 1) * P, nx * ny * nz)).
+    """
+    nx, ny, nz = _resolution(resolution)
+    size = _positive_int("probes_per_render", probes_per_render)
+    total = nx * ny * nz
+    return [np.arange(start, min(start + size, total), dtype=np.int64) for start in range(0, total, size)]
+
+
+def chunk_render_chunks(resolution, probes_per_render, index, count):
+    """Render-chunk numbers that bake chunk ``index`` of ``count`` renders, ascending (may be empty)."""
+    index, count = _chunk(index, count)
+    return list(range(index, render_chunk_count(resolution, probes_per_render), count))
+
+
+def chunk_probes(resolution, probes_per_render, index, count):
+    """Flat probe indices (int64, ascending) that bake chunk ``index`` of ``count`` covers: those of its
+    render chunks, i.e. the probes p with (p // probes_per_render) % count == index."""
+    nx, ny, nz = _resolution(resolution)
+    size = _positive_int("probes_per_render", probes_per_render)
+    index, count = _chunk(index, count)
+    probes = np.arange(nx * ny * nz, dtype=np.int64)
+    return probes[(probes // size) % count == index]
+
+
+def part_metadata(resolution, probes_per_render, index, count):
+    """The ``chunk`` and ``probes`` metadata entries of part ``index`` of ``count``, to add to a part file."""
+    index, count = _chunk(index, count)
+    return {
+        "chunk": {"index": index, "count": count},
+        "probes": {
+            "partition": PARTITION,
+            "probes_per_render": _positive_int("probes_per_render", probes_per_render),
+            "render_chunks": render_chunk_count(resolution, probes_per_render),
+            "count": int(chunk_probes(resolution, probes_per_render, index, count).size),
+        },
+    }
+
+
+def part_file_name(index, count):
+    """The file name every farm integration gives part ``index`` of ``count``: chunk_0001_of_0008.exr."""
+    index, count = _chunk(index, count)
+    return f"chunk_{index:04d}_of_{count:04d}.exr"
+
+
+def is_part(volume):
+    """True when ``volume`` holds one chunk of a split bake rather than a finished volume."""
+    return "chunk" in volume.metadata
+
+
+def _probe_rows(field, array, total):
+    """A per-probe field as (probes, values) rows in flat probe order; lamp_visibility has its lamp axis first."""
+    if field == "lamp_visibility":
+        array = np.moveaxis(array, 0, -1)
+    return array.reshape(total, -1)
+
+
+def _from_probe_rows(field, rows, shape):
+    """Inverse of _probe_rows, for a field of ``shape``."""
+    if field == "lamp_visibility":
+        return np.moveaxis(rows.reshape(shape[1:] + shape[:1]), -1, 0)
+    return rows.reshape(shape)
+
+
+def _rebuilt(volume, **changes):
+    fields = dict(
+        resolution=volume.resolution,
+        world_from_grid=volume.world_from_grid,
+        lmax=volume.lmax,
+        coefficients=volume.coefficients,
+        gradients=volume.gradients,
+        backface_fraction=volume.backface_fraction,
+        probe_state=volume.probe_state,
+        noise=volume.noise,
+        lamps=volume.lamps,
+        lamp_visibility=volume.lamp_visibility,
+        settings=volume.settings,
+        metadata=volume.metadata,
+    )
+    fields.update(changes)
+    return ProbeVolume(**fields)
+
+
+def apply_neighbour_steps(volume):
+    """Run the steps that read neighbouring probes on a complete grid; returns a new ProbeVolume.
+
+    Today that is validity dilation: probes that are neither VALID nor RELOCATED are filled from valid
+    neighbours within ``settings['dilation_radius']`` cells and become DILATED (INVALID where none is
+    in reach). Only valid probes are sources, so applying it twice changes nothing. A single-machine
+    bake ends with this call and ``merge`` makes it after assembling the parts: both give the same bits.
+    """
+    settings = BakeSettings.from_dict(volume.settings)
+    valid = np.isin(volume.probe_state, (validity.VALID, validity.RELOCATED))
+    coefficients, gradients, filled = validity.dilate(
+        volume.coefficients, valid, settings.dilation_radius, gradients=volume.gradients
+    )
+    probe_state = np.where(valid, volume.probe_state, np.where(filled, validity.DILATED, validity.INVALID))
+    return _rebuilt(volume, coefficients=coefficients, gradients=gradients, probe_state=probe_state)
+
+
+def _part_chunk(volume, name):
+    """(index, count, probes_per_render) of a part; BakeError when ``volume`` is not a readable part."""
+    if "merged_from" in volume.metadata:
+        raise BakeError(f"{name} is already a merged volume; merge only the chunk parts of one bake")
+    if not is_part(volume):
+        raise BakeError(f"{name} is a finished volume, not a chunk part; merge only the chunk parts of one bake")
+    if not volume.metadata.get("scene_hash"):
+        raise BakeError(f"{name} has no scene hash, so it cannot be matched to a bake")
+    chunk, probes = volume.metadata["chunk"], volume.metadata.get("probes")
+    if not isinstance(chunk, dict) or not isinstance(probes, dict):
+        raise BakeError(f"{name} has unreadable chunk metadata")
+    if probes.get("partition") != PARTITION:
+        raise BakeError(f"{name} was split by partition {probes.get('partition')!r}; this version merges {PARTITION!r}")
+    try:
+        index, count = _chunk(chunk.get("index"), chunk.get("count"))
+        size = _positive_int("probes_per_render", probes.get("probes_per_render"))
+    except (TypeError, ValueError) as error:
+        raise BakeError(f"{name} has unreadable chunk metadata: {error}") from None
+    return index, count, size
+
+
+def _bake_difference(volume, reference):
+    """The first thing that shows two parts come from different bakes, as text; None when they agree."""
+    def identity(v):
+        return {
+            "scene hash": v.metadata.get("scene_hash"),
+            "Blender version": v.metadata.get("blender_version"),
+            "grid resolution": tuple(v.resolution),
+            "SH order": v.lmax,
+            "chunk count": v.metadata["chunk"]["count"],
+            "probes per render": v.metadata["probes"]["probes_per_render"],
+            "gradients stored": v.gradients is not None,
+        }
+
+    ours, theirs = identity(volume), identity(reference)
+    for label, value in ours.items():
+        if value != theirs[label]:
+            return f"{label} {value!r} differs from {theirs[label]!r}"
+    for key in sorted((set(volume.settings) | set(reference.settings)) - {"chunk"}):
+        if volume.settings.get(key) != reference.settings.get(key):
+            return f"setting {key} {volume.settings.get(key)!r} differs from {reference.settings.get(key)!r}"
+    if [lamp.to_dict() for lamp in volume.lamps] != [lamp.to_dict() for lamp in reference.lamps]:
+        return "the lamps differ"
+    # Matrices computed on different CPUs may differ in the last bits; a moved volume differs far more.
+    if not np.allclose(volume.world_from_grid, reference.world_from_grid, rtol=1e-9, atol=1e-12):
+        return "the volume transforms differ"
+    return None
+
+
+def merge(parts, names=None):
+    """Merge the parts of one split bake into the finished ProbeVolume.
+
+    parts: list of ProbeVolume parts (any order); names: their file names, for messages (defaults to
+    "part 1", "part 2", ...). Refuses with BakeError, naming the files and chunks, when a volume is not
+    a part or is already merged, when the parts come from different bakes (scene hash, Blender version,
+    grid, world_from_grid, SH order, chunk count, settings other than the chunk, lamps), or when a chunk
+    is missing or given twice. Each part contributes only the probes of its own chunk. The merged volume
+    then gets ``apply_neighbour_steps``; its settings have chunk (0, 1) and its metadata ``merged_from``
+    instead of ``chunk`` and ``probes``. The result depends only on the set of parts: merging the same
+    parts again, in any order, gives the same volume.
+    """
+    parts = list(parts)
+    names = [f"part {n + 1}" for n in range(len(parts))] if names is None else [str(name) for name in names]
+    if len(names) != len(parts):
+        raise ValueError(f"names must name every part: {len(names)} names for {len(parts)} parts")
+    if not parts:
+        raise BakeError("no parts to merge")
+
+    chunk_of = [_part_chunk(part, name) for part, name in zip(parts, names)]
+    for part, name in zip(parts[1:], names[1:]):
+        difference = _bake_difference(part, parts[0])
+        if difference:
+            raise BakeError(f"{name} is not from the same bake as {names[0]}: {difference}")
+    for part, name, (index, count, size) in zip(parts, names, chunk_of):
+        expected = part_metadata(part.resolution, size, index, count)["probes"]
+        if part.metadata["probes"] != expected:
+            raise BakeError(f"{name} describes its probes as {part.metadata['probes']}, "
+                            f"but chunk {index}/{count} of this grid is {expected}")
+
+    count = chunk_of[0][1]
+    by_index = {}
+    for (index, _, _), name in zip(chunk_of, names):
+        if index in by_index:
+            raise BakeError(f"chunk {index}/{count} is given twice: {by_index[index]} and {name}")
+        by_index[index] = name
+    missing = [index for index in range(count) if index not in by_index]
+    if missing:
+        listed = ", ".join(f"{index}/{count}" for index in missing)
+        raise BakeError(f"missing chunk{'s' if len(missing) > 1 else ''} {listed}: {len(parts)} of {count} parts given")
+
+    ordered = sorted(zip(chunk_of, parts), key=lambda item: item[0][0])
+    first = ordered[0][1]
+    total = int(np.prod(first.resolution))
+    covered = [chunk_probes(part.resolution, size, index, count) for (index, count, size), part in ordered]
+    fields = {}
+    for field in _PROBE_FIELDS:
+        if getattr(first, field) is None:
+            fields[field] = None
+            continue
+        rows = np.zeros_like(_probe_rows(field, getattr(first, field), total))
+        for probes, (_, part) in zip(covered, ordered):
+            rows[probes] = _probe_rows(field, getattr(part, field), total)[probes]
+        fields[field] = _from_probe_rows(field, rows, getattr(first, field).shape)
+
+    settings = dict(first.settings, chunk=[0, 1])
+    metadata = {key: value for key, value in first.metadata.items() if key not in _PART_KEYS}
+    metadata["merged_from"] = {"chunk_count": count, "partition": PARTITION, "probes_per_render": chunk_of[0][2]}
+    merged = _rebuilt(first, settings=settings, metadata=metadata, **fields)
+    return apply_neighbour_steps(merged)
+

@@ -1,0 +1,573 @@
+"""Blender lamps as analytic light sources in Cycles' units (bpy-free).
+
+Camera rays do not see Cycles lamps, so a probe capture misses their direct light; this module adds
+it in closed form. Every lamp is a uniform-radiance shape seen from the query point:
+
+- SUN: a cap of half angle ``angle / 2`` about the lamp's +Z axis (light travels along -Z), or a
+  Dirac when ``angle`` is 0. Irradiance at normal incidence is the strength (W/m^2).
+- POINT / SPOT: a sphere of radius ``radius`` (``shadow_soft_size``); with Blender's soft falloff
+  (the default) Cycles uses a disc of that radius facing the point instead, i.e. a cap with
+  tan(half angle) = r / d rather than sin(half angle) = r / d. SPOT multiplies by Cycles' cone
+  attenuation, evaluated for the direction from the lamp's centre to the point.
+- AREA: a uniform cap about the emitter's vector irradiance with the emitter's solid angle and vector
+  irradiance (SH bands 0 and 1 exact; disk and ellipse as equal-area 64-gons), so irradiance is
+  exact for every normal that sees the whole cap; one-sided, emitting towards the lamp's -Z.
+  ``spread`` is taken as 180 degrees.
+
+``exact_irradiance`` evaluates the direct irradiance without SH truncation (and, for area lamps,
+from the true polygon rather than the cap), for tests and calibration. docs/lamps.md derives the
+units and the approximations.
+"""
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from . import sh
+from .sh._validate import band_limit, finite_array, unit_vectors
+
+__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "LAMP_MODES", "default_mode", "resolve_mode"]
+
+LAMP_KINDS = ("SUN", "POINT", "SPOT", "AREA")
+AREA_SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")
+LAMP_MODES = ("BAKED", "ON_THE_FLY")
+
+# Vertices of the polygon standing in for DISK and ELLIPSE lamps (equal area): 64 in the SH model,
+# where the vector-irradiance error is ~1e-4, and 1024 for exact_irradiance (~1e-7).
+_ROUND_VERTICES = 64
+_ROUND_VERTICES_EXACT = 1024
+# Points per batch in the area model, whose per-edge Jacobians take N x M x 9 floats.
+_AREA_CHUNK = 2048
+
+
+def default_mode(kind):
+    """How a lamp is stored by default: point and spot lamps ON_THE_FLY (their 1/d^2 falloff does not
+    interpolate across a probe cell), sun and area lamps BAKED into the probes' SH."""
+    if kind not in LAMP_KINDS:
+        raise ValueError(f"kind must be one of {', '.join(LAMP_KINDS)}, got {kind!r}")
+    return "ON_THE_FLY" if kind in ("POINT", "SPOT") else "BAKED"
+
+
+def resolve_mode(kind, lamp_mode):
+    """The storage mode for a lamp of ``kind`` under the bake's ``lamp_mode`` ('AUTO', 'BAKED', 'ON_THE_FLY')."""
+    if lamp_mode == "AUTO":
+        return default_mode(kind)
+    if lamp_mode not in LAMP_MODES:
+        raise ValueError(f"lamp_mode must be AUTO, BAKED or ON_THE_FLY, got {lamp_mode!r}")
+    return lamp_mode
+
+
+def _identity():
+    return tuple(tuple(1.0 if i == j else 0.0 for j in range(4)) for i in range(4))
+
+
+@dataclass
+class Lamp:
+    """One Blender lamp in world space, with Blender's own parameters.
+
+    ``color`` linear RGB (times the blackbody colour when the light uses a temperature), ``power``
+    the light's ``energy`` field (W; W/m^2 for SUN), ``exposure`` scales it by 2^exposure as Cycles
+    does, ``normalize`` is the light's "Normalize" toggle (power independent of size), and
+    ``soft_falloff`` Blender's point/spot "Soft Falloff". ``matrix_world`` is the object's (4, 4)
+    world matrix, row-major: position in the last column, emission along its -Z column.
+    ``cast_shadow`` False means shadow rays are skipped (visibility 1). ``spread`` (AREA, radians)
+    is recorded but treated as pi. ``mode`` is 'BAKED' or 'ON_THE_FLY' (default: ``default_mode``).
+    """
+
+    kind: str
+    name: str = ""
+    color: tuple = (1.0, 1.0, 1.0)
+    power: float = 1.0
+    matrix_world: tuple = field(default_factory=_identity)
+    radius: float = 0.0
+    angle: float = 0.0
+    spot_size: float = math.radians(45.0)
+    spot_blend: float = 0.15
+    shape: str = "SQUARE"
+    size: float = 1.0
+    size_y: float = 1.0
+    mode: str = ""
+    exposure: float = 0.0
+    normalize: bool = True
+    soft_falloff: bool = True
+    cast_shadow: bool = True
+    spread: float = math.pi
+
+    def __post_init__(self):
+        if self.kind not in LAMP_KINDS:
+            raise ValueError(f"kind must be one of {', '.join(LAMP_KINDS)}, got {self.kind!r}")
+        self.name = str(self.name)
+        color = finite_array("color", self.color)
+        if color.shape != (3,):
+            raise ValueError(f"color must have 3 components, got shape {color.shape}")
+        self.color = tuple(float(c) for c in color)
+        matrix = finite_array("matrix_world", self.matrix_world)
+        if matrix.shape != (4, 4):
+            raise ValueError(f"matrix_world must be 4 x 4, got shape {matrix.shape}")
+        self.matrix_world = tuple(tuple(float(v) for v in row) for row in matrix)
+        for name in ("power", "radius", "angle", "spot_size", "spot_blend", "size", "size_y", "exposure", "spread"):
+            value = float(finite_array(name, getattr(self, name)))
+            setattr(self, name, value)
+        for name in ("radius", "size", "size_y", "spot_blend", "spread"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.angle <= math.pi:
+            raise ValueError(f"angle must lie in [0, pi] radians, got {self.angle}")
+        if not 0.0 < self.spot_size <= math.pi:
+            raise ValueError(f"spot_size must lie in (0, pi] radians, got {self.spot_size}")
+        if self.shape not in AREA_SHAPES:
+            raise ValueError(f"shape must be one of {', '.join(AREA_SHAPES)}, got {self.shape!r}")
+        self.mode = self.mode or default_mode(self.kind)
+        if self.mode not in LAMP_MODES:
+            raise ValueError(f"mode must be BAKED or ON_THE_FLY, got {self.mode!r}")
+        self.normalize, self.soft_falloff, self.cast_shadow = (
+            bool(self.normalize), bool(self.soft_falloff), bool(self.cast_shadow))
+
+    # Serialisation ---------------------------------------------------------------------------------
+
+    def to_dict(self):
+        """JSON-ready dict of every field (tuples become lists)."""
+        out = {}
+        for item in fields(self):
+            value = getattr(self, item.name)
+            if item.name == "matrix_world":
+                value = [list(row) for row in value]
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[item.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, data):
+        """Inverse of ``to_dict``. Unknown keys raise ValueError (a newer file needs a newer add-on);
+        missing optional keys take their defaults."""
+        known = {item.name for item in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown lamp fields: {', '.join(unknown)}")
+        return cls(**dict(data))
+
+    # Geometry and units ----------------------------------------------------------------------------
+
+    @property
+    def matrix(self):
+        """matrix_world as a (4, 4) float64 array."""
+        return np.array(self.matrix_world, dtype=np.float64)
+
+    @property
+    def position(self):
+        """(3,) world position of the lamp's origin."""
+        return self.matrix[:3, 3].copy()
+
+    @property
+    def emission_direction(self):
+        """(3,) unit vector the light travels along: the lamp's -Z axis in world space."""
+        return unit_vectors("matrix_world's Z axis", -self.matrix[:3, 2])
+
+    @property
+    def strength(self):
+        """(3,) Cycles' light strength: color * power * 2^exposure."""
+        return np.asarray(self.color) * self.power * 2.0**self.exposure
+
+    def emitter_scale(self):
+        """The scalar factor from ``strength`` to the emitter's radiance (its intensity for a point or spot
+        of radius 0, its irradiance at normal incidence for a sun of angle 0), as Cycles computes it.
+
+        SUN: 1 / (pi sin^2(angle/2)); POINT/SPOT: 1 / (4 pi^2 r^2), or 1 / (4 pi) when r = 0;
+        AREA: 1 / (pi A) with A the emitter's area in world units (object scale included).
+        With ``normalize`` off Cycles skips the division by the area: 1/pi for point, spot and area, 1 for sun.
+        """
+        if self.kind == "SUN":
+            half = 0.5 * self.angle
+            return 1.0 / (math.pi * math.sin(half) ** 2) if (self.normalize and half > 0.0) else 1.0
+        if self.kind in ("POINT", "SPOT"):
+            if not self.normalize:
+                return 1.0 / math.pi
+            return 1.0 / (4.0 * math.pi**2 * self.radius**2) if self.radius > 0.0 else 1.0 / (4.0 * math.pi)
+        area = self.emitter_area()
+        if area == 0.0:
+            return 0.0
+        return 1.0 / (math.pi * area) if self.normalize else 1.0 / math.pi
+
+    def emitter_area(self):
+        """World-space area of an AREA lamp's emitter (m^2), object scale included."""
+        width, height = self._extents()
+        area = width * height
+        return area * math.pi / 4.0 if self.shape in ("DISK", "ELLIPSE") else area
+
+    @property
+    def emitter_size(self):
+        """(width, height) of an AREA lamp's emitter along its local x and y, before object scale."""
+        return self.size, (self.size_y if self.shape in ("RECTANGLE", "ELLIPSE") else self.size)
+
+    def _extents(self):
+        matrix, (width, height) = self.matrix, self.emitter_size
+        return width * float(np.linalg.norm(matrix[:3, 0])), height * float(np.linalg.norm(matrix[:3, 1]))
+
+    def emitter_polygon(self, round_vertices=_ROUND_VERTICES):
+        """(M, 3) world vertices of an AREA lamp's emitter, counter-clockwise about its +Z axis.
+        DISK and ELLIPSE become equal-area regular ``round_vertices``-gons in their own frame."""
+        matrix, (width, height) = self.matrix, self.emitter_size
+        if self.shape in ("DISK", "ELLIPSE"):
+            phi = 2.0 * np.pi * np.arange(round_vertices) / round_vertices
+            scale = math.sqrt(math.pi / (0.5 * round_vertices * math.sin(2.0 * math.pi / round_vertices)))
+            local = 0.5 * scale * np.stack([width * np.cos(phi), height * np.sin(phi)], axis=-1)
+        else:
+            local = 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * [width, height]
+        # Counter-clockwise about the lamp's +Z, the orientation _vector_irradiance needs for points on the
+        # lit (-Z) side; mirrored object axes flip the lit side with respect to x and y, so reverse then.
+        handed = np.dot(np.cross(matrix[:3, 0], matrix[:3, 1]), matrix[:3, 2])
+        if handed < 0.0:
+            local = local[::-1]
+        homogeneous = np.concatenate([local, np.zeros((len(local), 1)), np.ones((len(local), 1))], axis=1)
+        return homogeneous @ matrix[:3].T
+
+    def _spot_frame(self):
+        """(3, 3) rows mapping a world offset from the lamp to Cycles' spot-local frame (u, v, w = -Z),
+        each axis divided by the object's scale along it, so non-uniform scale squashes the cone."""
+        matrix = self.matrix
+        rows = []
+        for column, sign in ((0, 1.0), (1, 1.0), (2, -1.0)):
+            axis = sign * matrix[:3, column]
+            length = float(np.linalg.norm(axis))
+            if length == 0.0:
+                raise ValueError("matrix_world has a zero-length axis")
+            rows.append(axis / length**2)
+        return np.array(rows)
+
+    # SH ----------------------------------------------------------------------------------------------
+
+    def sh(self, points, lmax):
+        """Unshadowed incident radiance SH of the lamp at ``points`` (N, 3): (N, K, 3) float64, K = (lmax+1)^2."""
+        unit, _ = self._unit_sh(_points(points), band_limit("lmax", lmax), gradient=False)
+        return unit[:, :, None] * self._colour_scale()
+
+    def sh_gradient(self, points, lmax):
+        """Closed-form d sh / d point: (N, 3, K, 3) float64, [n, a, k, c] = d coeff[k, c] / d x_a (per metre)."""
+        _, gradient = self._unit_sh(_points(points), band_limit("lmax", lmax), gradient=True)
+        return gradient[..., None] * self._colour_scale()
+
+    def sh_and_gradient(self, points, lmax):
+        """(sh (N, K, 3), sh_gradient (N, 3, K, 3)) computed together."""
+        unit, gradient = self._unit_sh(_points(points), band_limit("lmax", lmax), gradient=True)
+        scale = self._colour_scale()
+        return unit[:, :, None] * scale, gradient[..., None] * scale
+
+    def irradiance(self, points, normals, lmax):
+        """Unshadowed irradiance (N, 3) at ``points`` (N, 3) for ``normals`` (N, 3) through the lamp's SH
+        up to band ``lmax`` (``sh.irradiance``): a white Lambertian surface shows irradiance / pi."""
+        points = _points(points)
+        normals = unit_vectors("normals", normals)
+        if normals.shape != points.shape:
+            raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
+        return sh.irradiance(self.sh(points, lmax), normals)
+
+    def _colour_scale(self):
+        return self.strength * self.emitter_scale()
+
+    def _unit_sh(self, points, lmax, gradient):
+        """SH (N, K) of the lamp's shape at unit emitter radiance (spot cone included) and, if asked,
+        its gradient (N, 3, K)."""
+        if self.kind == "SUN":
+            coefficients = self._sun_unit_sh(lmax)
+            count = len(points)
+            return np.broadcast_to(coefficients, (count, coefficients.size)).copy(), (
+                np.zeros((count, 3, coefficients.size)) if gradient else None)
+        if self.kind == "AREA":
+            return self._area_unit_sh(points, lmax, gradient)
+        coefficients, grad = self._sphere_unit_sh(points, lmax, gradient)
+        if self.kind == "SPOT":
+            attenuation, attenuation_gradient = self._spot_factor(points)
+            if gradient:
+                grad = attenuation[:, None, None] * grad + attenuation_gradient[:, :, None] * coefficients[:, None, :]
+            coefficients = attenuation[:, None] * coefficients
+        return coefficients, (grad if gradient else None)
+
+    def _sun_unit_sh(self, lmax):
+        incident = -self.emission_direction  # light arrives from the lamp's +Z side
+        if self.angle == 0.0:
+            return sh.directional(incident, lmax)
+        return sh.disc(incident, 0.5 * self.angle, lmax)
+
+    def _sphere_unit_sh(self, points, lmax, gradient):
+        center = self.position
+        if self.radius > 0.0 and not self.soft_falloff:
+            return sh.sphere_light(center, self.radius, points, lmax)
+        offset = center - points
+        distance = np.linalg.norm(offset, axis=-1)
+        seen = distance > 0.0  # at the lamp's centre the direction is undefined: no light there
+        safe = np.where(seen, distance, 1.0)
+        axis = np.where(seen[:, None], offset / safe[:, None], [0.0, 0.0, 1.0])
+        axis_jacobian = -(np.eye(3) - axis[:, :, None] * axis[:, None, :]) / safe[:, None, None]
+        if self.radius == 0.0:
+            # A Dirac of weight 1/d^2 (intensity falloff) towards the lamp.
+            opening, opening_gradient = np.zeros(len(points)), np.zeros((len(points), 3))
+            weight, weight_gradient = 1.0 / safe**2, 2.0 * axis / safe[:, None] ** 3
+        else:
+            # Soft falloff: a disc of radius r facing the point, a cap with cos(tau) = d / sqrt(d^2 + r^2).
+            hypotenuse = np.hypot(distance, self.radius)
+            opening = self.radius**2 / (hypotenuse * (hypotenuse + distance))
+            opening_gradient = self.radius**2 * axis / hypotenuse[:, None] ** 3
+            weight, weight_gradient = 2.0 * np.pi * opening, 2.0 * np.pi * opening_gradient
+        derivatives = (axis_jacobian, opening_gradient, weight_gradient) if gradient else None
+        coefficients, grad = _lobe_sh(axis, opening, weight, lmax, derivatives)
+        coefficients = np.where(seen[:, None], coefficients, 0.0)
+        return coefficients, (np.where(seen[:, None, None], grad, 0.0) if gradient else None)
+
+    def _area_unit_sh(self, points, lmax, gradient):
+        """The lamp's polygon as the uniform cap with its solid angle and vector irradiance (bands 0, 1 exact),
+        in chunks of points so the per-edge Jacobians stay small."""
+        count = len(points)
+        coefficients = np.zeros((count, sh.coeff_count(lmax)))
+        grad = np.zeros((count, 3, coefficients.shape[1])) if gradient else None
+        if self.emitter_area() == 0.0:
+            return coefficients, grad
+        polygon = self.emitter_polygon()
+        lit = np.flatnonzero(self._area_lit(points))
+        for start in range(0, len(lit), _AREA_CHUNK):
+            rows = lit[start:start + _AREA_CHUNK]
+            cap, cap_gradient = _polygon_cap_sh(polygon, points[rows], lmax, gradient)
+            coefficients[rows] = cap
+            if gradient:
+                grad[rows] = cap_gradient
+        return coefficients, grad
+
+    def _area_lit(self, points):
+        """(N,) bool: points strictly on the emitting (-Z) side of an AREA lamp's plane."""
+        return (points - self.position) @ self.emission_direction > 0.0
+
+    def _spot_factor(self, points):
+        """The cone factor and its gradient, or 1 inside a sphere light (Cycles applies no cone there)."""
+        factor, gradient = self.spot_attenuation(points, gradient=True)
+        if self.radius > 0.0 and not self.soft_falloff:
+            inside = np.linalg.norm(points - self.position, axis=-1) <= self.radius
+            factor, gradient = np.where(inside, 1.0, factor), np.where(inside[:, None], 0.0, gradient)
+        return factor, gradient
+
+    def spot_attenuation(self, points, gradient=False):
+        """Cycles' spot cone factor (N,) for the direction from the lamp to each point, and (gradient=True)
+        its gradient (N, 3). smoothstep((cos psi - cos(spot_size/2)) / ((1 - cos(spot_size/2)) spot_blend)),
+        psi measured from the lamp's -Z in its scaled local frame; a hard edge when spot_blend is 0."""
+        points = _points(points)
+        local = (points - self.position) @ self._spot_frame().T
+        length = np.maximum(np.linalg.norm(local, axis=-1), 1e-300)
+        cosine = local[:, 2] / length
+        cos_half = math.cos(0.5 * self.spot_size)
+        if self.spot_blend == 0.0:
+            factor = (cosine > cos_half).astype(np.float64)
+            slope = np.zeros_like(factor)
+        else:
+            sharpness = 1.0 / ((1.0 - cos_half) * self.spot_blend)
+            x = np.clip((cosine - cos_half) * sharpness, 0.0, 1.0)
+            factor = x * x * (3.0 - 2.0 * x)
+            slope = 6.0 * x * (1.0 - x) * sharpness
+        if not gradient:
+            return factor
+        cosine_gradient = (np.array([0.0, 0.0, 1.0]) - cosine[:, None] * local / length[:, None]) / length[:, None]
+        return factor, slope[:, None] * (cosine_gradient @ self._spot_frame())
+
+    # Exact irradiance --------------------------------------------------------------------------------
+
+    def exact_irradiance(self, points, normals):
+        """Unshadowed direct irradiance (N, 3) without SH truncation, in Cycles' units.
+
+        Caps (sun disc, sphere, soft-falloff disc) use Snyder's closed form for a uniform cap cut by the
+        normal's horizon; Diracs are max(0, n.w) times their irradiance; AREA lamps integrate their true
+        polygon (Lambert's formula after clipping it to the normal's hemisphere; disk and ellipse as
+        1024-gons). SPOT uses the cone factor of the direction to its centre, like ``sh``.
+        """
+        points = _points(points)
+        normals = unit_vectors("normals", normals)
+        if normals.shape != points.shape:
+            raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
+        return self._exact_unit_irradiance(points, normals)[:, None] * self._colour_scale()
+
+    def _exact_unit_irradiance(self, points, normals):
+        if self.kind == "SUN":
+            incident = -self.emission_direction
+            cosine = normals @ incident
+            if self.angle == 0.0:
+                return np.maximum(cosine, 0.0)
+            return _cap_irradiance(cosine, np.full(len(points), 0.5 * self.angle))
+        if self.kind == "AREA":
+            return self._area_exact_unit_irradiance(points, normals)
+        offset = self.position - points
+        distance = np.linalg.norm(offset, axis=-1)
+        cosine = np.einsum("na,na->n", normals, offset) / np.maximum(distance, 1e-300)
+        if self.radius == 0.0:
+            value = np.where(distance > 0.0, np.maximum(cosine, 0.0) / np.maximum(distance, 1e-300) ** 2, 0.0)
+        elif self.soft_falloff:
+            value = _cap_irradiance(cosine, np.arctan2(self.radius, distance))
+        else:
+            outside = distance > self.radius
+            tau = np.arcsin(np.where(outside, self.radius / np.maximum(distance, self.radius), 1.0))
+            value = np.where(outside, _cap_irradiance(cosine, tau), np.pi)
+        if self.kind == "SPOT":
+            value = value * self._spot_factor(points)[0]
+        return value
+
+    def _area_exact_unit_irradiance(self, points, normals):
+        out = np.zeros(len(points))
+        if self.emitter_area() == 0.0:
+            return out
+        polygon = self.emitter_polygon(_ROUND_VERTICES_EXACT)
+        for number in np.flatnonzero(self._area_lit(points)):
+            clipped = _clip_to_hemisphere(polygon - points[number], normals[number])
+            if len(clipped) >= 3:
+                vector, _ = _vector_irradiance(clipped, np.zeros((1, 3)), jacobian=False)
+                out[number] = max(float(vector[0] @ normals[number]), 0.0)
+        return out
+
+
+# Helpers -----------------------------------------------------------------------------------------------
+
+
+def _points(points):
+    array = finite_array("points", points)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {array.shape}")
+    return array
+
+
+def _polygon_cap_sh(polygon, points, lmax, gradient):
+    """SH (N, K) of the cap standing in for a unit-radiance polygon (M, 3) seen from points (N, 3) in front of
+    it, and its gradient (N, 3, K) if asked: about the vector irradiance V, with the polygon's solid angle
+    Omega as weight and the opening o = 2 (1 - |V| / Omega) that makes band 1 equal |V| Y_1m(V / |V|)."""
+    vector, vector_jacobian = _vector_irradiance(polygon, points, jacobian=gradient)
+    solid_angle, solid_angle_gradient = _solid_angle(polygon, points, gradient=gradient)
+    solid_angle = np.maximum(solid_angle, 1e-300)
+    length = np.linalg.norm(vector, axis=-1)
+    safe_length = np.maximum(length, 1e-300)
+    axis = vector / safe_length[:, None]
+    opening = np.clip(2.0 * (1.0 - length / solid_angle), 0.0, 2.0)
+    derivatives = None
+    if gradient:
+        length_gradient = np.einsum("na,nab->nb", axis, vector_jacobian)
+        axis_jacobian = (vector_jacobian - axis[:, :, None] * length_gradient[:, None, :]) / safe_length[:, None, None]
+        opening_gradient = 2.0 * (length[:, None] * solid_angle_gradient
+                                  - solid_angle[:, None] * length_gradient) / solid_angle[:, None] ** 2
+        derivatives = (axis_jacobian, opening_gradient, solid_angle_gradient)
+    return _lobe_sh(axis, opening, solid_angle, lmax, derivatives)
+
+
+def _lobe_sh(axis, opening, weight, lmax, derivatives=None):
+    """SH (N, K) of uniform caps scaled to total weight ``weight`` (N,), and their gradient (N, 3, K) when
+    ``derivatives`` = (d axis (N, 3, 3) [n, i, b], d opening (N, 3), d weight (N, 3)) with respect to the point.
+
+    A cap about unit ``axis`` (N, 3) with opening o = 1 - cos(tau) (N,) and weight W (its solid angle
+    2 pi o for unit radiance) has c_lm = W m_l(o) Y_lm(axis), m_l the mean of the Legendre P_l over
+    [1 - o, 1], so o = 0 is a Dirac of weight W without any division by the opening;
+    d m_l / d o = (P_l(1 - o) - m_l) / o.
+    """
+    band, _ = sh.degree_order(lmax)
+    bands = np.arange(lmax + 1)
+    normalisation = 2.0 * np.pi * np.sqrt((2.0 * bands + 1.0) / (4.0 * np.pi))  # 2 pi K_l0
+    opening = np.maximum(opening, 1e-200)  # m_l -> 1 as o -> 0; 1e-200 keeps disc_zonal out of underflow
+    tau = 2.0 * np.arcsin(np.sqrt(0.5 * opening))
+    mean = sh.disc_zonal(tau, lmax) / (normalisation * opening[:, None])  # (N, lmax+1)
+    basis = sh.evaluate(axis, lmax)
+    profile = weight[:, None] * mean[:, band]
+    coefficients = profile * basis
+    if derivatives is None:
+        return coefficients, None
+    axis_jacobian, opening_gradient, weight_gradient = derivatives
+    rim = np.stack([np.sin(tau), np.zeros_like(tau), np.cos(tau)], axis=-1)
+    legendre = sh.evaluate(rim, lmax)[:, [sh.index(l, 0) for l in bands]] * (2.0 * np.pi / normalisation)  # P_l
+    mean_slope = (legendre - mean) / opening[:, None]
+    surface = sh.evaluate_gradient(axis, lmax)  # (N, K, 3)
+    profile_gradient = (weight_gradient[:, :, None] * mean[:, None, band]
+                        + (weight[:, None] * opening_gradient)[:, :, None] * mean_slope[:, None, band])
+    gradient = profile_gradient * basis[:, None, :]
+    gradient += np.einsum("nki,nib->nbk", surface, axis_jacobian) * profile[:, None, :]
+    return coefficients, gradient
+
+
+def _solid_angle(polygon, points, gradient=True):
+    """Solid angle (N,) of a planar polygon (M, 3) from points (N, 3), oriented as in ``_vector_irradiance``,
+    and (if ``gradient``) its gradient (N, 3) with respect to the point.
+
+    A fan of Van Oosterom-Strackee triangles: tan(omega / 2) = a.(b x c) / (|a||b||c| + (a.b)|c| + (a.c)|b|
+    + (b.c)|a|). The gradient is the Biot-Savart sum over the edges: (a x b)(|a| + |b|) / (|a||b|(|a||b| + a.b)).
+    """
+    a = polygon[None, :, :] - points[:, None, :]  # (N, M, 3)
+    length = np.linalg.norm(a, axis=-1)
+    first, second, third = a[:, :1], a[:, 1:-1], a[:, 2:]
+    l1, l2, l3 = length[:, :1], length[:, 1:-1], length[:, 2:]
+    numerator = np.einsum("nmi,nmi->nm", np.broadcast_to(first, second.shape), np.cross(second, third))
+    denominator = (l1 * l2 * l3 + np.einsum("nmi,nmi->nm", np.broadcast_to(first, second.shape), second) * l3
+                   + np.einsum("nmi,nmi->nm", np.broadcast_to(first, third.shape), third) * l2
+                   + np.einsum("nmi,nmi->nm", second, third) * l1)
+    solid_angle = 2.0 * np.sum(np.arctan2(numerator, denominator), axis=1)
+    if not gradient:
+        return solid_angle, None
+    b, lb = np.roll(a, -1, axis=1), np.roll(length, -1, axis=1)
+    edge = (length + lb) / (length * lb * (length * lb + np.einsum("nmi,nmi->nm", a, b)) + 1e-300)
+    gradient = np.einsum("nmi,nm->ni", np.cross(a, b), edge)
+    return solid_angle, gradient
+
+
+def _vector_irradiance(polygon, points, jacobian=True):
+    """Lambert's vector irradiance V (N, 3) of a unit-radiance planar polygon (M, 3) seen from the points
+    (N, 3), and dV/d point (N, 3, 3) [n, i, b]. The vertices must turn clockwise as the points see them
+    (counter-clockwise about the direction from the points to the polygon, right-handed), so V points
+    towards the polygon.
+
+    V = 1/2 sum_edges theta_e n_e with theta_e the angle the edge subtends and n_e the unit normal of the
+    plane through the point and the edge, so E(n) = n . V for a normal that sees the whole polygon.
+    """
+    a = polygon[None, :, :] - points[:, None, :]  # (N, M, 3)
+    b = np.roll(a, -1, axis=1)
+    cross = np.cross(a, b)
+    sine = np.linalg.norm(cross, axis=-1)  # |a||b| sin(theta)
+    cosine = np.einsum("nmi,nmi->nm", a, b)
+    theta = np.arctan2(sine, cosine)
+    safe = np.maximum(sine, 1e-300)
+    normal = cross / safe[..., None]
+    vector = 0.5 * np.einsum("nm,nmi->ni", theta, normal)
+    if not jacobian:
+        return vector, None
+    w = a - b
+    # d cross / d p = -[w]x ; d sine / d p = w x n ; d cosine / d p = -(a + b).
+    theta_gradient = (cosine[..., None] * np.cross(w, normal) + sine[..., None] * (a + b)) / (
+        sine**2 + cosine**2 + 1e-300)[..., None]
+    skew = np.zeros(w.shape + (3,))
+    skew[..., 0, 1], skew[..., 0, 2] = -w[..., 2], w[..., 1]
+    skew[..., 1, 0], skew[..., 1, 2] = w[..., 2], -w[..., 0]
+    skew[..., 2, 0], skew[..., 2, 1] = -w[..., 1], w[..., 0]
+    projector = np.eye(3) - normal[..., :, None] * normal[..., None, :]
+    normal_jacobian = -(projector @ skew) / safe[..., None, None]
+    jac = 0.5 * (np.einsum("nmi,nmb->nib", normal, theta_gradient) + np.einsum("nm,nmib->nib", theta, normal_jacobian))
+    return vector, jac
+
+
+def _clip_to_hemisphere(polygon, normal):
+    """Sutherland-Hodgman clip of a polygon (M, 3), given relative to the point, to n . x >= 0."""
+    height = polygon @ normal
+    out = []
+    count = len(polygon)
+    for i in range(count):
+        j = (i + 1) % count
+        if height[i] >= 0.0:
+            out.append(polygon[i])
+        if (height[i] >= 0.0) != (height[j] >= 0.0):
+            t = height[i] / (height[i] - height[j])
+            out.append(polygon[i] + t * (polygon[j] - polygon[i]))
+    return np.array(out).reshape(-1, 3)
+
+
+def _cap_irradiance(cosine, tau):
+    """Irradiance (N,) from a unit-radiance cap of half angle ``tau`` whose axis makes cosine ``cosine``
+    with the normal, the part below the horizon removed (Snyder 1996, exact)."""
+    cosine = np.clip(cosine, -1.0, 1.0)
+    sine = np.sqrt(np.maximum(1.0 - cosine**2, 0.0))
+    sin_tau, cos_tau = np.sin(tau), np.cos(tau)
+    full = np.pi * sin_tau**2 * cosine
+    # cos(theta) >= sin(tau): the whole cap is above the horizon; cos(theta) <= -sin(tau): all below.
+    above = cosine >= sin_tau
+    below = cosine <= -sin_tau
+    cot_tau = cos_tau / np.maximum(sin_tau, 1e-300)
+    y = np.clip(-cot_tau * cosine / np.maximum(sine, 1e-300), -1.0, 1.0)
+    root = sine * np.sqrt(1.0 - y**2)
+    partial = (cosine * np.arccos(y) - cot_tau * root) * sin_tau**2 + np.arctan2(root, cot_tau)
+    return np.where(above, full, np.where(below, 0.0, partial))

@@ -1,0 +1,198 @@
+"""The preview node group against ProbeVolume.irradiance, rendered; material slots restored exactly.
+
+Truth is ``ProbeVolume.irradiance`` at the point and normal each pixel centre sees (found with
+``scene.ray_cast``); the preview renders emission only, so one Cycles sample is noise-free.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from sh_probes_addon import sh
+from sh_probes_addon.lamps import Lamp
+from sh_probes_addon.volume import ProbeVolume, local_from_grid
+
+RESOLUTION = (3, 4, 2)
+PIXELS = 24
+ORTHO_SCALE = 3.2
+
+
+def _volume_matrix():
+    """A rotated, non-uniformly scaled and sheared volume around the origin (world_from_local)."""
+    angle = math.radians(25.0)
+    rotation = np.array([[math.cos(angle), -math.sin(angle), 0.0],
+                         [math.sin(angle), math.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    shear = np.array([[1.0, 0.15, 0.0], [0.0, 1.0, 0.0], [0.1, 0.0, 1.0]])
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation @ shear @ np.diag([1.1, 0.9, 0.8])
+    matrix[:3, 3] = (0.05, -0.1, 0.1)
+    return matrix
+
+
+def _field(points, lmax, rng_seed=7):
+    """A smooth radiance field: ambient, an affine part and a modulated directional lobe, and its gradient.
+
+    Returns (coefficients (N, K, 3), gradients (N, 3, K, 3)) with the exact derivative, so the Taylor
+    expansion differs from the plain blend only by the field's curvature.
+    """
+    rng = np.random.default_rng(rng_seed)
+    count = sh.coeff_count(lmax)
+    base = np.zeros((count, 3))
+    base[0] = math.sqrt(4.0 * math.pi) * np.array([1.0, 0.8, 0.6])
+    slope = 0.25 * rng.standard_normal((3, count, 3))  # (axis, k, colour) per metre
+    lobe = sh.directional([0.3, -0.5, 0.8], lmax)[:, None] * np.array([2.0, 2.4, 3.0])
+    wave = np.array([1.7, -1.1, 2.3])
+    phase = points @ wave
+    modulation = 1.0 + 0.4 * np.sin(phase)
+    coefficients = base + np.einsum("na,akc->nkc", points, slope) + modulation[:, None, None] * lobe
+    gradients = slope[None] + (0.4 * np.cos(phase))[:, None, None, None] * wave[None, :, None, None] * lobe
+    return coefficients, gradients
+
+
+def _lamps():
+    def placed(location, rotation=(0.0, 0.0, 0.0)):
+        from mathutils import Euler, Matrix  # noqa: F401  (mathutils ships with bpy)
+
+        matrix = Matrix.Translation(location) @ Euler(rotation).to_matrix().to_4x4()
+        return [list(row) for row in matrix]
+
+    return [
+        Lamp("POINT", "soft point", (1.0, 0.9, 0.7), 40.0, placed((0.9, -0.6, 1.0)), radius=0.15,
+             mode="ON_THE_FLY"),
+        Lamp("POINT", "sphere", (0.6, 0.8, 1.0), 25.0, placed((-0.8, 0.7, 0.9)), radius=0.2, soft_falloff=False,
+             mode="ON_THE_FLY"),
+        Lamp("SPOT", "spot", (1.0, 1.0, 1.0), 60.0, placed((0.2, 0.3, 1.6), (0.2, -0.1, 0.0)),
+             spot_size=math.radians(70.0), spot_blend=0.4, mode="ON_THE_FLY"),
+        Lamp("SUN", "sun", (1.0, 0.95, 0.9), 1.5, placed((0.0, 0.0, 3.0), (0.5, 0.3, 0.0)), angle=0.2,
+             mode="ON_THE_FLY"),
+        Lamp("AREA", "panel", (0.9, 1.0, 0.8), 30.0, placed((-0.3, -0.9, 1.3), (0.4, 0.0, 0.3)),
+             shape="RECTANGLE", size=0.6, size_y=0.3, mode="ON_THE_FLY"),
+    ]
+
+
+def synthetic_volume(lmax=2, with_lamps=True, resolution=RESOLUTION):
+    world_from_grid = _volume_matrix() @ local_from_grid(resolution, 1.0)
+    indices = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1).reshape(-1, 3)
+    positions = indices @ world_from_grid[:3, :3].T + world_from_grid[:3, 3]
+    coefficients, gradients = _field(positions, lmax)
+    lamps = _lamps() if with_lamps else []
+    rng = np.random.default_rng(3)
+    return ProbeVolume(
+        resolution, world_from_grid, lmax,
+        coefficients.reshape(resolution + coefficients.shape[1:]),
+        gradients.reshape(resolution + gradients.shape[1:]),
+        lamps=lamps,
+        lamp_visibility=rng.uniform(0.3, 1.0, (len(lamps),) + resolution),
+    )
+
+
+def _scene(bpy):
+    """A tilted plane reaching beyond the volume's box (so clamping shows) and a flat-shaded sphere."""
+    bpy.ops.mesh.primitive_plane_add(size=3.2, location=(0.0, 0.0, -0.6), rotation=(0.25, -0.15, 0.0))
+    plane = bpy.context.object
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12, radius=0.55, location=(0.35, 0.15, 0.05))
+    sphere = bpy.context.object
+    sphere.data.polygons.foreach_set("use_smooth", [False] * len(sphere.data.polygons))
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    camera.data.type = "ORTHO"
+    camera.data.ortho_scale = ORTHO_SCALE
+    camera.location = (0.0, 0.0, 10.0)
+    scene = bpy.context.scene
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    scene.render.resolution_x = scene.render.resolution_y = PIXELS
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.image_settings.color_depth = "32"
+    return scene, [plane, sphere]
+
+
+def _render(bpy, scene, path, engine="CYCLES"):
+    import OpenEXR
+
+    scene.render.engine = engine
+    if engine == "CYCLES":
+        scene.cycles.samples = 1
+        scene.cycles.use_denoising = False
+        scene.cycles.filter_width = 0.01  # the one sample sits at the pixel centre
+    else:
+        scene.eevee.taa_render_samples = 1
+    scene.render.filepath = str(path)
+    bpy.ops.render.render(write_still=True)
+    rgba = OpenEXR.File(str(path)).channels()["RGBA"].pixels
+    return np.asarray(rgba, dtype=np.float64)[::-1, :, :3]  # rows bottom to top, like pixel centres below
+
+
+def _pixel_hits(bpy, scene):
+    """Mask (H, W), world points and normals (N, 3) the camera sees at pixel centres, rows bottom to top.
+
+    Pixels whose neighbourhood (±0.05 px) hits another face are left out: their one sample may land there.
+    """
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    camera = scene.camera
+    direction = -np.array(camera.matrix_world.col[2][:3])
+    mask = np.zeros((PIXELS, PIXELS), dtype=bool)
+    points, normals = [], []
+    for row in range(PIXELS):
+        for column in range(PIXELS):
+            hits = []
+            for dx, dy in ((0.0, 0.0), (0.05, 0.05), (-0.05, 0.05), (0.05, -0.05), (-0.05, -0.05)):
+                x = ((column + 0.5 + dx) / PIXELS - 0.5) * ORTHO_SCALE
+                y = ((row + 0.5 + dy) / PIXELS - 0.5) * ORTHO_SCALE
+                origin = camera.matrix_world @ __import__("mathutils").Vector((x, y, 0.0))
+                hit, location, normal, face, obj, _ = scene.ray_cast(depsgraph, origin, direction.tolist())
+                hits.append((hit, obj.name if hit else None, face, location, normal))
+            if hits[0][0] and all(h[:3] == hits[0][:3] for h in hits):
+                mask[row, column] = True
+                normal = np.array(hits[0][4])
+                points.append(np.array(hits[0][3]))
+                normals.append(-normal if normal @ direction > 0.0 else normal)
+    return mask, np.array(points), np.array(normals)
+
+
+def _relative_error(image, mask, truth):
+    return np.abs(image[mask] - truth) / np.abs(truth)
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("lmax", [2, 1])
+def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
+    from sh_probes_addon.blender import preview
+
+    scene, objects = _scene(blender)
+    volume = synthetic_volume(lmax)
+    mask, points, normals = _pixel_hits(blender, scene)
+    assert mask.sum() > 0.6 * PIXELS**2
+
+    errors = {}
+    for use_gradients in (True, False):
+        preview.apply_preview(objects, volume, "Volume", use_gradients=use_gradients)
+        image = _render(blender, scene, tmp_path / f"preview_{use_gradients}.exr")
+        truth = volume.irradiance(points, normals, use_gradients=use_gradients) / math.pi
+        assert truth.min() > 0.05
+        errors[use_gradients] = _relative_error(image, mask, truth)
+        assert errors[use_gradients].max() < 1e-2, (use_gradients, errors[use_gradients].max())
+    # The gradients change the picture, so the comparison above can tell them apart.
+    with_gradients = volume.irradiance(points, normals, use_gradients=True)
+    without = volume.irradiance(points, normals, use_gradients=False)
+    assert np.max(np.abs(with_gradients - without) / without) > 0.05
+
+
+@pytest.mark.render
+@pytest.mark.slow
+def test_eevee_preview_agrees(blender, tmp_path):
+    from sh_probes_addon.blender import preview
+
+    scene, objects = _scene(blender)
+    volume = synthetic_volume(2)
+    mask, points, normals = _pixel_hits(blender, scene)
+    preview.apply_preview(objects, volume, "Volume")
+    engines = scene.render.bl_rna.properties["engine"].enum_items.keys()
+    engine = "BLENDER_EEVEE_NEXT" if "BLENDER_EEVEE_NEXT" in engines else "BLENDER_EEVEE"
+    image = _render(blender, scene, tmp_path / "eevee.exr", engine)
+    truth = volume.irradiance(points, normals) / math.pi
+    error = _relative_error(image, mask, truth)
+    assert image[mask].mean() > 0.2 * truth.mean()
+    assert np.median(error) < 0.03, np.median(error)
