@@ -27,6 +27,10 @@ class PackageError(Exception):
     """Packaging could not finish; the message says which step and why."""
 
 
+class WheelDownloadError(PackageError):
+    """pip could not fetch a bundled wheel (no network or no such file on the index)."""
+
+
 def read_manifest(path=MANIFEST_PATH):
     with open(path, "rb") as file:
         return tomllib.load(file)
@@ -59,7 +63,7 @@ def ensure_wheels(manifest, wheels_dir=WHEELS_DIR, python=sys.executable):
             result = subprocess.run(command, capture_output=True, text=True)
             if result.returncode != 0 or not os.path.exists(path):
                 detail = (result.stderr or result.stdout).strip().splitlines()[-1:] or ["pip wrote nothing"]
-                raise PackageError(f"could not download {name} with pip: {detail[0]}")
+                raise WheelDownloadError(f"could not download {name} with pip: {detail[0]}")
         paths.append(path)
     return paths
 

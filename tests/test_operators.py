@@ -349,6 +349,60 @@ def test_undo_after_bake_restores_previous_bake(addon, fake_bake):
     assert props.stored_volume(bpy.data.objects["SH Probe Volume"]) == first
 
 
+EXPENSIVE_SAMPLES = 10**8  # 8 probes x 16^2 px x 1e8 samples: about 2e11 rays, over capture.COST_LIMIT_RAYS
+
+
+def test_expensive_bake_from_a_script_needs_force(addon, fake_bake):
+    from sh_probes_addon import capture
+    from sh_probes_addon.blender import props
+
+    bpy = addon
+    obj = add_volume(bpy, resolution=(2, 2, 2))
+    obj.sh_probes.capture_resolution = 16
+    assert capture.cost_warning(props.bake_settings_from_object(obj)) is None
+    obj.sh_probes.samples = EXPENSIVE_SAMPLES
+    warning = capture.cost_warning(props.bake_settings_from_object(obj))
+    # 8 probes x 256 px x 2 copies x (5e7 + 2 geometry) samples; one chunk of 8 x 2 x 256 px x 256 bytes.
+    assert warning == "this bake would trace about 2e+11 rays with 1 MB per render for 8 probes"
+    with pytest.raises(RuntimeError, match="force=True"):
+        bpy.ops.sh_probes.bake()
+    assert fake_bake.instances == [] and not props.has_stored_volume(obj)
+    assert bpy.ops.sh_probes.bake(force=True) == {'FINISHED'} and obj.sh_probes.probe_count == 8
+
+
+def test_expensive_bake_in_the_ui_asks_then_runs_modally(addon, fake_bake):
+    from sh_probes_addon.blender import props
+
+    bpy = addon
+    obj = add_volume(bpy, resolution=(2, 2, 2))
+    obj.sh_probes.samples = EXPENSIVE_SAMPLES
+    operator, context = plain_operator(bpy), modal_context(bpy)
+    assert operator.invoke(context, event('LEFTMOUSE', 'RELEASE')) == {'RUNNING_MODAL'}
+    (confirmation,) = context.window_manager.confirmations
+    assert confirmation["message"].startswith("This bake would trace about") and confirmation["icon"] == 'WARNING'
+    assert fake_bake.instances == [] and context.window_manager.timers == []  # nothing runs before the answer
+    assert operator.execute(context) == {'RUNNING_MODAL'}  # confirmed: modal, not a blocking bake
+    assert len(context.window_manager.timers) == 1 and fake_bake.instances[0].calls == ["start"]
+    results = [operator.modal(context, event('TIMER')) for _ in range(3)]
+    assert results[-1] == {'FINISHED'} and props.stored_volume(obj).resolution == (2, 2, 2)
+
+
+def test_zero_scale_or_resolution_is_refused_with_the_reason(addon):
+    """The real bake module: both are refused before anything renders."""
+    from sh_probes_addon.blender import props
+
+    bpy = addon
+    obj = add_volume(bpy, resolution=(2, 2, 2))
+    obj.scale = (1.0, 0.0, 1.0)
+    with pytest.raises(RuntimeError, match="zero size or scale"):
+        bpy.ops.sh_probes.bake()
+    obj.scale = (1.0, 1.0, 1.0)
+    obj.sh_probes["resolution"] = (2, 0, 2)  # below the property's minimum, as an old file might hold
+    with pytest.raises(RuntimeError, match="resolution"):
+        bpy.ops.sh_probes.bake()
+    assert not props.has_stored_volume(obj) and not bpy.context.scene.sh_probes.bake_running
+
+
 def test_saved_bake_flag_is_reset_on_load(addon, tmp_path):
     bpy = addon
     bpy.context.scene.sh_probes.bake_running = True
@@ -363,7 +417,7 @@ def test_saved_bake_flag_is_reset_on_load(addon, tmp_path):
 
 class RecordingWindowManager:
     def __init__(self):
-        self.timers, self.handlers, self.progress = [], [], []
+        self.timers, self.handlers, self.progress, self.confirmations = [], [], [], []
 
     def event_timer_add(self, time_step, window=None):
         assert window is not None and time_step > 0
@@ -377,6 +431,10 @@ class RecordingWindowManager:
     def modal_handler_add(self, operator):
         self.handlers.append(operator)
         return True
+
+    def invoke_confirm(self, operator, event, **kwargs):
+        self.confirmations.append(kwargs)
+        return {'RUNNING_MODAL'}  # Blender calls operator.execute once the user confirms
 
     def progress_begin(self, low, high):
         self.progress.append(("begin", low, high))
@@ -407,7 +465,7 @@ def plain_operator(bpy):
 
     namespace["report"] = report
     operator = type("PlainBakeOperator", (), namespace)()
-    operator.reports = []
+    operator.reports, operator.force = [], False  # force: the operator property's default
     return operator
 
 

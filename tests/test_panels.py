@@ -1,4 +1,4 @@
-"""Panels drawn against a recording layout, and the probe display's colours.
+"""Panels drawn against a recording layout, and the probe display's colours and draw calls.
 
 The recorder accepts only UILayout functions and keyword arguments that exist in the running Blender
 (so a call that 4.5 or 5.0 lacks fails here), checks every ``prop`` against the data's RNA and every
@@ -94,7 +94,7 @@ def test_sidebar_without_volume_offers_add_and_import(addon):
     from sh_probes_addon.blender import panels
 
     recorder = draw(addon, panels.VIEW3D_PT_sh_probes, None)
-    assert recorder.operators() == ["sh_probes.add_volume", "sh_probes.import_volume"]
+    assert recorder.operators() == ["sh_probes.add_volume", "sh_probes.import_volume", "sh_probes.project_world"]
     assert recorder.props() == ["show_probes", "display_mode"]
 
 
@@ -148,13 +148,18 @@ def test_settings_panels_reach_every_setting_once(addon, volume_object):
     assert header.props() == ["is_volume"]
 
 
-def test_every_setting_has_a_tooltip_with_cost_or_effect(addon):
+COST_WORDS = ("time", "memory", "cost", "free", "cheap", "data")
+
+
+def test_every_setting_has_a_tooltip_with_cost_and_effect(addon):
     from sh_probes_addon.blender import props
 
     rna = addon.types.Object.bl_rna.properties["sh_probes"].fixed_type.bl_rna.properties
     for name in props.ui_setting_names():
         description = rna[name].description
-        assert len(description) > 40, f"{name}: tooltip too short: {description!r}"
+        assert len(description) > 60, f"{name}: tooltip too short to state cost and effect: {description!r}"
+        named_cost = any(word in description.lower() for word in COST_WORDS)
+        assert named_cost, f"{name}: tooltip names no cost: {description!r}"
 
 
 def test_inactive_settings_are_greyed_out(addon, volume_object):
@@ -185,14 +190,14 @@ def test_object_panel_on_a_plain_empty_offers_the_checkbox_only(addon):
 
 def test_irradiance_colours_average_every_normal(addon, volume_object):
     """Bands 1 and 2 average to zero over the six axis normals: the colour follows L00 alone."""
-    from sh_probes_addon.blender import panels
+    from sh_probes_addon.blender import probe_display
 
     rng = np.random.default_rng(3)
     coefficients = np.zeros((4, 1, 1, 9, 3))
     coefficients[..., 1:, :] = rng.uniform(-0.2, 0.2, (4, 1, 1, 8, 3))
     l00 = np.array([0.5, 1.0, 2.0, 4.0])
     coefficients[:, 0, 0, 0, :] = l00[:, None] * np.array([1.0, 0.5, 0.25])
-    colours = panels.display_colours(small_volume(volume_object, coefficients), 'IRRADIANCE')
+    colours = probe_display.display_colours(small_volume(volume_object, coefficients), 'IRRADIANCE')
     # Mean irradiance over all normals is pi times the mean radiance, L00 / sqrt(4 pi).
     mean_irradiance = np.sqrt(np.pi) / 2.0 * coefficients[:, 0, 0, 0, :]
     reference = np.percentile(mean_irradiance.max(axis=1), 95)
@@ -203,16 +208,83 @@ def test_irradiance_colours_average_every_normal(addon, volume_object):
 
 
 def test_validity_colours_follow_probe_state(addon, volume_object):
-    from sh_probes_addon.blender import panels
+    from sh_probes_addon.blender import probe_display
 
     state = np.array([0, 1, 2, 3], dtype=np.uint8).reshape(4, 1, 1)
     volume = small_volume(volume_object, np.ones((4, 1, 1, 9, 3)), probe_state=state)
-    colours = panels.display_colours(volume, 'VALIDITY')
-    assert np.array_equal(colours, panels.VALIDITY_COLOURS[[0, 1, 2, 3]])
+    colours = probe_display.display_colours(volume, 'VALIDITY')
+    assert np.array_equal(colours, probe_display.VALIDITY_COLOURS[[0, 1, 2, 3]])
     assert colours[0, 1] > colours[0, 0] and colours[3, 0] > colours[3, 1]  # valid green, invalid red
 
 
 def test_no_draw_handler_in_background_mode(addon):
-    from sh_probes_addon.blender import panels
+    from sh_probes_addon.blender import probe_display
 
-    assert addon.app.background and panels.probe_display._handle is None
+    assert addon.app.background and probe_display.probe_display._handle is None
+
+
+class RecordingGPU:
+    """Stands in for ``gpu`` and ``gpu_extras.batch``, which cannot draw in background mode."""
+
+    def __init__(self):
+        self.calls, self.batches = [], []
+        self.shader = types.SimpleNamespace(
+            uniform_float=lambda name, value: self.calls.append(("uniform", name, value)))
+        self.module = types.SimpleNamespace(
+            shader=types.SimpleNamespace(from_builtin=self._from_builtin),
+            state=types.SimpleNamespace(depth_test_set=lambda mode: self.calls.append(("depth_test", mode))),
+        )
+        self.batch_module = types.SimpleNamespace(batch_for_shader=self._batch_for_shader)
+
+    def _from_builtin(self, name):
+        self.calls.append(("shader", name))
+        return self.shader
+
+    def _batch_for_shader(self, shader, kind, content):
+        assert shader is self.shader and kind == 'POINTS' and set(content) == {"pos", "color"}
+        batch = types.SimpleNamespace(content=content, draw=lambda used: self.calls.append(("draw", id(batch))))
+        self.batches.append(batch)
+        return batch
+
+
+def test_probe_display_draws_each_baked_volume_and_caches_its_batch(addon, monkeypatch):
+    import sys
+
+    from sh_probes_addon.blender import probe_display, props
+
+    bpy = addon
+    recording = RecordingGPU()
+    monkeypatch.setitem(sys.modules, "gpu", recording.module)
+    monkeypatch.setitem(sys.modules, "gpu_extras.batch", recording.batch_module)
+    bpy.ops.sh_probes.add_volume(resolution=(2, 1, 1))
+    baked = bpy.context.active_object
+    state = np.array([0, 3], dtype=np.uint8).reshape(2, 1, 1)
+    volume = small_volume(baked, np.ones((2, 1, 1, 9, 3)), probe_state=state)
+    props.store_volume(baked, volume)
+    bpy.ops.sh_probes.add_volume(resolution=(3, 3, 3))  # not baked: nothing to draw
+    bpy.ops.sh_probes.add_volume(resolution=(1, 1, 1))
+    damaged = bpy.context.active_object
+    damaged.sh_probes.baked_data = "not base64 !"  # drawn as nothing, never an exception in the viewport
+    display = probe_display.ProbeDisplay()
+    scene_settings = bpy.context.scene.sh_probes
+
+    display.draw()
+    assert recording.calls == []  # show_probes is off
+    scene_settings.show_probes, scene_settings.display_mode = True, 'VALIDITY'
+    display.draw()
+    (batch,) = recording.batches
+    assert np.allclose(batch.content["pos"], volume.probe_positions().reshape(-1, 3))
+    assert np.array_equal(batch.content["color"], probe_display.VALIDITY_COLOURS[[0, 3]])
+    assert recording.calls == [
+        ("shader", 'POINT_FLAT_COLOR'), ("uniform", "size", probe_display.PROBE_POINT_SIZE),
+        ("depth_test", 'LESS_EQUAL'), ("draw", id(batch)), ("depth_test", 'NONE'),
+    ]
+    display.draw()
+    assert len(recording.batches) == 1 and recording.calls[-2] == ("draw", id(batch))  # cached
+    scene_settings.display_mode = 'IRRADIANCE'
+    display.draw()
+    assert len(recording.batches) == 2
+    assert np.allclose(recording.batches[-1].content["color"], probe_display.display_colours(volume, 'IRRADIANCE'))
+    props.store_volume(baked, small_volume(baked, np.full((2, 1, 1, 9, 3), 2.0)))
+    display.draw()
+    assert len(recording.batches) == 3  # a new bake rebuilds the batch

@@ -6,12 +6,17 @@ synchronously through ``bake.bake_volume``. Invoked from the UI it is modal: one
 way the result and its statistics go into the volume through ``props.store_volume``, and the
 scene's ``bake_running`` flag refuses a second bake meanwhile. An undo, redo or file load during a
 modal bake cancels it first, so the bake never works on datablocks that undo has replaced.
+
+A bake whose estimated cost is over ``capture``'s limits asks for confirmation in the UI (then
+runs modally) and is refused from a script unless ``force=True``, as the CLI needs ``--force``.
 """
 
 import importlib
 
 import bpy
+from bpy.props import BoolProperty
 
+from .. import capture
 from ..errors import SHProbesError
 from . import props
 
@@ -50,23 +55,42 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
     bl_label = "Bake Probes"
     bl_options = {'REGISTER', 'UNDO'}
 
+    force: BoolProperty(
+        name="Force",
+        description="Bake even when the estimated cost is over the limit (the UI asks instead)",
+        default=False, options={'SKIP_SAVE'},
+    )
+
     # Modal state (instance attributes once invoked).
     _bake = None
     _timer = None
     _abort_reason = None
+    _modal_once_confirmed = False
 
     @classmethod
     def poll(cls, context):
         return poll_can_bake(cls, context)
 
-    # --- synchronous: scripts and background mode
-    def execute(self, context):
-        scene, obj = context.scene, context.active_object
-        window_manager = context.window_manager
+    def _checked_settings(self, context):
+        """The volume's BakeSettings and, when its cost is over the limit, the warning; reports bad settings."""
         try:
-            settings = props.bake_settings_from_object(obj)
+            settings = props.bake_settings_from_object(context.active_object)
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
+            return None, None
+        return settings, capture.cost_warning(settings)
+
+    # --- synchronous: scripts and background mode
+    def execute(self, context):
+        if self._modal_once_confirmed:  # the UI's confirmation of an expensive bake ends here
+            return self._start_modal(context)
+        scene, obj = context.scene, context.active_object
+        window_manager = context.window_manager
+        settings, warning = self._checked_settings(context)
+        if settings is None:
+            return {'CANCELLED'}
+        if warning and not self.force:
+            self.report({'ERROR'}, f"{warning}; lower the resolution or samples, or bake with force=True")
             return {'CANCELLED'}
         self._begin(context)
         try:
@@ -83,9 +107,22 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
     def invoke(self, context, event):
         if context.window is None:
             return self.execute(context)
+        settings, warning = self._checked_settings(context)
+        if settings is None:
+            return {'CANCELLED'}
+        if warning and not self.force:
+            self.force, self._modal_once_confirmed = True, True
+            return context.window_manager.invoke_confirm(
+                self, event, title="Expensive Bake", message=f"{warning[0].upper()}{warning[1:]}. Bake anyway?",
+                confirm_text="Bake", icon='WARNING',
+            )
+        return self._start_modal(context, settings)
+
+    def _start_modal(self, context, settings=None):
         scene, obj = context.scene, context.active_object
         try:
-            settings = props.bake_settings_from_object(obj)
+            if settings is None:
+                settings = props.bake_settings_from_object(obj)
             bake = bake_module().Bake(scene, obj, settings, progress=self._progress_callback(context))
             bake.start()
         except SHProbesError as error:

@@ -78,7 +78,10 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     )
     gradient_mode: EnumProperty(
         name="Gradients",
-        description="How the spatial gradient of every coefficient is computed",
+        description=(
+            "Spatial gradient of every coefficient, for lighting that bends inside a cell. Costs 4x the "
+            "stored data; analytic is almost free to bake, finite differences cost about 7x the render time"
+        ),
         items=(
             ('NONE', "None", "No gradients: cheapest and smallest; lighting blends linearly between probes"),
             ('ANALYTIC', "Analytic", (
@@ -103,14 +106,17 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     include_lamps: BoolProperty(
         name="Direct Lamps",
         description=(
-            "Add the lamps' direct light analytically, with shadow rays. Turn off (indirect only) for "
-            "engines that add direct light themselves"
+            "Add the lamps' direct light analytically, with shadow rays (their time grows with Shadow "
+            "Rays). Turn off (indirect only) for engines that add direct light themselves"
         ),
         default=_DEFAULTS.include_lamps,
     )
     lamp_mode: EnumProperty(
         name="Lamp Storage",
-        description="How lamps are stored in the volume",
+        description=(
+            "Where direct lamp light lives: baked into the SH (free to evaluate, falloff blurred across a "
+            "cell) or evaluated per shading point (exact falloff, one lamp evaluation per point)"
+        ),
         items=(
             ('AUTO', "Auto", "Sun and area lamps baked into the SH, point and spot lamps evaluated on the fly"),
             ('BAKED', "Baked", "Every lamp baked into the SH: cheapest to evaluate, but 1/d^2 falloff blurs across a cell"),
@@ -142,14 +148,14 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     )
     window_width: FloatProperty(
         name="Width",
-        description="Window width in bands; 0 uses L+1. Smaller widths ring less and blur more",
+        description="Window width in bands; 0 uses L+1. Smaller widths ring less and blur more; no effect on time",
         min=0.0, soft_max=16.0, default=_DEFAULTS.window_width,
     )
     validity_threshold: FloatProperty(
         name="Validity Threshold",
         description=(
             "Back-face hit fraction over which a probe counts as inside geometry. Lower values reject "
-            "more probes; rejected probes are relocated or filled by dilation"
+            "more probes; rejected probes are relocated or filled by dilation. No effect on time"
         ),
         min=0.0, max=1.0, subtype='FACTOR', default=_DEFAULTS.validity_threshold,
     )
@@ -181,6 +187,26 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
             "keeps the chunk layout, and so the noise, reproducible"
         ),
         min=0, default=_DEFAULTS.probes_per_render,
+    )
+    quality: EnumProperty(
+        name="Quality",
+        description="Fixed bakes the settings above; Auto picks the cheapest model that meets the tolerance",
+        items=(
+            ('FIXED', "Fixed", "Bake exactly the settings above"),
+            ('AUTO', "Auto", (
+                "Lowest SH order, gradients only where they pay off, samples to a noise target, zonal or "
+                "render-free models where the scene allows (docs/quality.md)"
+            )),
+        ),
+        default=_DEFAULTS.quality,
+    )
+    tolerance: FloatProperty(
+        name="Tolerance",
+        description=(
+            "Auto's target: relative RMS irradiance error over all normals (0.02 is 2%). A tighter tolerance "
+            "costs more bake time and data"
+        ),
+        min=0.001, max=0.5, precision=3, default=_DEFAULTS.tolerance,
     )
 
     # --- statistics of the stored bake

@@ -10,7 +10,7 @@ import sys
 
 import bpy
 
-MODULES = ("props", "operators", "bake_operator", "preview", "world", "panels")
+MODULES = ("props", "operators", "bake_operator", "preview", "world", "panels", "probe_display")
 CLI_COMMAND = "sh_probes"
 
 _cli_handle = None
