@@ -151,10 +151,18 @@ def make_image(bpy, pixels_top_down, name="env", float_buffer=True, colorspace=N
     return image
 
 
+def use_world_nodes(bpy, world):
+    """Make the world render its node tree: 4.5 needs use_nodes; 5.0 always has and renders one (and
+    deprecates use_nodes, so it is not touched there)."""
+    if bpy.app.version < (5, 0, 0):
+        world.use_nodes = True
+    assert world.node_tree is not None
+
+
 def environment_world(bpy, image, rotation=None, strength=1.0, multiply=None):
     """A world: [Texture Coordinate -> Mapping ->] Environment Texture [-> Mix multiply] -> Background."""
     world = bpy.data.worlds.new("World")
-    world.use_nodes = True
+    use_world_nodes(bpy, world)
     tree = world.node_tree
     texture = tree.nodes.new("ShaderNodeTexEnvironment")
     texture.image = image
@@ -188,7 +196,7 @@ def test_read_world_constant_setups(blender):
     if blender.app.version < (5, 0, 0):  # 4.5 renders world.color without nodes; 5.0 always has a node tree
         light = world_module.read_world(world)
         assert light.kind == "CONSTANT" and light.color == pytest.approx((0.1, 0.2, 0.3))
-    world.use_nodes = True
+    use_world_nodes(blender, world)
     background = world.node_tree.nodes["Background"]
     background.inputs["Color"].default_value = (0.5, 0.25, 1.0, 1.0)
     background.inputs["Strength"].default_value = 4.0
@@ -325,7 +333,7 @@ def test_operator_adds_a_one_probe_volume(addon):
     from sh_probes_addon.blender import props
 
     world = bpy.data.worlds.new("Grey")
-    world.use_nodes = True
+    use_world_nodes(bpy, world)
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.25, 0.25, 0.25, 1.0)
     bpy.context.scene.world = world
     bpy.context.scene.cursor.location = (1.0, -2.0, 0.5)

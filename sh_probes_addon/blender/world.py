@@ -23,6 +23,7 @@ from .. import environment
 from ..errors import SHProbesError
 from ..sh import CUBEMAP_FACES
 from ..settings import BakeSettings
+from . import lamps as lamp_glue
 
 WORLD_PROBE_NAME = "World Probe"
 
@@ -272,6 +273,26 @@ def world_volume(source, lmax, world=None, path="", location=(0.0, 0.0, 0.0), si
         **described,
     }
     return environment.one_probe_volume(coefficients, location, size, metadata)
+
+
+# Object types that can occlude, reflect or scatter light: any of them in the render means a probe's
+# light is not distant only. Lamps' own geometry types plus hair curves, point clouds and volumes.
+_SCENE_GEOMETRY_TYPES = frozenset(lamp_glue._GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
+
+
+def distant_world(scene, depsgraph, lmax):
+    """(coefficients (K, 3), reason) when the render holds no geometry, so probes see only the world and
+    unshadowed lamps and need no render; (None, reason) otherwise. ``reason`` is a sentence for the report."""
+    collections = lamp_glue._render_collections(scene)
+    for instance in depsgraph.object_instances:
+        obj = instance.object
+        if obj.type in _SCENE_GEOMETRY_TYPES and lamp_glue._instance_renders(depsgraph, instance, collections):
+            return None, f"the render holds geometry ('{obj.name}'), which occludes and reflects light"
+    try:
+        light = read_world(scene.world)
+    except SHProbesError as error:
+        return None, f"the world cannot be projected analytically: {error}"
+    return light.coefficients(lmax), f"no geometry: only the world ({light.summary}) and lamps light the volume"
 
 
 class SH_PROBES_OT_project_world(bpy.types.Operator):

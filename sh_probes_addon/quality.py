@@ -1,0 +1,451 @@
+"""Auto mode's decisions and the numerical guards of a bake, bpy-free (docs/quality.md has the formulas).
+
+Every decision uses one error measure, the relative RMS irradiance error over all normals,
+
+    err(delta) = sqrt(sum_l A_l^2 |delta_l|^2) / (pi c_00),
+
+Parseval's theorem for the cosine-convolved difference ``delta`` divided by the mean irradiance
+pi c_00 / sqrt(4 pi) of the probe (both over sqrt(4 pi)), on Rec. 709 luminance. A Dirac sun has
+err 0.144 at order 2 and 0.032 at order 8; a constant sky has 0 at every order.
+
+The tolerance is split in quadrature: noise gets ``NOISE_SHARE`` of it, truncation and the
+interpolation checks the rest, so truncation^2 + noise^2 <= tolerance^2.
+"""
+
+import math
+
+import numpy as np
+
+from . import sh
+from .capture import COPIES, LUMINANCE, noise_estimate
+from .sh._validate import finite_array
+
+__all__ = [
+    "AUTO_REFERENCE_ORDER",
+    "AUTO_MAX_ORDER",
+    "NOISE_SHARE",
+    "GRADIENT_GAIN",
+    "MAX_SAMPLE_FACTOR",
+    "NOISE_AIM",
+    "REJECT_NON_FINITE_FRACTION",
+    "error_budget",
+    "relative_irradiance_error",
+    "truncation_errors",
+    "choose_order",
+    "irradiance_noise_gain",
+    "samples_for_noise",
+    "sample_to_target",
+    "neighbour_errors",
+    "gradient_decision",
+    "zonal_fit",
+    "window_cost",
+    "repair_non_finite",
+    "AutoPlan",
+]
+
+AUTO_REFERENCE_ORDER = 16  # Auto bakes this many bands, measures the truncation error, then truncates
+AUTO_MAX_ORDER = 8  # the UI's and the preview's highest order
+NOISE_SHARE = 0.5  # noise may use this fraction of the tolerance
+GRADIENT_GAIN = 0.5  # gradients stay when their Taylor prediction at least halves the neighbour error
+MAX_SAMPLE_FACTOR = 16  # adaptive sampling renders at most this many times the requested samples
+NOISE_AIM = 0.9  # adaptive sampling aims this far under the target: the two-copy estimate is itself noisy
+REJECT_NON_FINITE_FRACTION = 0.01  # a probe with more non-finite pixels than this is rejected, not repaired
+
+
+def _luminance(coefficients):
+    """(..., K) luminance coefficients of (..., K, 3) RGB ones."""
+    return finite_array("coefficients", coefficients) @ LUMINANCE
+
+
+def _band_energies(luminance):
+    """|c_l|^2 per band, (..., L+1), of luminance coefficients (..., K)."""
+    lmax = math.isqrt(luminance.shape[-1]) - 1
+    l, _ = sh.degree_order(lmax)
+    return np.stack([np.sum(luminance[..., l == band] ** 2, axis=-1) for band in range(lmax + 1)], axis=-1)
+
+
+def error_budget(tolerance):
+    """(truncation target, noise target) of a tolerance: noise NOISE_SHARE of it, the rest in quadrature."""
+    tolerance = float(tolerance)
+    if not tolerance > 0.0:
+        raise ValueError(f"tolerance must be > 0, got {tolerance}")
+    noise = NOISE_SHARE * tolerance
+    return math.sqrt(tolerance**2 - noise**2), noise
+
+
+def relative_irradiance_error(delta, reference):
+    """err(delta) (...,) of RGB coefficient differences (..., K, 3) against the mean irradiance of
+    ``reference`` (..., K', 3) (only its c_00 is used); inf where the reference is black."""
+    energies = _band_energies(_luminance(delta))
+    lobe = sh.cosine_lobe(energies.shape[-1] - 1)
+    numerator = np.sqrt(energies @ lobe**2)
+    mean = math.pi * np.abs(_luminance(reference)[..., 0])
+    return np.divide(numerator, mean, out=np.where(numerator > 0.0, np.inf, 0.0), where=mean > 0.0)
+
+
+def truncation_errors(coefficients):
+    """err of truncating (..., K, 3) coefficients of order L at every order 0..L: (..., L+1).
+
+    Bands up to L are measured; the bands above L are extrapolated: a non-negative function has
+    |c_l|^2 <= (2l+1) c_00^2 (equality for a Dirac), and the tail takes the largest fraction rho of
+    that bound seen in the measured bands above L/2, times the Dirac's tail sum.
+    """
+    luminance = _luminance(coefficients)
+    energies = _band_energies(luminance)
+    lmax = energies.shape[-1] - 1
+    lobe = sh.cosine_lobe(4 * lmax + 64)  # far enough for the Dirac tail to converge to 1e-3 of itself
+    band = np.arange(len(lobe))
+    c00 = np.abs(luminance[..., 0])
+    measured = energies * lobe[: lmax + 1] ** 2  # (..., L+1)
+    # Energy above order L (exclusive), measured part: sum over l in (L, lmax].
+    above = np.cumsum(measured[..., ::-1], axis=-1)[..., ::-1]
+    above = np.concatenate([above[..., 1:], np.zeros(above.shape[:-1] + (1,))], axis=-1)
+    upper = band[lmax // 2 + 1 : lmax + 1] if lmax >= 1 else band[:1]
+    bound = (2.0 * upper + 1.0) * (c00[..., None] ** 2)
+    rho = np.max(np.divide(energies[..., upper], bound, out=np.zeros_like(bound), where=bound > 0.0), axis=-1)
+    dirac_tail = np.sum((lobe[lmax + 1 :] ** 2) * (2.0 * band[lmax + 1 :] + 1.0))
+    tail = np.minimum(rho, 1.0) * dirac_tail * c00**2
+    total = above + tail[..., None]
+    mean = math.pi * c00
+    return np.divide(np.sqrt(total), mean[..., None], out=np.where(total > 0.0, np.inf, 0.0),
+                     where=mean[..., None] > 0.0)
+
+
+def choose_order(coefficients, target, max_order=AUTO_MAX_ORDER, mask=None):
+    """The lowest order whose truncation error stays under ``target`` for every probe.
+
+    coefficients (n, K, 3) at the reference order; ``mask`` (n,) bool selects the probes that count
+    (valid ones). Returns (order, per_probe_orders (n,), errors (n, L+1)); order is capped at
+    ``max_order`` (per_probe_orders are not, so the report can say what the cap cost).
+    """
+    errors = truncation_errors(coefficients)
+    meets = errors <= target
+    per_probe = np.where(np.any(meets, axis=-1), np.argmax(meets, axis=-1), errors.shape[-1] - 1)
+    counted = per_probe if mask is None else per_probe[np.asarray(mask, dtype=bool)]
+    order = int(min(max_order, counted.max() if counted.size else 0))
+    return order, per_probe, errors
+
+
+def irradiance_noise_gain(lmax):
+    """G with err(noise) = G * (relative noise of c_00) for white pixel noise (every coefficient of
+    the same variance): G^2 = sum_l (2l+1) (A_l / A_0)^2; 1.63 for lmax >= 4."""
+    lobe = sh.cosine_lobe(lmax)
+    band = np.arange(lmax + 1)
+    return float(math.sqrt(np.sum((2.0 * band + 1.0) * (lobe / lobe[0]) ** 2)))
+
+
+def samples_for_noise(noise, samples, target, max_samples):
+    """Samples per direction that bring a relative noise ``noise`` at ``samples`` under ``target``:
+    noise falls as 1/sqrt(samples), so samples (noise / (NOISE_AIM target))^2, rounded up, within
+    [samples, max_samples]; ``samples`` when the noise is within the target already."""
+    if noise <= target:
+        return int(samples)
+    return int(min(max_samples, math.ceil(samples * (noise / (NOISE_AIM * target)) ** 2)))
+
+
+def sample_to_target(render, first, samples, solid_angles, target, max_samples):
+    """Adaptive sampling of one render chunk to a noise target.
+
+    ``render(samples, number)`` renders the chunk again with independent samples (pass ``number``)
+    and returns (mean, copy_a, copy_b), each (n, P, 3); ``first`` is that triple at ``samples``.
+    The worst probe's noise (``capture.noise_estimate``) sets the extra samples; passes combine
+    weighted by their sample counts, copy by copy, so the copies stay independent.
+    Returns ((mean, copy_a, copy_b), total samples, noise (n,)).
+    """
+    _, copy_a, copy_b = first
+    total = int(samples)
+    noise = noise_estimate(copy_a, copy_b, solid_angles)
+    number = 0
+    while True:
+        worst = float(np.max(noise)) if noise.size else 0.0
+        wanted = samples_for_noise(worst, total, target, max_samples)
+        if wanted <= total:
+            break
+        number += 1
+        _, extra_a, extra_b = render(wanted - total, number)
+        weight = (wanted - total) / wanted
+        copy_a = copy_a + weight * (extra_a - copy_a)
+        copy_b = copy_b + weight * (extra_b - copy_b)
+        total = wanted
+        noise = noise_estimate(copy_a, copy_b, solid_angles)
+    return (0.5 * (copy_a + copy_b), copy_a, copy_b), total, noise
+
+
+def neighbour_errors(coefficients, gradients, world_from_grid, valid=None):
+    """Each probe predicts its +x, +y, +z neighbour: err of the constant prediction c_i and of the
+    Taylor prediction c_i + g_i . (x_j - x_i) against the captured c_j.
+
+    coefficients (nx, ny, nz, K, 3), gradients (nx, ny, nz, 3, K, 3), world_from_grid (4, 4),
+    valid (nx, ny, nz) bool (pairs with an invalid end are skipped). Returns (constant (m,), taylor (m,)).
+    """
+    coefficients = finite_array("coefficients", coefficients)
+    gradients = finite_array("gradients", gradients)
+    linear = finite_array("world_from_grid", world_from_grid)[:3, :3]
+    valid = np.ones(coefficients.shape[:3], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    constant, taylor = [], []
+    for axis in range(3):
+        if coefficients.shape[axis] < 2:
+            continue
+        here = [slice(None)] * 3
+        there = [slice(None)] * 3
+        here[axis], there[axis] = slice(0, -1), slice(1, None)
+        here, there = tuple(here), tuple(there)
+        pair = valid[here] & valid[there]
+        start, end = coefficients[here][pair], coefficients[there][pair]
+        step = np.einsum("a,napkc->nkc", linear[:, axis], gradients[here][pair][:, :, None])
+        reference = 0.5 * (start + end)
+        constant.append(relative_irradiance_error(end - start, reference))
+        taylor.append(relative_irradiance_error(end - start - step, reference))
+    if not constant:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(constant), np.concatenate(taylor)
+
+
+def gradient_decision(constant, taylor, target):
+    """(keep, reason) from ``neighbour_errors``: gradients stay when the lighting changes across a
+    cell by more than ``target`` (p90 of the constant error) and their Taylor prediction cuts the
+    median neighbour error by at least 1 / GRADIENT_GAIN."""
+    if constant.size == 0:
+        return True, "kept: a single probe along every axis has no neighbour to check them against"
+    changes = float(np.percentile(constant, 90))
+    constant_median, taylor_median = float(np.median(constant)), float(np.median(taylor))
+    if changes <= target:
+        return False, (f"dropped: the lighting changes by at most {changes:.3g} (p90) between neighbours, "
+                       f"within the target {target:.3g}, so interpolation needs no gradients")
+    if taylor_median > GRADIENT_GAIN * constant_median:
+        return False, (f"dropped: predicting neighbours with gradients leaves {taylor_median:.3g} (median) against "
+                       f"{constant_median:.3g} without, less than a {1.0 / GRADIENT_GAIN:g}x gain")
+    return True, (f"kept: they cut the median neighbour prediction error from {constant_median:.3g} to "
+                  f"{taylor_median:.3g}")
+
+
+def zonal_fit(coefficients):
+    """The zonal model of each probe: (axis (n, 3), zonal part (n, K, 3), err of the residual (n,)).
+
+    The axis is the luminance's band-1 direction (+Z when band 1 vanishes: a constant is zonal about
+    any axis); band by band the zonal part is c_l projected on Y_l(axis), i.e. (c_l . Y_l(a)) Y_l(a) /
+    |Y_l(a)|^2 with |Y_l(a)|^2 = (2l+1) / (4 pi). Stored zonally a probe needs L+1 values per channel
+    and an axis instead of (L+1)^2.
+    """
+    coefficients = finite_array("coefficients", coefficients)
+    lmax = math.isqrt(coefficients.shape[-2]) - 1
+    luminance = coefficients @ LUMINANCE
+    if lmax >= 1:
+        axis = np.stack([luminance[:, 3], luminance[:, 1], luminance[:, 2]], axis=-1)  # band 1 is (y, z, x)
+    else:
+        axis = np.zeros((len(coefficients), 3))
+    length = np.linalg.norm(axis, axis=-1, keepdims=True)
+    axis = np.where(length > 0.0, axis / np.where(length > 0.0, length, 1.0), [0.0, 0.0, 1.0])
+    basis = sh.evaluate(axis, lmax)  # (n, K)
+    l, _ = sh.degree_order(lmax)
+    zonal = np.zeros_like(coefficients)
+    for band in range(lmax + 1):
+        rows = l == band
+        projection = np.einsum("nk,nkc->nc", basis[:, rows], coefficients[:, rows])
+        zonal[:, rows] = basis[:, rows, None] * projection[:, None, :] * (4.0 * math.pi / (2 * band + 1))
+    return axis, zonal, relative_irradiance_error(coefficients - zonal, coefficients)
+
+
+def _irradiance_extremes(coefficients):
+    """(minimum, maximum) of the irradiance over all normals, luminance, of (K, 3) coefficients."""
+    luminance = _luminance(coefficients)
+    low, _ = sh.irradiance_minimum(luminance)
+    high, _ = sh.irradiance_minimum(-luminance)
+    return low, -high
+
+
+def window_cost(before, after):
+    """What a de-ringing window cost one probe (K, 3): the irradiance minimum and maximum over all
+    normals before and after, the fraction of the peak it lost, and the contrast max / min left
+    (inf when the windowed minimum is not positive)."""
+    low_before, high_before = _irradiance_extremes(before)
+    low_after, high_after = _irradiance_extremes(after)
+    return {
+        "min_before": low_before,
+        "min_after": low_after,
+        "max_before": high_before,
+        "max_after": high_after,
+        "peak_loss": 1.0 - high_after / high_before if high_before > 0.0 else 0.0,
+        "contrast_after": high_after / low_after if low_after > 0.0 else math.inf,
+    }
+
+
+def repair_non_finite(copies):
+    """Repair NaN / Inf pixels of a capture's copies (COPIES, n, P, 3) float64, or reject them.
+
+    A pixel that is finite in another copy takes that copy's value (an independent estimate of the
+    same pixel); one non-finite in every copy takes the mean of the probe's finite pixels. Returns
+    (repaired copies, count of non-finite values, flat probe numbers (in the chunk) rejected because
+    more than REJECT_NON_FINITE_FRACTION of their pixels were non-finite in every copy).
+    """
+    copies = np.asarray(copies, dtype=np.float64)
+    finite = np.isfinite(copies)
+    count = int(np.count_nonzero(~finite))
+    if count == 0:
+        return copies, 0, []
+    zeroed = np.where(finite, copies, 0.0)
+    finite_copies = finite.sum(axis=0)
+    across = np.divide(zeroed.sum(axis=0), finite_copies, out=np.zeros(copies.shape[1:]), where=finite_copies > 0)
+    lost = finite_copies == 0  # (n, P, 3)
+    pixels_per_probe = np.maximum(np.sum(~lost, axis=1), 1)
+    probe_mean = np.sum(np.where(lost, 0.0, across), axis=1) / pixels_per_probe  # (n, 3)
+    fill = np.where(lost, probe_mean[:, None, :], across)
+    repaired = np.where(finite, copies, fill[None])
+    rejected = np.flatnonzero(np.mean(np.any(lost, axis=-1), axis=-1) > REJECT_NON_FINITE_FRACTION)
+    return repaired, count, [int(i) for i in rejected]
+
+
+class AutoPlan:
+    """Auto mode for one bake: what it changes before the renders and decides after them.
+
+    ``settings`` are the user's (quality 'AUTO', tolerance); ``working_settings`` those the bake
+    runs with (the reference order, analytic gradients, no window: the window comes after the order
+    is chosen). ``decide(volume)`` returns the volume Auto keeps, and ``report`` says what was
+    modelled and what was skipped, with the numbers behind each decision.
+    """
+
+    def __init__(self, settings):
+        from .errors import BakeError
+        from .settings import BakeSettings
+
+        if settings.chunk[1] > 1:
+            raise BakeError("Auto quality decides from the whole volume: bake it in one part, not in chunks")
+        self.settings = settings
+        self.truncation_target, self.noise_target = error_budget(settings.tolerance)
+        self.noise_target_l00 = self.noise_target / irradiance_noise_gain(AUTO_REFERENCE_ORDER)
+        values = settings.to_dict()
+        values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
+                      gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC")
+        self.working_settings = BakeSettings.from_dict(values)
+        self.distant = None  # set by the bake: the world's SH when the volume sees only distant light
+        self.samples_used = []  # per copy, one entry per render chunk
+        self.report = {"tolerance": settings.tolerance, "truncation_target": self.truncation_target,
+                       "noise_target": self.noise_target, "modelled": [], "skipped": []}
+
+    def sample_to_target(self, render, first, samples, solid_angles):
+        """``sample_to_target`` for this bake's noise target, from ``samples`` (per copy) up to
+        MAX_SAMPLE_FACTOR times that; records the samples each chunk used."""
+        captured, total, _ = sample_to_target(render, first, samples, solid_angles, self.noise_target_l00,
+                                              MAX_SAMPLE_FACTOR * samples)
+        self.samples_used.append(total)
+        return captured
+
+    def distant_light(self, positions, lamps, with_gradient):
+        """Coefficients (n, K, 3) and gradients (n, 3, K, 3) or None at ``positions`` (n, 3) for a volume
+        that sees only distant light: the world's SH plus every baked lamp, unshadowed (nothing occludes)."""
+        lmax = self.working_settings.lmax
+        coefficients = np.broadcast_to(self.distant, (len(positions),) + self.distant.shape).copy()
+        gradient = np.zeros((len(positions), 3) + self.distant.shape) if with_gradient else None
+        for lamp in lamps:
+            if lamp.mode != "BAKED":
+                continue
+            value, slope = lamp.sh_and_gradient(positions, lmax)
+            coefficients += value
+            if with_gradient:
+                gradient += slope
+        return coefficients, gradient
+
+    def decide(self, volume):
+        """The volume Auto keeps: the order, gradients and zonal model chosen from ``volume`` (baked
+        at the working settings), the user's window applied last. Fills ``report``."""
+        from .volume import PROBE_INVALID, ProbeVolume
+
+        report, settings = self.report, self.settings
+        shape = volume.resolution
+        flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
+        valid = volume.probe_state.reshape(-1) != PROBE_INVALID
+        if self.distant is not None:
+            report["modelled"].append("distant light only (world and unshadowed lamps), projected analytically")
+            report["skipped"].append("rendering: the volume sees no geometry, so nothing occludes or bounces light")
+        else:
+            samples = COPIES * max(self.samples_used) if self.samples_used else settings.samples
+            noise = volume.noise.reshape(-1)[valid]
+            report["samples"] = {"requested": settings.samples, "used_max": samples,
+                                 "noise_target_l00": self.noise_target_l00,
+                                 "noise_max": float(noise.max()) if noise.size else 0.0}
+            report["modelled"].append(f"adaptive sampling: up to {samples} samples per direction to reach relative "
+                                      f"L00 noise {self.noise_target_l00:.3g}")
+            if report["samples"]["noise_max"] > self.noise_target_l00:
+                report["skipped"].append(
+                    f"part of the noise target: {MAX_SAMPLE_FACTOR}x the requested samples left relative L00 noise "
+                    f"{report['samples']['noise_max']:.3g}; raise Samples to reach {self.noise_target_l00:.3g}")
+        order, per_probe, errors = choose_order(flat, self.truncation_target, mask=valid)
+        counts = np.bincount(per_probe[valid], minlength=errors.shape[-1])
+        report["order"] = {
+            "chosen": order,
+            "per_probe_histogram": {str(l): int(n) for l, n in enumerate(counts) if n},
+            "truncation_error_max": float(errors[valid, order].max()) if np.any(valid) else 0.0,
+            "truncation_error_by_order_max": [float(e) for e in (errors[valid].max(axis=0) if np.any(valid)
+                                                                 else np.zeros(errors.shape[-1]))],
+        }
+        if per_probe[valid].size and per_probe[valid].max() > order:
+            report["skipped"].append(f"orders above {order}: the tolerance needs order {int(per_probe[valid].max())} "
+                                     f"on some probes, above the highest supported order {AUTO_MAX_ORDER}")
+        report["modelled"].append(f"SH order {order}: truncation error <= {report['order']['truncation_error_max']:.3g}"
+                                  " (one order for the volume: the file stores a single order)")
+        count = sh.coeff_count(order)
+        coefficients = flat[:, :count]
+
+        gradients = None
+        if settings.gradient_mode == "FINITE_DIFFERENCE":
+            report["skipped"].append("finite-difference renders: Auto differentiates the capture analytically "
+                                     "(6 fewer renders per chunk)")
+        if volume.gradients is not None:
+            grid_gradients = volume.gradients[..., :count, :].astype(np.float64)
+            constant, taylor = neighbour_errors(coefficients.reshape(shape + (count, 3)), grid_gradients,
+                                                volume.world_from_grid, valid.reshape(shape))
+            keep, reason = gradient_decision(constant, taylor, self.truncation_target)
+            report["gradients"] = {"kept": keep, "reason": reason,
+                                   "neighbour_error_constant_median": float(np.median(constant)) if constant.size else 0.0,
+                                   "neighbour_error_taylor_median": float(np.median(taylor)) if taylor.size else 0.0}
+            (report["modelled"] if keep else report["skipped"]).append(f"gradients {reason}")
+            if keep:
+                gradients = grid_gradients.reshape(-1, 3, count, 3)
+
+        axis, zonal, residual = zonal_fit(coefficients)
+        # The zonal model may use what truncation left of the model budget (the two add in quadrature).
+        combined = np.hypot(residual, errors[:, order])
+        zonal_ok = bool(np.all(combined[valid] <= self.truncation_target)) if np.any(valid) else False
+        report["zonal"] = {"zonal": zonal_ok, "residual_max": float(residual[valid].max()) if np.any(valid) else 0.0}
+        if zonal_ok:
+            shared = bool(np.all(np.abs(axis[valid] @ axis[valid][0]) >= 1.0 - 1e-6))
+            report["zonal"]["shared_axis"] = axis[valid][0].tolist() if shared else None
+            report["modelled"].append(
+                f"zonal lighting ({'one axis' if shared else 'one axis per probe'}): {order + 1} values per channel "
+                f"instead of {count}; the file keeps full coefficients, set to their zonal part")
+            coefficients = zonal
+            if gradients is not None:
+                report["modelled"].append("zonal coefficients keep full gradients (the axis moves with position)")
+
+        coefficients, gradients = self._window(coefficients, gradients, order)
+        kept_settings = dict(settings.to_dict(), lmax=order,
+                             gradient_mode=self.working_settings.gradient_mode if gradients is not None else "NONE")
+        return ProbeVolume(
+            shape, volume.world_from_grid, order, coefficients.reshape(shape + (count, 3)),
+            gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
+            backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, noise=volume.noise,
+            lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
+            metadata=dict(volume.metadata, auto=report),
+        )
+
+    def _window(self, coefficients, gradients, order):
+        """The user's window on the chosen order; records what it cost the probe that lost the most peak."""
+        settings = self.settings
+        if settings.window == "NONE":
+            return coefficients, gradients
+        kind, width = settings.window.lower(), settings.window_width or None
+        l, _ = sh.degree_order(order)
+        windowed = np.empty_like(coefficients)
+        factors = np.empty((len(coefficients), len(l)))
+        for number, probe in enumerate(coefficients):
+            strength = sh.min_ringing_strength(probe, "irradiance") if kind == "min_ringing" else None
+            factors[number] = sh.window_factors(order, kind, width, strength)[l]
+            windowed[number] = probe * factors[number][:, None]
+        worst = int(np.argmin(factors[:, -1])) if len(factors) else 0
+        cost = window_cost(coefficients[worst], windowed[worst])
+        self.report["window"] = {"kind": settings.window, **{k: float(v) for k, v in cost.items()}}
+        self.report["modelled"].append(f"{settings.window} window: irradiance minimum {cost['min_after']:.3g}, "
+                                       f"peak lowered by {100.0 * cost['peak_loss']:.2f}%")
+        if gradients is not None:
+            gradients = gradients * factors[:, None, :, None]
+        return windowed, gradients
