@@ -44,6 +44,7 @@ __all__ = [
     "COST_LIMIT_RAYS",
     "COST_LIMIT_MB",
     "bake_cost",
+    "cost_warning",
     "chunk_seed",
     "grid_indices",
     "grid_positions",
@@ -262,6 +263,17 @@ def bake_cost(resolution, capture_resolution, samples, finite_difference, per_re
     rays = probes * pixels * COPIES * (-(-int(samples) // COPIES) * radiance_renders + GEOMETRY_SAMPLES)
     peak = min(probes, per_render) * COPIES * pixels * BYTES_PER_CAPTURE_PIXEL / 2**20
     return {"probes": probes, "rays": float(rays), "peak_mb": float(peak)}
+
+
+def cost_warning(settings):
+    """For a BakeSettings past COST_LIMIT_RAYS or COST_LIMIT_MB, a sentence stating its cost; else None."""
+    per_render = probes_per_render(settings.capture_resolution, settings.probes_per_render, settings.memory_budget_mb)
+    cost = bake_cost(settings.resolution, settings.capture_resolution, settings.samples,
+                     settings.gradient_mode == "FINITE_DIFFERENCE", per_render)
+    if cost["rays"] <= COST_LIMIT_RAYS and cost["peak_mb"] <= COST_LIMIT_MB:
+        return None
+    return (f"this bake would trace about {cost['rays']:.2g} rays with {cost['peak_mb']:.0f} MB per render "
+            f"for {cost['probes']} probes")
 
 
 def chunk_seed(seed, chunk_index):

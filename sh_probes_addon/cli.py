@@ -19,8 +19,15 @@ def command_names():
     return sorted(info.name.replace("_", "-") for info in pkgutil.iter_modules(commands.__path__))
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments are one line on stderr, like every other CLI error (subparsers inherit the class)."""
+
+    def error(self, message):
+        self.exit(2, f"sh_probes: error: {self.prog}: {message} (see --help)\n")
+
+
 def build_parser():
-    parser = argparse.ArgumentParser(prog="sh_probes", description="Bake and query SH light-probe volumes.")
+    parser = _Parser(prog="sh_probes", description="Bake and query SH light-probe volumes.")
     subparsers = parser.add_subparsers(dest="command", required=True)
     for name in command_names():
         module = importlib.import_module(f".commands.{name.replace('-', '_')}", __package__)
@@ -32,7 +39,10 @@ def build_parser():
 
 def main(argv=None):
     """Run one command; a domain error becomes one line on stderr and exit status 1."""
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    except SystemExit as stop:  # --help, or a bad argument argparse has already reported in one line
+        return stop.code if isinstance(stop.code, int) else 2
     try:
         return int(args._run(args) or 0)
     except SHProbesError as error:

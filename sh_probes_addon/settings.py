@@ -7,6 +7,7 @@ from .errors import BakeError
 GRADIENT_MODES = ("NONE", "ANALYTIC", "FINITE_DIFFERENCE")
 WINDOW_KINDS = ("NONE", "HANNING", "LANCZOS", "MIN_RINGING")
 LAMP_MODES = ("AUTO", "BAKED", "ON_THE_FLY")
+QUALITY_MODES = ("FIXED", "AUTO")  # AUTO: docs/quality.md
 
 
 @dataclass
@@ -18,7 +19,7 @@ class BakeSettings:
     samples: int = 64
     capture_resolution: int = 16  # a probe's tile is capture_resolution x capture_resolution pixels
     gradient_mode: str = "ANALYTIC"
-    fd_step: float = 0.05  # finite-difference step, as a fraction of the smallest cell size
+    fd_step: float = 0.15  # finite-difference step, as a fraction of the smallest cell size (docs/quality.md)
     include_lamps: bool = True  # False: indirect only, for engines that add direct light themselves
     lamp_mode: str = "AUTO"  # AUTO: sun and area baked, point/spot on the fly
     shadow_rays: int = 16  # rays per probe and soft lamp
@@ -30,6 +31,8 @@ class BakeSettings:
     memory_budget_mb: int = 1024  # bounds the probes rendered per chunk
     probes_per_render: int = 0  # 0: as many as the memory budget allows; fixed, so chunk layout never depends on --chunk
     chunk: tuple = (0, 1)  # (index, count): bake only this part of the probes
+    quality: str = "FIXED"  # AUTO picks order, gradients, samples and model to meet the tolerance
+    tolerance: float = 0.02  # AUTO's relative RMS irradiance error target
 
     def __post_init__(self):
         self.resolution = tuple(int(n) for n in self.resolution)
@@ -50,13 +53,26 @@ class BakeSettings:
             ("gradient mode", self.gradient_mode, GRADIENT_MODES),
             ("window", self.window, WINDOW_KINDS),
             ("lamp mode", self.lamp_mode, LAMP_MODES),
+            ("quality", self.quality, QUALITY_MODES),
         ):
             if value not in allowed:
                 raise BakeError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
         if not 0.0 < self.fd_step <= 1.0:
             raise BakeError(f"finite-difference step must be in (0, 1] cells, got {self.fd_step}")
+        if not 0.0 < self.tolerance < 1.0:  # also refuses NaN
+            raise BakeError(f"quality tolerance must be in (0, 1), got {self.tolerance}")
         if not 0.0 <= self.validity_threshold <= 1.0:
             raise BakeError(f"validity threshold must be in [0, 1], got {self.validity_threshold}")
+        for name, value, minimum in (
+            ("shadow rays", self.shadow_rays, 1),
+            ("dilation radius", self.dilation_radius, 0),
+            ("window width", self.window_width, 0),
+            ("seed", self.seed, 0),
+            ("memory budget (MB)", self.memory_budget_mb, 1),
+            ("probes per render", self.probes_per_render, 0),
+        ):
+            if not value >= minimum:  # also refuses NaN
+                raise BakeError(f"{name} must be >= {minimum}, got {value}")
         index, count = self.chunk
         if count < 1 or not 0 <= index < count:
             raise BakeError(f"chunk must be I/N with 0 <= I < N, got {index}/{count}")

@@ -13,6 +13,7 @@ import glob
 import hashlib
 import os
 import shutil
+import sys
 import tempfile
 import time
 
@@ -20,7 +21,7 @@ import bpy
 import numpy as np
 import OpenEXR
 
-from .. import capture, chunks, sh, validity
+from .. import capture, chunks, quality, sh, validity
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..gradients import analytic_gradient, finite_difference_gradient
 from ..volume import ProbeVolume, local_from_grid
@@ -29,6 +30,8 @@ from .scene_state import SceneChanges
 
 __all__ = ["Bake", "BakeResult", "bake_volume", "LIGHT_PATH_SETTINGS"]
 
+# Blender 4.5 cuts multilayer EXR channel names ("<view layer>.Combined.R") at 63 bytes.
+CAPTURE_LAYER_NAME_BYTES = 48
 EXR_CODEC = 'NONE'  # capture images are read once and deleted: compression only costs time
 
 # Scene Cycles settings the capture honours and the report lists.
@@ -130,14 +133,9 @@ class _Renderer:
         changes.set(scene.render, "engine", 'CYCLES')
         for name, value in _RENDER_CAPTURE.items():
             changes.set(scene.render, name, value)
-        image = scene.render.image_settings
-        changes.remember(image, "file_format", "color_depth", "exr_codec")
-        if hasattr(image, "media_type"):  # Blender 5.0 picks the media type before the format
-            changes.set(image, "media_type", 'MULTI_LAYER_IMAGE')
-        changes.set(image, "file_format", 'OPEN_EXR_MULTILAYER')
-        changes.set(image, "color_depth", '32')
-        changes.set(image, "exr_codec", EXR_CODEC)
-        changes.set(image, "use_preview", False)
+        use_exr_output(changes, scene.render.image_settings)
+        if len(self.view_layer.name.encode("utf-8")) > CAPTURE_LAYER_NAME_BYTES:
+            changes.set(self.view_layer, "name", "sh_probes capture")  # 4.5 cuts longer EXR channel names
         for name, value in _CYCLES_CAPTURE.items():
             changes.set(scene.cycles, name, value)
         if scene.cycles.dicing_camera is None and user_camera is not None:
@@ -309,15 +307,34 @@ class _Renderer:
             raise BakeError("Cycles wrote no Normal pass for the geometry pass")
         return capture.decode_survey(color.mean(axis=0), passes["normal"].mean(axis=0), self.layout.directions)
 
-    def radiance(self, positions, seed):
-        """Radiance capture at ``positions`` (n, 3): (mean, copy_a, copy_b), each (n, P, 3) float64."""
+    def radiance(self, positions, seed, samples=None):
+        """Radiance capture at ``positions`` (n, 3), ``samples`` per copy (the bake's by default):
+        (mean, copy_a, copy_b), each (n, P, 3) float64, NaN / Inf repaired (``quality.repair_non_finite``)."""
         self._use_pass('radiance')
-        copies = self._capture(positions, seed, self.bake.samples_per_copy)["combined"][..., :3].astype(np.float64)
-        finite = np.isfinite(copies)
-        if not np.all(finite):
-            self.bake.non_finite_pixels += int(np.count_nonzero(~finite))
-            copies = np.where(finite, copies, 0.0)
+        copies = self._capture(positions, seed, samples or self.bake.samples_per_copy)["combined"][..., :3]
+        copies, non_finite, rejected = quality.repair_non_finite(copies)
+        if rejected:
+            raise BakeError(f"probes at {positions[rejected].round(4).tolist()} rendered NaN or Inf in over "
+                            f"{quality.REJECT_NON_FINITE_FRACTION:.0%} of their directions in every copy (a broken "
+                            "shader or an emitter of infinite strength?); fix the scene or move the volume")
+        if non_finite:
+            self.bake.non_finite_pixels += non_finite
+            self.bake.warn("NaN or Inf capture pixels (fireflies) were repaired from the other copy or the probe's "
+                           "mean; the report's non_finite_pixels counts them")
         return copies.mean(axis=0), copies[0], copies[1]
+
+
+def use_exr_output(changes, image):
+    """Make the render write float32 multilayer EXR, uncompressed and with no preview, through ``changes``."""
+    changes.remember(image, "file_format", "color_depth", "exr_codec")
+    if image.has_linear_colorspace:  # a format change resets the user's output colour space
+        changes.remember(image.linear_colorspace_settings, "name")
+    if hasattr(image, "media_type"):  # Blender 5.0 picks the media type before the format
+        changes.set(image, "media_type", 'MULTI_LAYER_IMAGE')
+    changes.set(image, "file_format", 'OPEN_EXR_MULTILAYER')
+    changes.set(image, "color_depth", '32')
+    changes.set(image, "exr_codec", EXR_CODEC)
+    changes.set(image, "use_preview", False)
 
 
 def _read_capture(path):
@@ -392,6 +409,9 @@ class Bake:
             self.settings = self._settings_from_object()
         settings = self.settings
         settings.validate()
+        self.auto = quality.AutoPlan(settings) if settings.quality == "AUTO" else None
+        if self.auto is not None:  # Auto bakes its working settings and decides in finish()
+            settings = self.settings = self.auto.working_settings
         if not hasattr(self.scene, "cycles"):
             raise BakeError("the Cycles add-on is not enabled, and the bake renders with Cycles")
         obj = self.volume_object
@@ -407,6 +427,9 @@ class Bake:
         self.capture_path = osl_camera.choose_capture_path(self.scene, self.requested_path)
         self.layout = _Layout(self.capture_path, settings.capture_resolution, settings.lmax)
         self.samples_per_copy = -(-settings.samples // capture.COPIES)
+        if self.samples_per_copy < 2:
+            self.warn(f"with fewer than {2 * capture.COPIES} samples Cycles puts the one sample of every pixel at "
+                      "the same spot: the capture is point-sampled, edges are biased, and the noise estimate reads 0")
         self.cell_size = capture.smallest_cell_size(self.world_from_grid)
         self.fd_step = settings.fd_step * self.cell_size
 
@@ -422,6 +445,11 @@ class Bake:
         self.lamps = self._collect_lamps() if settings.include_lamps else []
         self.timer.add("lamps", started)
         self.on_the_fly = [lamp for lamp in self.lamps if lamp.mode == "ON_THE_FLY"]
+        if self.auto is not None:
+            from .world import distant_world
+
+            self.auto.distant, self.auto.report["distant_light"] = distant_world(
+                self.scene, self._depsgraph(), settings.lmax)
 
         total = int(np.prod(settings.resolution))
         count = sh.coeff_count(settings.lmax)
@@ -489,8 +517,11 @@ class Bake:
             started = time.perf_counter()
             volume = chunks.apply_neighbour_steps(volume)
             self.timer.add("validity", started)
+        if self.auto is not None:
+            volume = self.auto.decide(volume)
         report = self._report(volume)
-        volume.metadata["timings"] = report["timings"]
+        if count == 1:  # a part keeps no run-dependent data, so a re-run chunk writes the same bytes
+            volume.metadata["timings"] = report["timings"]
         self._phase = "finished"
         self.fraction = 1.0
         self._report_progress(f"bake finished in {report['timings']['total']:.1f} s")
@@ -563,6 +594,12 @@ class Bake:
         flat = self.render_chunks[chunk_index]
         positions = capture.grid_positions(self.world_from_grid, capture.grid_indices(settings.resolution, flat))
         seed = capture.chunk_seed(settings.seed, chunk_index)
+        if self.auto is not None and self.auto.distant is not None:  # distant light only: nothing to render
+            coefficients, gradient = self.auto.distant_light(positions, self.lamps, self.gradients is not None)
+            self.coefficients[flat] = coefficients
+            if gradient is not None:
+                self.gradients[flat] = gradient
+            return
         changes = SceneChanges()
         directory = tempfile.mkdtemp(prefix="sh_probes_bake_")
         started = time.perf_counter()
@@ -585,6 +622,10 @@ class Bake:
                     positions[relocated] = moved[freed]
                     survey = survey.take(relocated, second.subset(freed))
             mean, copy_a, copy_b = renderer.radiance(positions, seed)
+            if self.auto is not None:  # adaptive sampling: independent passes (seeds seed + 1, ...) to the noise target
+                mean, copy_a, copy_b = self.auto.sample_to_target(
+                    lambda samples, number: renderer.radiance(positions, seed + number, samples),
+                    (mean, copy_a, copy_b), self.samples_per_copy, layout.solid_angles)
             shifted = None
             if settings.gradient_mode == "FINITE_DIFFERENCE":
                 shifted = [renderer.radiance(positions + sign * self.fd_step * np.eye(3)[axis], seed)[0]
@@ -696,7 +737,7 @@ class Bake:
                 "max": float(np.max(noise)) if noise.size else 0.0,
                 "estimate": "relative standard error of L00 from two independent half-sample copies",
             },
-            "settings": settings.to_dict(),
+            "settings": dict(volume.settings),  # what the volume holds (Auto's choices, not its working settings)
             "capture_path": self.capture_path,
             "device": osl_camera.device_backend(self.scene),
             "light_paths": self.light_paths,
@@ -712,7 +753,9 @@ class Bake:
             "rendered_rays": self.rendered_rays,
             "lamps": [{"name": lamp.name, "kind": lamp.kind, "mode": lamp.mode} for lamp in self.lamps],
             "non_finite_pixels": self.non_finite_pixels,
+            "auto": self.auto.report if self.auto is not None else None,
             "warnings": list(self.warnings),
+            "memory": {"budget_mb": settings.memory_budget_mb, "peak_rss_mb": _peak_rss_mb()},
             "blender_version": bpy.app.version_string,
             "scene_hash": self.scene_hash,
         }
@@ -745,6 +788,16 @@ def _ensure_nodes(datablock):
     """Give a new world or material its node tree (Blender 5.0 always has one; 4.5 needs use_nodes)."""
     if datablock.node_tree is None:
         datablock.use_nodes = True
+
+
+def _peak_rss_mb():
+    """This process's peak resident set size in MiB so far, or None where the OS does not say (Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)  # bytes on macOS, KiB on Linux
 
 
 def _plain(value):

@@ -50,10 +50,12 @@ shader sh_probes_capture(
     point raster = camera_shader_raster_position();
     float from_left = raster[0] * {width}.0;
     float from_top = (1.0 - raster[1]) * {height}.0;
-    int column = (int)floor(from_left / {resolution}.0);
-    int row = (int)floor(from_top / {resolution}.0);
+    // Clamped: a sample on the image's right or bottom edge can round to one tile past it, and a
+    // ray that returned no throughput there would read as a black (untraced) pixel.
+    int column = clamp((int)floor(from_left / {resolution}.0), 0, {columns} - 1);
+    int row = clamp((int)floor(from_top / {resolution}.0), 0, {rows} - 1);
     int tile = row * {columns} + column;
-    if (column >= 0 && column < {columns} && row >= 0 && tile < {tiles}) {{
+    if (tile < {tiles}) {{
         int probe = tile % {probes};
         float su = clamp(2.0 * (from_left - column * {resolution}) / {resolution}.0 - 1.0, -1.0, 1.0);
         float sv = clamp(1.0 - 2.0 * (from_top - row * {resolution}) / {resolution}.0, -1.0, 1.0);
@@ -77,13 +79,14 @@ def capture_source(positions, resolution, copies=capture.COPIES):
     resolution = int(resolution)
     probes = len(positions)
     tiles = probes * int(copies)
-    columns, _rows = capture.tile_grid(tiles)
+    columns, rows = capture.tile_grid(tiles)
     width, height = capture.image_size(tiles, resolution)
     return _TEMPLATE.format(
         width=width,
         height=height,
         resolution=resolution,
         columns=columns,
+        rows=rows,
         probes=probes,
         tiles=tiles,
         origin_count=3 * probes,
@@ -106,7 +109,7 @@ def compile_source(source, directory):
         handle.write(source)
     if not _cycles.osl_compile(source_path, bytecode_path) or not os.path.isfile(bytecode_path):
         raise BakeError("the OSL capture camera failed to compile (see the console for the compiler's message)")
-    with open(bytecode_path, encoding="ascii") as handle:
+    with open(bytecode_path, encoding="utf-8") as handle:  # its options line names the (user's) paths
         return handle.read()
 
 
@@ -115,7 +118,7 @@ def configure_custom(camera_data, bytecode):
     camera_data.type = 'CUSTOM'
     camera_data.custom_mode = 'INTERNAL'
     camera_data.custom_bytecode = bytecode
-    camera_data.custom_bytecode_hash = hashlib.md5(bytecode.encode("ascii"), usedforsecurity=False).hexdigest()
+    camera_data.custom_bytecode_hash = hashlib.md5(bytecode.encode("utf-8"), usedforsecurity=False).hexdigest()
     _open_clipping(camera_data)
 
 

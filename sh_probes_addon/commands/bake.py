@@ -1,45 +1,108 @@
 """``bake``: bake a probe volume of a .blend file headless and write it as an EXR file.
 
-The .blend is opened and never saved. The volume is a probe volume object of the file (``--volume``,
-or the only one there is) or a box given by ``--bounds``. Progress goes to stderr; Ctrl-C and SIGTERM
-cancel the bake, restore the scene and write nothing.
+The .blend is opened and never saved, unless ``--save``: then the baked data is stored in the volume
+object and the file is saved, after its previous bytes were copied to ``SCENE.blend1`` (Blender's
+own name for a backup). The volume is a probe volume object of the file (``--volume``, or the only one
+there is) or a box given by ``--bounds``. Every BakeSettings knob has a flag; a flag left out keeps
+the volume's own value. Progress goes to stderr; Ctrl-C and SIGTERM cancel the bake, restore the
+scene and leave no output file. ``blender -b -c sh_probes bake ...`` runs the same code, and there
+SCENE.blend may be left out to bake the file Blender has open.
 """
 
+import contextlib
 import json
 import os
+import shutil
 import signal
 import sys
 
-from ..errors import SHProbesError
+from .. import distributed
+from ..errors import BakeCancelled, SHProbesError
 
 HELP = "Bake SH probes of a .blend file with Cycles and write the volume as an EXR file."
 
 GRADIENT_CHOICES = {"none": "NONE", "analytic": "ANALYTIC", "finite-difference": "FINITE_DIFFERENCE"}
+WINDOW_CHOICES = {"none": "NONE", "hanning": "HANNING", "lanczos": "LANCZOS", "min-ringing": "MIN_RINGING"}
+LAMP_MODE_CHOICES = {"auto": "AUTO", "baked": "BAKED", "on-the-fly": "ON_THE_FLY"}
+QUALITY_CHOICES = {"fixed": "FIXED", "auto": "AUTO"}
 CAPTURE_CHOICES = {"auto": None, "tiled": "TILED", "panorama": "PANORAMA"}
 VOLUME_NAME = "sh_probes CLI volume"
+BACKUP_SUFFIX = "1"  # SCENE.blend -> SCENE.blend1, as Blender names the previous version of a file
+
+# Flag destination -> (BakeSettings field, choices mapping or None). --resolution, --chunk and
+# --indirect-only need their own handling.
+SETTING_FLAGS = {
+    "order": ("lmax", None),
+    "samples": ("samples", None),
+    "capture_resolution": ("capture_resolution", None),
+    "gradients": ("gradient_mode", GRADIENT_CHOICES),
+    "fd_step": ("fd_step", None),
+    "lamp_mode": ("lamp_mode", LAMP_MODE_CHOICES),
+    "shadow_rays": ("shadow_rays", None),
+    "window": ("window", WINDOW_CHOICES),
+    "window_width": ("window_width", None),
+    "validity_threshold": ("validity_threshold", None),
+    "dilation_radius": ("dilation_radius", None),
+    "seed": ("seed", None),
+    "memory_budget": ("memory_budget_mb", None),
+    "probes_per_render": ("probes_per_render", None),
+    "quality": ("quality", QUALITY_CHOICES),
+    "tolerance": ("tolerance", None),
+}
 
 
 def add_arguments(parser):
-    parser.add_argument("blend", metavar="SCENE.blend", help="scene file to bake (opened read-only, never saved)")
+    parser.add_argument("blend", metavar="SCENE.blend", nargs="?",
+                        help="scene file to bake, opened read-only (default under 'blender -c': the open file)")
     parser.add_argument("--out", required=True, metavar="VOL.exr", help="probe volume file to write (atomically)")
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--volume", metavar="NAME", help="probe volume object to bake (default: the only one)")
     where.add_argument("--bounds", nargs=6, type=float, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                        help="bake an axis-aligned box from corner (X0, Y0, Z0) to (X1, Y1, Z1), in metres")
     parser.add_argument("--scene", metavar="NAME", help="scene of the file to bake (default: the file's active scene)")
-    parser.add_argument("--resolution", nargs=3, type=int, metavar=("NX", "NY", "NZ"), help="probes along X, Y, Z")
-    parser.add_argument("--order", type=int, metavar="L", help="SH order: (L + 1)^2 coefficients per probe")
-    parser.add_argument("--samples", type=int, metavar="N", help="Cycles samples per capture direction")
-    parser.add_argument("--capture-resolution", type=int, metavar="R", help="capture tile side in pixels")
-    parser.add_argument("--gradients", choices=sorted(GRADIENT_CHOICES), help="spatial gradient mode")
-    parser.add_argument("--indirect-only", action="store_true",
-                        help="leave the lamps' direct light out (for engines that add it themselves)")
-    parser.add_argument("--seed", type=int, metavar="S", help="Cycles seed of the bake")
-    parser.add_argument("--chunk", metavar="I/N", help="bake only chunk I of N (merge the parts with 'merge')")
-    parser.add_argument("--capture", choices=sorted(CAPTURE_CHOICES), default="auto",
-                        help="capture path: one tiled OSL render per chunk, or one panorama per probe")
-    parser.add_argument("--report", metavar="REPORT.json", help="write the bake report (timings, counts, noise)")
-    parser.add_argument("--force", action="store_true", help="bake even when the estimated cost is very high")
+
+    grid = parser.add_argument_group("probes and capture")
+    grid.add_argument("--resolution", nargs=3, type=int, metavar=("NX", "NY", "NZ"), help="probes along X, Y, Z")
+    grid.add_argument("--order", type=int, metavar="L", help="SH order: (L + 1)^2 coefficients per probe")
+    grid.add_argument("--samples", type=int, metavar="N", help="Cycles samples per capture direction")
+    grid.add_argument("--capture-resolution", type=int, metavar="R", help="capture tile side in pixels")
+    grid.add_argument("--capture", choices=sorted(CAPTURE_CHOICES), default="auto",
+                      help="capture path: one tiled OSL render per chunk, or one panorama per probe "
+                           "(auto: tiled on CPU and OptiX, panorama on other GPU back ends)")
+    grid.add_argument("--seed", type=int, metavar="S", help="Cycles seed of the bake")
+
+    light = parser.add_argument_group("gradients, lamps and filtering")
+    light.add_argument("--gradients", choices=sorted(GRADIENT_CHOICES), help="spatial gradient mode")
+    light.add_argument("--fd-step", type=float, metavar="F",
+                       help="finite-difference step, as a fraction of the smallest cell size")
+    light.add_argument("--indirect-only", action="store_true",
+                       help="leave the lamps' direct light out (for engines that add it themselves)")
+    light.add_argument("--lamp-mode", choices=sorted(LAMP_MODE_CHOICES),
+                       help="store lamps baked into the SH, on the fly, or auto (point and spot on the fly)")
+    light.add_argument("--shadow-rays", type=int, metavar="N", help="shadow rays per probe and soft lamp")
+    light.add_argument("--window", choices=sorted(WINDOW_CHOICES), help="de-ringing window on the baked SH")
+    light.add_argument("--window-width", type=float, metavar="W", help="window width in bands (0: order + 1)")
+    light.add_argument("--validity-threshold", type=float, metavar="T",
+                       help="back-face hit fraction over which a probe is invalid")
+    light.add_argument("--dilation-radius", type=int, metavar="N", help="probes an invalid probe is filled from")
+    light.add_argument("--quality", choices=sorted(QUALITY_CHOICES),
+                       help="auto: the cheapest order, gradients, samples and model meeting --tolerance "
+                            "(docs/quality.md); fixed: exactly the settings given")
+    light.add_argument("--tolerance", type=float, metavar="E",
+                       help="Auto's relative RMS irradiance error target (default 0.02)")
+
+    run_group = parser.add_argument_group("resources and output")
+    run_group.add_argument("--memory-budget", type=int, metavar="MB",
+                           help="memory for one render chunk's images; bounds the probes per render")
+    run_group.add_argument("--probes-per-render", type=int, metavar="N",
+                           help="probes per render chunk (0: as many as the memory budget allows)")
+    run_group.add_argument("--chunk", metavar="I/N", help="bake only chunk I of N (merge the parts with 'merge')")
+    run_group.add_argument("--report", metavar="REPORT.json",
+                           help="write the bake report (timings, probe counts, noise, settings, capture path)")
+    run_group.add_argument("--force", action="store_true", help="bake even when the estimated cost is very high")
+    run_group.add_argument("--save", action="store_true",
+                           help="store the bake in the volume object and save the .blend (backup: SCENE.blend1)")
+    distributed.add_arguments(parser)
 
 
 def parse_chunk(text):
@@ -54,6 +117,8 @@ def parse_chunk(text):
 
 
 def _check_writable(path, what):
+    if os.path.isdir(path):
+        raise SHProbesError(f"{what} {path} is a directory")
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise SHProbesError(f"{what} {path}: the directory {directory} does not exist")
@@ -62,50 +127,59 @@ def _check_writable(path, what):
 
 
 def run(args):
-    import bpy
+    if args.save and (args.dask or args.chunk):
+        raise SHProbesError("--save stores a whole bake in the .blend: it does not combine with --chunk or --dask")
+    if args.dask:
+        if args.blend is None:
+            raise SHProbesError("--dask needs SCENE.blend")
+        return distributed.run_from_args(args)
 
-    import sh_probes_addon
-    from .. import capture
-    from ..settings import BakeSettings
-    from ..volume import write_atomic
-    from ..blender.bake import bake_volume
-
-    if not os.path.isfile(args.blend):
+    # What can be checked without bpy is checked before its slow import.
+    chunk = parse_chunk(args.chunk) if args.chunk else None
+    if args.blend is not None and not os.path.isfile(args.blend):
         raise SHProbesError(f"{args.blend}: no such file")
     _check_writable(args.out, "output")
     if args.report:
         _check_writable(args.report, "report")
-    chunk = parse_chunk(args.chunk) if args.chunk else None
+
+    import bpy
+    import numpy as np
+
+    import sh_probes_addon
+    from .. import capture
+    from ..settings import BakeSettings
+    from ..blender.bake import bake_volume
+
+    blend = _blend_path(bpy, args.blend)
+    if args.save:
+        _check_writable(blend, "--save: the scene file")
 
     registered = hasattr(bpy.types.Object, "sh_probes")
-    try:
-        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.blend), load_ui=False)
-    except RuntimeError as error:
-        raise SHProbesError(f"{args.blend}: cannot open: {error}") from None
+    if os.path.abspath(blend) != os.path.abspath(bpy.data.filepath) or bpy.data.is_dirty:
+        try:
+            bpy.ops.wm.open_mainfile(filepath=os.path.abspath(blend), load_ui=False)
+        except RuntimeError as error:
+            raise SHProbesError(f"{blend}: cannot open: {_first_line(error)}") from None
     if not registered:
         sh_probes_addon.register()  # the file's volume settings live in the add-on's properties
     previous_handler = signal.signal(signal.SIGTERM, _interrupt)
+    volume_object = None
     try:
         scene = _scene(bpy, args.scene)
-        volume_object = _volume_object(bpy, scene, args)
+        volume_object = _volume_object(bpy, scene, args, blend)
         settings = _settings(volume_object, args, chunk, BakeSettings)
-        cost = capture.bake_cost(settings.resolution, settings.capture_resolution, settings.samples,
-                                 settings.gradient_mode == "FINITE_DIFFERENCE",
-                                 capture.probes_per_render(settings.capture_resolution, settings.probes_per_render,
-                                                           settings.memory_budget_mb))
-        if not args.force and (cost["rays"] > capture.COST_LIMIT_RAYS or cost["peak_mb"] > capture.COST_LIMIT_MB):
-            raise SHProbesError(
-                f"this bake would trace about {cost['rays']:.2g} rays with {cost['peak_mb']:.0f} MB per render "
-                f"for {cost['probes']} probes; lower the resolution or samples, or add --force")
-        print(f"sh_probes: baking {cost['probes']} probes of {volume_object.name!r} in scene {scene.name!r}",
-              file=sys.stderr)
+        too_costly = capture.cost_warning(settings)
+        if too_costly and not args.force:
+            raise SHProbesError(f"{too_costly}; lower the resolution or samples, or add --force")
+        probes = int(np.prod(settings.resolution))
+        print(f"sh_probes: baking {probes} probes of {volume_object.name!r} in scene {scene.name!r}", file=sys.stderr)
         result = bake_volume(scene, volume_object, settings, progress=_print_progress,
                              capture_path=CAPTURE_CHOICES[args.capture])
-        result.volume.save(args.out)
-        if args.report:
-            write_atomic(args.report, (json.dumps(result.report, indent=2, sort_keys=True) + "\n").encode("utf-8"))
+        _write_outputs(bpy, args, blend, scene, volume_object, settings, result)
     finally:
         signal.signal(signal.SIGTERM, previous_handler)
+        if args.bounds is not None and volume_object is not None and not volume_object.users_collection:
+            bpy.data.objects.remove(volume_object)  # the temporary box, unless --save kept it
         if not registered:
             sh_probes_addon.unregister()
     report = result.report
@@ -114,12 +188,66 @@ def run(args):
     return 0
 
 
+def _write_outputs(bpy, args, blend, scene, volume_object, settings, result):
+    """The volume, the report and (--save) the .blend; a cancel or failure on the way removes the
+    output files this run wrote, so a cancelled bake leaves nothing behind."""
+    from ..volume import write_atomic
+
+    written = []
+    try:
+        result.volume.save(args.out)
+        written.append(args.out)
+        if args.report:
+            write_atomic(args.report, (json.dumps(result.report, indent=2, sort_keys=True) + "\n").encode("utf-8"))
+            written.append(args.report)
+        if args.save:
+            _save_blend(bpy, blend, scene, volume_object, settings, result)
+    except BaseException as error:
+        for path in written:
+            with contextlib.suppress(OSError):
+                os.remove(path)
+        if isinstance(error, KeyboardInterrupt):
+            raise BakeCancelled("cancelled while writing; no output was kept") from None
+        raise
+
+
+def _save_blend(bpy, blend, scene, volume_object, settings, result):
+    """Store the bake in the volume object (a --bounds box becomes a volume of the scene) and save the
+    file over itself, after copying its previous bytes to SCENE.blend1."""
+    from ..blender import props
+
+    if volume_object.name not in scene.objects:
+        volume_object.sh_probes.is_volume = True
+        props.apply_settings_to_object(volume_object, settings)
+        scene.collection.objects.link(volume_object)
+    props.store_volume(volume_object, result.volume)
+    try:
+        shutil.copy2(blend, blend + BACKUP_SUFFIX)
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(blend), check_existing=False)
+    except (OSError, RuntimeError) as error:
+        raise SHProbesError(f"--save: cannot save {blend}: {_first_line(error)}") from None
+
+
+def _first_line(error):
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__
+
+
 def _interrupt(_signum, _frame):
     raise KeyboardInterrupt  # the bake restores the scene and raises BakeCancelled
 
 
 def _print_progress(fraction, message):
     print(f"sh_probes: {100.0 * fraction:5.1f}% {message}", file=sys.stderr, flush=True)
+
+
+def _blend_path(bpy, blend):
+    """The scene file to bake: SCENE.blend, or the file Blender has open when it was left out."""
+    if blend is not None:
+        return blend
+    if not bpy.data.filepath:
+        raise SHProbesError("no SCENE.blend given and no saved file is open")
+    return bpy.data.filepath
 
 
 def _scene(bpy, name):
@@ -131,7 +259,7 @@ def _scene(bpy, name):
     return scene
 
 
-def _volume_object(bpy, scene, args):
+def _volume_object(bpy, scene, args, blend):
     """The object to bake: --volume, a --bounds box (a temporary Empty, never saved), or the only volume."""
     if args.bounds is not None:
         low, high = args.bounds[:3], args.bounds[3:]
@@ -147,12 +275,12 @@ def _volume_object(bpy, scene, args):
     if args.volume is not None:
         obj = bpy.data.objects.get(args.volume)
         if obj is None or obj.type != 'EMPTY':
-            raise SHProbesError(f"no probe volume (Empty) named {args.volume!r} in {args.blend}")
+            raise SHProbesError(f"no probe volume (Empty) named {args.volume!r} in {blend}")
         return obj
     volumes = [obj for obj in scene.objects if obj.type == 'EMPTY' and obj.sh_probes.is_volume]
     if len(volumes) != 1:
         found = ", ".join(repr(obj.name) for obj in volumes) or "none"
-        raise SHProbesError(f"{args.blend} has {len(volumes)} probe volumes ({found}): name one with --volume "
+        raise SHProbesError(f"{blend} has {len(volumes)} probe volumes ({found}): name one with --volume "
                             "or give --bounds and --resolution")
     return volumes[0]
 
@@ -163,16 +291,14 @@ def _settings(volume_object, args, chunk, settings_class):
 
     settings = settings_class() if args.bounds is not None else bake_settings_from_object(volume_object)
     values = settings.to_dict()
-    overrides = {
-        "resolution": args.resolution,
-        "lmax": args.order,
-        "samples": args.samples,
-        "capture_resolution": args.capture_resolution,
-        "gradient_mode": GRADIENT_CHOICES.get(args.gradients),
-        "seed": args.seed,
-        "chunk": chunk,
-    }
-    values.update({key: value for key, value in overrides.items() if value is not None})
+    for flag, (field, choices) in SETTING_FLAGS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            values[field] = choices[value] if choices else value
+    if args.resolution is not None:
+        values["resolution"] = args.resolution
+    if chunk is not None:
+        values["chunk"] = chunk
     if args.indirect_only:
         values["include_lamps"] = False
     return settings_class.from_dict(values)
