@@ -39,8 +39,8 @@ PARTITION = "round-robin-v1"
 # The arrays that hold one value (or block) per probe.
 _PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state", "noise", "lamp_visibility")
 
-# Metadata keys that describe one part's run only; a merged volume drops them.
-_PART_KEYS = ("chunk", "probes", "timings")
+# Metadata keys that describe a part rather than the bake; a merged volume drops them.
+_PART_KEYS = ("chunk", "probes")
 
 
 def _resolution(resolution):
@@ -91,10 +91,12 @@ def chunk_probes(resolution, probes_per_render, index, count):
     """Flat probe indices (int64, ascending) that bake chunk ``index`` of ``count`` covers: those of its
     render chunks, i.e. the probes p with (p // probes_per_render) % count == index."""
     nx, ny, nz = _resolution(resolution)
+    total = nx * ny * nz
     size = _positive_int("probes_per_render", probes_per_render)
-    index, count = _chunk(index, count)
-    probes = np.arange(nx * ny * nz, dtype=np.int64)
-    return probes[(probes // size) % count == index]
+    starts = size * np.asarray(chunk_render_chunks(resolution, size, index, count), dtype=np.int64)
+    # Built from the chunk's own render chunks, so the cost is its size, not the grid's.
+    probes = (starts[:, None] + np.arange(min(size, total), dtype=np.int64)).ravel()
+    return probes[probes < total]
 
 
 def part_metadata(resolution, probes_per_render, index, count):

@@ -144,7 +144,7 @@ def bake_distributed(blend_path, out_path, bake_args, scheduler_address, chunk_c
     chunk_command: argv prefix a worker runs the bake with (None: its python -m sh_probes_addon).
     Every path must mean the same file on the client and on the workers (shared storage).
     Returns the report: scheduler, workers {address: threads}, chunk_count, chunks (per chunk: worker,
-    seconds, peak RSS of the worker's bake processes in MiB), timings {bake, merge, total} in seconds.
+    seconds, peak RSS in MiB and CPU seconds of the chunk's bake process), timings {bake, merge, total} in seconds.
     Raises BakeError when the cluster cannot be reached or a chunk fails after its retries.
     """
     distributed = _import_distributed()
@@ -219,9 +219,9 @@ def bake_chunk(argv, chunk_command=None):
     """Dask task: run ``chunk_command + argv`` (one chunk bake) in a fresh process on this worker.
 
     chunk_command None runs this worker's own ``python -m sh_probes_addon``. Returns {worker, host,
-    seconds, peak_rss_mib}: peak_rss_mib is the largest resident size of any bake process this worker
-    has run so far (None where the OS does not report it). A non-zero exit raises BakeError quoting
-    the end of the process's output, so Dask retries the chunk.
+    seconds, peak_rss_mib, cpu_seconds}: the peak resident size and the CPU time of this chunk's
+    process (with the processes it waited for), None where the OS does not report them. A non-zero
+    exit raises BakeError quoting the end of the process's output, so Dask retries the chunk.
     """
     from distributed import get_worker
 
@@ -230,21 +230,26 @@ def bake_chunk(argv, chunk_command=None):
     environment = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [package_root] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
     started = time.perf_counter()
-    result = subprocess.run(command + list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, env=environment, text=True, errors="replace")
+    process = subprocess.Popen(command + list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, env=environment, text=True, errors="replace")
+    with process.stdout:
+        output = process.stdout.read()
+    returncode, peak_rss_mib, cpu_seconds = _wait_with_usage(process)
     seconds = time.perf_counter() - started
-    if result.returncode != 0:
-        tail = " | ".join(line for line in result.stdout.strip().splitlines()[-_OUTPUT_TAIL_LINES:])
-        raise BakeError(f"{shlex.join(command + list(argv))} exited with status {result.returncode} on "
+    if returncode != 0:
+        tail = " | ".join(line for line in output.strip().splitlines()[-_OUTPUT_TAIL_LINES:])
+        raise BakeError(f"{shlex.join(command + list(argv))} exited with status {returncode} on "
                         f"{socket.gethostname()}: {tail or 'no output'}")
     return {"worker": get_worker().address, "host": socket.gethostname(), "seconds": seconds,
-            "peak_rss_mib": _children_peak_rss_mib()}
+            "peak_rss_mib": peak_rss_mib, "cpu_seconds": cpu_seconds}
 
 
-def _children_peak_rss_mib():
-    try:
-        import resource
-    except ImportError:  # Windows
-        return None
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return peak / (1 << 20) if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB elsewhere
+def _wait_with_usage(process):
+    """(exit status, peak RSS in MiB, user + system CPU seconds) of a Popen whose output is read, reaped
+    with wait4 where the OS has it (else the usage is None, None)."""
+    if not hasattr(os, "wait4"):  # Windows
+        return process.wait(), None, None
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait again
+    peak_mib = usage.ru_maxrss / (2**20 if sys.platform == "darwin" else 2**10)  # bytes on macOS, KiB elsewhere
+    return process.returncode, peak_mib, usage.ru_utime + usage.ru_stime

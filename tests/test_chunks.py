@@ -34,15 +34,19 @@ def test_every_probe_is_in_exactly_one_chunk_for_any_count(resolution, size):
 def test_render_chunks_are_consecutive_runs_independent_of_the_split(resolution, size):
     total = int(np.prod(resolution))
     render = chunks.render_chunks(resolution, size)
-    # Closed form: render chunk r holds probes [r * P, min((r + 1) * P, total)).
-    assert len(render) == -(-total // size)
-    for r, probes in enumerate(render):
-        assert np.array_equal(probes, np.arange(r * size, min((r + 1) * size, total)))
+    # Closed form: render chunk r holds probes [r * P, min((r + 1) * P, total)), i.e. it starts at r * P,
+    # has that many probes, and the chunks laid end to end count 0, 1, ..., total - 1.
+    starts = range(0, total, size)
+    assert [int(probes[0]) for probes in render] == list(starts)
+    assert [len(probes) for probes in render] == [min(size, total - start) for start in starts]
+    assert np.array_equal(np.concatenate(render), np.arange(total))
+    flat = np.arange(total)
     for count in COUNTS:
         for index in range(min(count, 12)):
             selected = chunks.chunk_render_chunks(resolution, size, index, count)
-            assert selected == [r for r in range(len(render)) if r % count == index]
-            expected = np.concatenate([render[r] for r in selected]) if selected else np.zeros(0, np.int64)
+            assert selected == np.flatnonzero(np.arange(len(render)) % count == index).tolist()
+            # The probes whose render chunk p // P falls to this index.
+            expected = flat[(flat // size) % count == index]
             assert np.array_equal(chunks.chunk_probes(resolution, size, index, count), expected)
 
 

@@ -1,14 +1,16 @@
 """Distributed bake on a local Dask cluster (loopback only): merged chunks equal the single-process bake.
 
-The cluster runs two worker processes on 127.0.0.1; each chunk is a real ``python -m sh_probes_addon
-bake`` process rendering one probe of a 3 x 1 x 1 grid (one probe per render chunk), so the middle
-probe, inside an emissive cube, can only be dilated after the merge.
+The cluster runs two spawned worker processes on 127.0.0.1; each chunk is a real ``python -m
+sh_probes_addon bake`` process rendering one probe of a 3 x 1 x 1 grid (one probe per render chunk), so
+the middle probe, deep inside an emissive cube (too deep to be moved out), can only be dilated after the
+merge. The Deadline-style shell example of farm/ runs the same chunks through the plain CLI.
 """
 
 import argparse
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -69,6 +71,23 @@ def test_bake_options_are_forwarded_and_the_client_options_are_not():
     assert distributed.forwarded_bake_args(parser, defaults) == ("s.blend", [])
 
 
+def test_the_bake_command_forwards_its_own_options():
+    from sh_probes_addon import cli
+
+    args = cli.build_parser().parse_args([
+        "bake", "s.blend", "--out", "v.exr", "--resolution", "4", "4", "2", "--probes-per-render", "3",
+        "--capture", "tiled", "--indirect-only", "--seed", "5", "--report", "r.json", "--dask", "tcp://127.0.0.1:1",
+        "--dask-chunks", "2",
+    ])
+    blend, argv = distributed.forwarded_bake_args(args._bake_parser, args)
+    assert blend == "s.blend" and not {"--out", "--report", "--dask", "--dask-chunks"} & {a.split("=")[0] for a in argv}
+    chunk_args = vars(args._bake_parser.parse_args([blend, *argv, "--out", "part.exr"]))
+    client_only = {"out", "report", "dask", "dask_chunks", "_run"}
+    assert {k: v for k, v in chunk_args.items() if k not in client_only} == \
+        {k: v for k, v in vars(args).items() if k not in client_only | {"command"}}
+    assert chunk_args["probes_per_render"] == 3 and chunk_args["resolution"] == [4, 4, 2]
+
+
 def test_chunk_does_not_combine_with_dask():
     parser = _bake_like_parser()
     args = parser.parse_args(["s.blend", "--out", "v.exr", "--chunk", "1/3", "--dask", "tcp://127.0.0.1:1"])
@@ -96,32 +115,17 @@ def test_unreachable_scheduler_is_a_clear_error(monkeypatch, tmp_path):
 
 @pytest.fixture(scope="module")
 def scene_path(tmp_path_factory):
-    """A furnace world (radiance 0.5) and an emissive unit cube around the middle probe, saved to a .blend."""
+    """A furnace world (radiance 0.5) and an emissive cube of half-size 0.95 m around the middle probe,
+    saved to a .blend. Cells are 2 m, so the way out (0.95 m) is beyond relocation's reach (1 m, margin
+    included): the probe stays invalid and is dilated."""
     bpy = pytest.importorskip("bpy")
+    import scenes
+
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
-    world = bpy.data.worlds.new("Furnace")
-    world.use_nodes = True
-    background = world.node_tree.nodes["Background"]
-    background.inputs["Color"].default_value = (0.5, 0.5, 0.5, 1.0)
-    background.inputs["Strength"].default_value = 1.0
-    scene.world = world
-    corners = [(x, y, z) for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]
-    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    mesh = bpy.data.meshes.new("Cube")
-    mesh.from_pydata(corners, [], faces)
-    material = bpy.data.materials.new("Glow")
-    material.use_nodes = True
-    nodes = material.node_tree.nodes
-    nodes.clear()
-    emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Color"].default_value = (1.0, 0.4, 0.1, 1.0)
-    emission.inputs["Strength"].default_value = 3.0
-    output = nodes.new("ShaderNodeOutputMaterial")
-    material.node_tree.links.new(emission.outputs["Emission"], output.inputs["Surface"])
-    mesh.materials.append(material)
-    scene.collection.objects.link(bpy.data.objects.new("Cube", mesh))
+    scenes.world(scene, (0.5, 0.5, 0.5))
+    scenes.box(scene, "Cube", (0.0, 0.0, 0.0), 0.95, scenes.material("Glow", emission=(3.0, 1.2, 0.3)))
     path = tmp_path_factory.mktemp("scene") / "furnace cube.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -140,15 +144,27 @@ def reference(scene_path, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    local = pytest.importorskip("distributed").LocalCluster(
-        n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )
+def cluster(scene_path):
+    """Two worker processes on loopback, started after this process imported bpy (scene_path), so a
+    forked worker would show bpy in its modules."""
+    dask = pytest.importorskip("dask")
+    distributed_module = pytest.importorskip("distributed")
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn"}):
+        local = distributed_module.LocalCluster(
+            n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
     try:
         yield local
     finally:
         local.close()
+
+
+def _workers_with_bpy(cluster):
+    from distributed import Client
+
+    with Client(cluster) as client:
+        return [address for address, loaded in client.run(lambda: "bpy" in sys.modules).items() if loaded]
 
 
 def _assert_same_bake(volume, reference):
@@ -168,10 +184,14 @@ def test_dask_bake_equals_the_single_process_bake(cluster, scene_path, reference
     _assert_same_bake(ProbeVolume.load(out), reference)
     assert "(3 of 3 chunks)" in result.stdout
 
+    # Spawned, not forked: this process holds bpy, the workers never loaded it (the bakes ran in their children).
+    assert "bpy" in sys.modules and _workers_with_bpy(cluster) == []
+
     report = json.loads(report_path.read_text())
     assert report["chunk_count"] == 3 and [c["index"] for c in report["chunks"]] == [0, 1, 2]
     assert len({c["worker"] for c in report["chunks"]}) == 2  # both workers baked
-    assert all(c["peak_rss_mib"] > 50 for c in report["chunks"])  # a bpy process, not the worker itself
+    # A bpy process each, not the worker itself: Blender's memory, and its start alone costs CPU.
+    assert all(c["peak_rss_mib"] > 50 and c["cpu_seconds"] > 0.3 for c in report["chunks"])
     names = sorted(os.listdir(parts))
     assert names == [chunks.part_file_name(i, 3) for i in range(3)]
 
@@ -187,14 +207,22 @@ def test_dask_bake_equals_the_single_process_bake(cluster, scene_path, reference
 
 
 KILL_ONCE = textwrap.dedent("""
-    # Test fault: the first attempt of chunk 1/3 kills the Dask worker running it, mid-bake.
-    import os, signal, subprocess, sys, time
+    # Test faults: the first attempt of chunk 1/3 kills the Dask worker running it once its bake has
+    # started (scene open, probes set up), then the bake itself; the first attempt of chunk 2/3 fails.
+    import os, signal, subprocess, sys
     marker, command = sys.argv[1], sys.argv[3:]
-    if command[command.index("--chunk") + 1] == "1/3" and not os.path.exists(marker):
+    chunk = command[command.index("--chunk") + 1]
+    if chunk == "2/3" and not os.path.exists(marker + ".failed"):
+        open(marker + ".failed", "w").close()
+        sys.exit("test fault: chunk 2/3 fails once")
+    if chunk == "1/3" and not os.path.exists(marker):
+        bake = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+        for line in bake.stderr:
+            if "sh_probes: baking" in line:
+                break
+        part = command[command.index("--out") + 1]
         with open(marker, "w") as stream:
-            stream.write(str(os.getppid()))
-        bake = subprocess.Popen(command)
-        time.sleep(1.0)
+            stream.write(f"{os.getppid()} {os.path.exists(part)}")
         os.kill(os.getppid(), signal.SIGKILL)
         bake.kill()
         bake.wait()
@@ -215,11 +243,56 @@ def test_a_killed_worker_does_not_change_the_result(cluster, scene_path, referen
         scene_path, out, BAKE_ARGS, cluster.scheduler_address, 3, progress=lambda f, m: messages.append((f, m)),
         chunk_command=[sys.executable, str(wrapper), str(marker), "--", sys.executable, "-m", "sh_probes_addon"],
     )
-    killed = int(marker.read_text())
+    assert os.path.exists(f"{marker}.failed")  # chunk 2/3 failed once and was retried
+    killed, part_existed = marker.read_text().split()
+    assert part_existed == "False"  # killed mid-bake, before its part was written
     with pytest.raises(ProcessLookupError):
-        os.kill(killed, 0)  # the fault fired: that worker process is gone
+        os.kill(int(killed), 0)  # the fault fired: that worker process is gone
     _assert_same_bake(ProbeVolume.load(out), reference)
     assert [f for f, _ in messages] == pytest.approx([1 / 3, 2 / 3, 1.0])
     assert messages[-1][1].endswith("(3 of 3 chunks)")
     assert report["chunk_count"] == 3 and not os.path.exists(f"{out}.parts")
     assert np.isfinite(report["timings"]["merge"]) and report["timings"]["merge"] < report["timings"]["total"]
+
+
+def test_a_chunk_failing_every_retry_stops_the_bake(cluster, scene_path, tmp_path):
+    failing = [sys.executable, "-c", "import sys; print('test fault: no Blender here'); sys.exit(3)"]
+    with pytest.raises(BakeError, match=r"chunk \d/2 failed after 1 retries: .*status 3.*no Blender here"):
+        distributed.bake_distributed(scene_path, tmp_path / "vol.exr", BAKE_ARGS, cluster.scheduler_address, 2,
+                                     retries=1, chunk_command=failing)
+    assert not (tmp_path / "vol.exr").exists()
+
+
+# The Deadline-style shell example, on the plain CLI -------------------------------------------------
+
+
+@pytest.mark.render
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_shell_farm_example_bakes_three_chunks_equal_to_one(scene_path, reference, tmp_path):
+    """1 chunk against 3 chunks, compared exactly, through farm/deadline/bake_chunks.sh; then the merge
+    it runs refuses a missing chunk and a chunk of another bake."""
+    from sh_probes_addon.volume import ProbeVolume
+
+    out = tmp_path / "level.exr"
+    environment = dict(os.environ, SCENE=scene_path, OUT=str(out), CHUNKS="3", BAKE_ARGS=" ".join(BAKE_ARGS),
+                       SH_PROBES=f"{sys.executable} -m sh_probes_addon")
+
+    def farm(*argv):
+        return subprocess.run(["bash", os.path.join(ROOT, "farm", "deadline", "bake_chunks.sh"), *argv], cwd=ROOT,
+                              env=environment, capture_output=True, text=True, timeout=180)
+
+    result = farm("all")
+    assert result.returncode == 0, result.stderr
+    _assert_same_bake(ProbeVolume.load(out), reference)
+    part = out.parent / f"{out.name}.parts" / chunks.part_file_name(1, 3)
+
+    part.unlink()
+    result = farm("merge")
+    assert result.returncode == 1 and "sh_probes: error: missing chunk 1/3: 2 of 3 parts given" in result.stderr
+
+    environment["BAKE_ARGS"] += " --seed 7"
+    result = farm("bake", "1")
+    assert result.returncode == 0, result.stderr
+    result = farm("merge")
+    assert result.returncode == 1
+    assert f"{part} is not from the same bake as" in result.stderr and "setting seed 7 differs from 0" in result.stderr
