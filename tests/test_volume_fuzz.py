@@ -1,10 +1,12 @@
 """Fuzzing the probe-file reader: mutated valid files either load cleanly or raise ProbeFileError.
 
 Mutations: bit flips, truncations, header edits (attribute values, sizes, names, JSON text, channel
-names), inserted and deleted bytes, appended junk and spliced files. Nothing may reach OpenEXR in a
-state it complains about: the C++ library must print nothing.
+names), inserted and deleted bytes, appended junk, spliced files and NaN or Inf written over a stored
+value. Nothing may reach OpenEXR in a state it complains about: the C++ library must print nothing.
+Every kind of mutation must produce refusals, and a NaN or Inf anywhere in the pixel data always is one.
 """
 
+import math
 import re
 import struct
 import sys
@@ -86,12 +88,24 @@ def attribute_spans(data):
 
 
 INTERESTING_INTS = [0, 1, -1, 2, 3, 255, 256, 2**31 - 1, -(2**31), 65536, 65537, 1 << 24]
+KINDS = 11
+NON_FINITE_KIND = 10
+
+
+def stored_value_offsets(data, header_end):
+    """Byte offsets of every float32 pixel value of a valid file (after each scanline's 8-byte leader)."""
+    first = struct.unpack_from("<Q", data, header_end)[0]
+    rows = (first - header_end) // 8
+    offsets = struct.unpack_from(f"<{rows}Q", data, header_end)
+    row_bytes = struct.unpack_from("<i", data, offsets[0] + 4)[0]
+    return [offset + 8 + 4 * k for offset in offsets for k in range(row_bytes // 4)]
 
 
 def mutate(data, others, rng):
+    """(mutated bytes, kind of mutation)."""
     data = bytearray(data)
     spans, header_end = attribute_spans(bytes(data))
-    kind = rng.integers(0, 10)
+    kind = int(rng.integers(0, KINDS))
     if kind == 0:  # bit flips anywhere
         for _ in range(rng.integers(1, 9)):
             data[rng.integers(len(data))] ^= 1 << rng.integers(8)
@@ -127,12 +141,16 @@ def mutate(data, others, rng):
         _, start, end = spans["channels"]
         names = [m.start() for m in re.finditer(rb"[a-z]", bytes(data[start:end]))]
         data[start + names[rng.integers(len(names))]] = rng.choice(list(b"abcxyz.0129RGB\x00\x7f"))
-    else:  # the header of one file on the body of another
+    elif kind == 9:  # the header of one file on the body of another
         other = others[rng.integers(len(others))]
         _, other_header_end = attribute_spans(other)
         cut = rng.integers(other_header_end, len(other) + 1)
         data = data[:header_end] + other[cut - (len(data) - header_end):] if cut > other_header_end else data
-    return bytes(data)
+    else:  # a stored value (coefficient, gradient, fraction, state or visibility) made NaN or infinite
+        offsets = stored_value_offsets(bytes(data), header_end)
+        where = offsets[rng.integers(len(offsets))]
+        data[where:where + 4] = struct.pack("<f", [math.nan, math.inf, -math.inf][rng.integers(3)])
+    return bytes(data), kind
 
 
 def test_mutated_files_load_cleanly_or_raise_probe_file_error(fake_lamps_module, capfd):
@@ -141,17 +159,20 @@ def test_mutated_files_load_cleanly_or_raise_probe_file_error(fake_lamps_module,
         assert ProbeVolume.from_bytes(data).to_bytes() == data
     rng = np.random.default_rng(99)
     outcomes = {"loaded": 0, "refused": 0}
+    refused_by_kind = [0] * KINDS
     messages = set()
     for case in range(CASES):
         original = files[case % len(files)]
-        data = mutate(original, files, rng)
+        data, kind = mutate(original, files, rng)
         try:
             loaded = ProbeVolume.from_bytes(data, f"case{case}.exr")
         except ProbeFileError as error:
             assert str(error).startswith(f"case{case}.exr: ")
             messages.add(re.sub(r"[0-9]+", "#", str(error).split(": ", 1)[1])[:40])
             outcomes["refused"] += 1
+            refused_by_kind[kind] += 1
             continue
+        assert kind != NON_FINITE_KIND, f"case {case}: a NaN or Inf value loaded"
         outcomes["loaded"] += 1
         # A clean load passes the constructor's validation again and round-trips bit for bit.
         again = ProbeVolume(loaded.resolution, loaded.world_from_grid, loaded.lmax, loaded.coefficients,
@@ -161,6 +182,7 @@ def test_mutated_files_load_cleanly_or_raise_probe_file_error(fake_lamps_module,
         assert ProbeVolume.from_bytes(loaded.to_bytes()) == loaded
         assert np.all(np.isfinite(loaded.coefficients))
     assert outcomes["loaded"] > 50 and outcomes["refused"] > 500, outcomes
+    assert min(refused_by_kind) > 10, refused_by_kind
     assert len(messages) >= 15, messages
     printed = capfd.readouterr()
     assert printed.err == "" and printed.out == ""

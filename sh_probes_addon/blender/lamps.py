@@ -12,8 +12,13 @@ once (``Occluders``): up to a million triangles merged into one world-space tree
 its own culled per ray by world boxes, so a ray costs about one Python call instead of ``scene.ray_cast``'s
 per-object loop. Occluders are the render-visible geometry objects with ``visible_shadow`` on; every surface
 is opaque (transparent and alpha-blended materials shadow fully).
+
+A viewport depsgraph leaves out what is hidden only in viewports and evaluates modifiers with their
+viewport settings, so both lamps and occluders are read inside ``render_evaluation``, which makes it hold
+what Cycles renders for the time of the read.
 """
 
+import contextlib
 import math
 import zlib
 
@@ -22,8 +27,9 @@ import numpy as np
 from mathutils.bvhtree import BVHTree
 
 from ..lamps import Lamp, resolve_mode
+from .scene_state import SceneChanges, ViewLayerHide
 
-__all__ = ["collect_lamps", "lamp_visibility", "Occluders"]
+__all__ = ["collect_lamps", "lamp_visibility", "Occluders", "render_evaluation"]
 
 _GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
 # Triangles merged into one world-space BVH (its Python build lists cost ~250 bytes per triangle, briefly).
@@ -64,6 +70,73 @@ def _instance_renders(depsgraph, instance, collections):
         parent = instance.parent
         return parent is None or _object_renders(parent, collections)
     return _object_renders(instance.object, collections)
+
+
+@contextlib.contextmanager
+def render_evaluation(depsgraph):
+    """While open, a viewport ``depsgraph`` holds what the render does: renderable objects and collections
+    hidden only in viewports (``hide_viewport``, the view layer's eye icon) are shown, and modifiers take
+    their render visibility and subdivision levels. Everything is put back, and the depsgraph updated, on
+    exit. A render depsgraph is used as it is."""
+    if depsgraph.mode == "RENDER":
+        yield
+        return
+    changes = SceneChanges()
+    try:
+        _show_render_content(depsgraph.view_layer, changes)
+        if changes.changed:
+            depsgraph.update()
+        yield
+    finally:
+        if changes.changed:
+            changes.restore()
+            depsgraph.update()
+
+
+def _show_render_content(view_layer, changes):
+    def visit(layer_collection):
+        if layer_collection.exclude or layer_collection.collection.hide_render:
+            return
+        for owner in (layer_collection, layer_collection.collection):
+            if owner.hide_viewport:
+                _change(changes, owner, "hide_viewport", False)
+        for child in layer_collection.children:
+            visit(child)
+
+    visit(view_layer.layer_collection)
+    for obj in view_layer.objects:
+        if not obj.hide_render and obj.hide_get(view_layer=view_layer):
+            _change(changes, ViewLayerHide(obj, view_layer), "hidden", False)
+    for obj in _objects_with_instances(view_layer.objects):
+        if obj.hide_render:
+            continue
+        if obj.hide_viewport:
+            _change(changes, obj, "hide_viewport", False)
+        for modifier in obj.modifiers:
+            if modifier.show_viewport != modifier.show_render:
+                _change(changes, modifier, "show_viewport", modifier.show_render)
+            if hasattr(modifier, "render_levels") and modifier.levels != modifier.render_levels:
+                _change(changes, modifier, "levels", modifier.render_levels)
+
+
+def _objects_with_instances(objects):
+    """``objects`` and, recursively, the objects of the collections they instance (each once)."""
+    found, stack = {}, list(objects)
+    while stack:
+        obj = stack.pop()
+        if obj.as_pointer() in found:
+            continue
+        found[obj.as_pointer()] = obj
+        if obj.instance_type == "COLLECTION" and obj.instance_collection is not None:
+            stack.extend(obj.instance_collection.all_objects)
+    return list(found.values())
+
+
+def _change(changes, owner, attribute, value):
+    try:
+        changes.set(owner, attribute, value)
+    except (AttributeError, TypeError, RuntimeError):
+        pass  # linked data is read-only: it keeps its viewport state
 
 
 # Lamps ----------------------------------------------------------------------------------------------------
@@ -128,33 +201,34 @@ def collect_lamps(depsgraph, lamp_mode="AUTO", notes=None):
     notes = notes if notes is not None else []
     collections = _render_collections(depsgraph.scene)
     lamps, instance_counts = [], {}
-    for instance in depsgraph.object_instances:
-        obj = instance.object
-        if obj.type != "LIGHT" or not _instance_renders(depsgraph, instance, collections):
-            continue
-        light = obj.data
-        name = obj.name
-        if instance.is_instance:
-            parent = instance.parent.name if instance.parent is not None else ""
-            number = instance_counts.get((parent, name), 0)
-            instance_counts[(parent, name)] = number + 1
-            name = f"{parent}/{name}.{number}"
-        if light.type not in ("SUN", "POINT", "SPOT", "AREA"):
-            notes.append(f"lamp {name!r}: light type {light.type} is not supported, skipped")
-            continue
-        if light.type == "AREA" and light.cycles.is_portal:
-            continue
-        if not obj.visible_diffuse:
-            notes.append(f"lamp {name!r} does not light diffuse surfaces (Ray Visibility), skipped")
-            continue
-        lamp, exact = _lamp_from_light(name, light, instance.matrix_world, lamp_mode)
-        if not exact:
-            notes.append(f"lamp {name!r}: its node tree has linked inputs; its colour and strength are used alone")
-        if lamp.kind == "AREA" and lamp.spread < math.pi - 1e-6:
-            notes.append(f"lamp {name!r}: spread {math.degrees(lamp.spread):.0f} degrees is treated as 180")
-        if not np.any(lamp.strength * lamp.emitter_scale()):
-            continue
-        lamps.append(lamp)
+    with render_evaluation(depsgraph):
+        for instance in depsgraph.object_instances:
+            obj = instance.object
+            if obj.type != "LIGHT" or not _instance_renders(depsgraph, instance, collections):
+                continue
+            light = obj.data
+            name = obj.name
+            if instance.is_instance:
+                parent = instance.parent.name if instance.parent is not None else ""
+                number = instance_counts.get((parent, name), 0)
+                instance_counts[(parent, name)] = number + 1
+                name = f"{parent}/{name}.{number}"
+            if light.type not in ("SUN", "POINT", "SPOT", "AREA"):
+                notes.append(f"lamp {name!r}: light type {light.type} is not supported, skipped")
+                continue
+            if light.type == "AREA" and light.cycles.is_portal:
+                continue
+            if not obj.visible_diffuse:
+                notes.append(f"lamp {name!r} does not light diffuse surfaces (Ray Visibility), skipped")
+                continue
+            lamp, exact = _lamp_from_light(name, light, instance.matrix_world, lamp_mode)
+            if not exact:
+                notes.append(f"lamp {name!r}: its node tree has linked inputs; its colour and strength are used alone")
+            if lamp.kind == "AREA" and lamp.spread < math.pi - 1e-6:
+                notes.append(f"lamp {name!r}: spread {math.degrees(lamp.spread):.0f} degrees is treated as 180")
+            if not np.any(lamp.strength * lamp.emitter_scale()):
+                continue
+            lamps.append(lamp)
     return lamps
 
 
@@ -174,28 +248,29 @@ class Occluders:
         collections = _render_collections(scene)
         shapes, trees, pieces, merged = {}, {}, [], 0
         self.instances = []  # (tree, local_from_world (4, 4), box_min (3,), box_max (3,))
-        for instance in depsgraph.object_instances:
-            obj = instance.object
-            if obj.type not in _GEOMETRY_TYPES or not obj.visible_shadow:
-                continue
-            if not _instance_renders(depsgraph, instance, collections):
-                continue
-            key = (obj.name, obj.data.as_pointer() if obj.data is not None else 0)
-            if key not in shapes:
-                shapes[key] = _local_triangles(obj, small=merge_budget - merged)
-            vertices, triangles, count = shapes[key]
-            if count == 0:
-                continue
-            matrix = np.array(instance.matrix_world, dtype=np.float64)
-            if triangles is not None and merged + count <= merge_budget:
-                pieces.append((vertices @ matrix[:3, :3].T + matrix[:3, 3], triangles))
-                merged += count
-                continue
-            if key not in trees:
-                trees[key] = BVHTree.FromObject(obj, depsgraph)
-            corners = np.array([corner[:] for corner in obj.bound_box], dtype=np.float64) @ matrix[:3, :3].T
-            corners += matrix[:3, 3]
-            self.instances.append((trees[key], np.linalg.inv(matrix), corners.min(axis=0), corners.max(axis=0)))
+        with render_evaluation(depsgraph):
+            for instance in depsgraph.object_instances:
+                obj = instance.object
+                if obj.type not in _GEOMETRY_TYPES or not obj.visible_shadow:
+                    continue
+                if not _instance_renders(depsgraph, instance, collections):
+                    continue
+                key = (obj.name, obj.data.as_pointer() if obj.data is not None else 0)
+                if key not in shapes:
+                    shapes[key] = _local_triangles(obj, small=merge_budget - merged)
+                vertices, triangles, count = shapes[key]
+                if count == 0:
+                    continue
+                matrix = np.array(instance.matrix_world, dtype=np.float64)
+                if triangles is not None and merged + count <= merge_budget:
+                    pieces.append((vertices @ matrix[:3, :3].T + matrix[:3, 3], triangles))
+                    merged += count
+                    continue
+                if key not in trees:
+                    trees[key] = BVHTree.FromObject(obj, depsgraph)
+                corners = np.array([corner[:] for corner in obj.bound_box], dtype=np.float64) @ matrix[:3, :3].T
+                corners += matrix[:3, 3]
+                self.instances.append((trees[key], np.linalg.inv(matrix), corners.min(axis=0), corners.max(axis=0)))
         if pieces:
             offsets = np.cumsum([0] + [len(vertices) for vertices, _ in pieces[:-1]])
             vertices = np.concatenate([vertices for vertices, _ in pieces])
