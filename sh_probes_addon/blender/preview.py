@@ -13,6 +13,9 @@ filtering never reads a neighbouring tile; two slices are mixed in z.
 Gradients use sum_i w_i (c_i + g_i . (u - u_i)) = T(c - g . u_i) + u . T(g), T the trilinear filter,
 u grid coordinates (probe (i, j, k) at (i, j, k)) and g the gradient in grid units, so they cost texture
 lookups only. Bands 0 to 2 are evaluated; a volume of higher order is previewed with those bands.
+
+Two inner groups per volume, "SH Probes Lookup: <name>" (one trilinear lookup) and "SH Probes
+Coefficient: <name>" (one interpolated coefficient), keep the main group small, and so fast to build.
 """
 
 import math
@@ -42,6 +45,8 @@ __all__ = [
 
 PREVIEW_PREFIX = "SH Probes Preview: "
 ATLAS_PREFIX = "SH Probes Atlas: "
+LOOKUP_PREFIX = "SH Probes Lookup: "
+COEFFICIENT_PREFIX = "SH Probes Coefficient: "
 BACKUP_KEY = "sh_probes_preview"  # per object: the material slots as they were before the preview
 PREVIEW_LMAX = 2  # highest band the node tree evaluates
 MAX_ATLAS_SIDE = 16384  # common GPU texture limit
@@ -245,6 +250,14 @@ class _Nodes:
         self.feed(node.inputs[0], uv)
         return node.outputs["Color"]
 
+    def group(self, tree, **inputs):
+        """A group node of ``tree`` with its inputs fed (None leaves one unlinked); returns its outputs."""
+        node = self.node("ShaderNodeGroup", node_tree=tree)
+        for name, value in inputs.items():
+            if value is not None:
+                self.feed(node.inputs[name], value)
+        return node.outputs
+
     def after(self, barrier, vector):
         """``vector`` unchanged, but computed only once the vector socket ``barrier`` is (barrier * 0 + vector,
         which Cycles does not fold away). Orders evaluation so few values are alive at once."""
@@ -304,20 +317,44 @@ def preview_name(volume_object_name):
     return PREVIEW_PREFIX + volume_object_name
 
 
-def _interface(tree):
-    """Create the group's sockets once; a rebuild keeps them, so materials stay linked."""
-    wanted = (
-        ("INPUT", "Normal", "NodeSocketVector",
-         "Surface normal, world space (unlinked: the shading normal)"),
-        ("INPUT", "Position", "NodeSocketVector",
-         "Shading point, world space (unlinked: the world position)"),
-        ("INPUT", "Albedo", "NodeSocketColor", "Diffuse reflectance multiplied into the Diffuse output"),
-        ("INPUT", "Use Gradients", "NodeSocketBool",
-         "Blend the probes' first-order Taylor expansions instead of their plain coefficients"),
-        ("INPUT", "Exposure", "NodeSocketFloat", "Brightness in stops: both outputs are scaled by 2^Exposure"),
-        ("OUTPUT", "Irradiance", "NodeSocketColor", "Irradiance E (W/m^2 in Cycles units) at the shading point"),
-        ("OUTPUT", "Diffuse", "NodeSocketColor", "Albedo * E / pi: the radiance of a Lambertian surface"),
-    )
+_PREVIEW_SOCKETS = (
+    ("INPUT", "Normal", "NodeSocketVector", "Surface normal, world space (unlinked: the shading normal)"),
+    ("INPUT", "Position", "NodeSocketVector", "Shading point, world space (unlinked: the world position)"),
+    ("INPUT", "Albedo", "NodeSocketColor", "Diffuse reflectance multiplied into the Diffuse output"),
+    ("INPUT", "Use Gradients", "NodeSocketBool",
+     "Blend the probes' first-order Taylor expansions instead of their plain coefficients"),
+    ("INPUT", "Exposure", "NodeSocketFloat", "Brightness in stops: both outputs are scaled by 2^Exposure"),
+    ("OUTPUT", "Irradiance", "NodeSocketColor", "Irradiance E (W/m^2 in Cycles units) at the shading point"),
+    ("OUTPUT", "Diffuse", "NodeSocketColor", "Albedo * E / pi: the radiance of a Lambertian surface"),
+)
+_PREVIEW_DEFAULTS = {"Normal": (0.0, 0.0, 0.0), "Position": (POSITION_UNSET,) * 3, "Albedo": (1.0, 1.0, 1.0, 1.0),
+                     "Use Gradients": True, "Exposure": 0.0}
+
+# The two inner groups of a preview (see _lookup_group and _coefficient_group). Each node or link added to
+# a tree costs time proportional to that tree's size, so one flat graph of ~500 nodes took seconds to build.
+_SLICE_SOCKETS = (
+    ("INPUT", "Lower", "NodeSocketVector", "Atlas coordinates of the lower z-slice, tile column 0"),
+    ("INPUT", "Upper", "NodeSocketVector", "Atlas coordinates of the upper z-slice, tile column 0"),
+    ("INPUT", "Z", "NodeSocketFloat", "Fraction of the way from the lower slice to the upper one"),
+    ("INPUT", "After", "NodeSocketVector", "Fetch only once this is computed (orders Cycles' evaluation)"),
+)
+_LOOKUP_SOCKETS = _SLICE_SOCKETS + (
+    ("INPUT", "Column", "NodeSocketFloat", "Tile column of the quantity"),
+    ("OUTPUT", "Value", "NodeSocketVector", "Trilinearly filtered RGB"),
+)
+_COEFFICIENT_SOCKETS = _SLICE_SOCKETS + (
+    ("INPUT", "Index", "NodeSocketFloat", "Coefficient index k"),
+    ("INPUT", "Taylor", "NodeSocketVector", "Grid coordinates of the Taylor point"),
+    ("INPUT", "Use Gradients", "NodeSocketFloat", "1: Taylor expansion, 0: plain coefficient"),
+    ("OUTPUT", "Value", "NodeSocketVector", "Interpolated RGB coefficient k"),
+)
+
+
+def _interface(tree, wanted, defaults=None):
+    """Create the group's sockets once; a rebuild keeps them, so materials stay linked.
+
+    ``wanted``: (in_out, name, socket type, description) per socket; ``defaults``: name -> default value.
+    Inputs with a default of the unlinked kind (Normal, Position) hide their value."""
     present = [(item.in_out, item.name, item.socket_type) for item in tree.interface.items_tree
                if item.item_type == "SOCKET"]
     if present == [entry[:3] for entry in wanted]:
@@ -327,31 +364,35 @@ def _interface(tree):
         socket = tree.interface.new_socket(name, in_out=in_out, socket_type=socket_type)
         socket.description = description
     sockets = {item.name: item for item in tree.interface.items_tree if item.in_out == "INPUT"}
-    sockets["Normal"].default_value = (0.0, 0.0, 0.0)
-    sockets["Normal"].hide_value = True
-    sockets["Position"].default_value = (POSITION_UNSET,) * 3
-    sockets["Position"].hide_value = True
-    sockets["Albedo"].default_value = (1.0, 1.0, 1.0, 1.0)
-    sockets["Use Gradients"].default_value = True
-    sockets["Exposure"].default_value = 0.0
+    for name, value in (defaults or {}).items():
+        sockets[name].default_value = value
+        sockets[name].hide_value = name in ("Normal", "Position")
+
+
+def _group_tree(name, wanted, defaults=None):
+    """The shader node group ``name`` with the sockets ``wanted``, emptied for a (re)build."""
+    tree = bpy.data.node_groups.get(name)
+    if tree is None or tree.bl_idname != "ShaderNodeTree":
+        tree = bpy.data.node_groups.new(name, "ShaderNodeTree")
+    _interface(tree, wanted, defaults)
+    tree.nodes.clear()
+    return tree
 
 
 def build_preview(volume, volume_object_name):
     """Create or rebuild in place the preview node group of ``volume`` (a ProbeVolume); returns it.
 
-    The group and its atlas image are named after ``volume_object_name``; materials that use the group
-    keep working after a rebuild. Coefficients of bands above PREVIEW_LMAX are not previewed (the group's
-    description and a frame label say so).
+    The group, its two inner groups and its atlas image are named after ``volume_object_name``; materials
+    that use the group keep working after a rebuild. Coefficients of bands above PREVIEW_LMAX are not
+    previewed (the group's description and a frame label say so).
     """
     name = preview_name(volume_object_name)
-    tree = bpy.data.node_groups.get(name)
-    if tree is None or tree.bl_idname != "ShaderNodeTree":
-        tree = bpy.data.node_groups.new(name, "ShaderNodeTree")
-    _interface(tree)
-    tree.nodes.clear()  # releases the atlas, so a resized one can be replaced
+    tree = _group_tree(name, _PREVIEW_SOCKETS, _PREVIEW_DEFAULTS)  # emptied first: its inner groups have no user
     layout, pixels = atlas_pixels(volume)
     image = _store_atlas(ATLAS_PREFIX + volume_object_name, pixels)
-    _build_graph(tree, volume, layout, image)
+    lookup = _lookup_group(LOOKUP_PREFIX + volume_object_name, image, layout)
+    coefficient = _coefficient_group(COEFFICIENT_PREFIX + volume_object_name, lookup, layout)
+    _build_graph(tree, volume, layout, lookup, coefficient)
     bands = min(volume.lmax, PREVIEW_LMAX)
     note = f"SH bands 0-{bands} of a volume of order {volume.lmax}"
     if volume.lmax > PREVIEW_LMAX:
@@ -363,7 +404,55 @@ def build_preview(volume, volume_object_name):
     return tree
 
 
-def _build_graph(tree, volume, layout, image):
+def _lookup_group(name, image, layout):
+    """Group: the trilinear lookup of one tile column, one bilinear fetch per z-slice, mixed in z."""
+    tree = _group_tree(name, _LOOKUP_SOCKETS)
+    nodes = _Nodes(tree)
+    group_in = nodes.node("NodeGroupInput").outputs
+    nodes.stage = 1
+    offset = nodes.combine(nodes.math("MULTIPLY", group_in["Column"], layout.tile_size[0] / layout.width), 0.0, 0.0)
+    fetched = []
+    for socket in ("Lower", "Upper")[:1 if layout.resolution[2] == 1 else 2]:
+        nodes.stage = 2
+        uv = nodes.vector("ADD", nodes.after(group_in["After"], group_in[socket]), offset)
+        nodes.stage = 3
+        fetched.append(nodes.texture(image, uv))
+    nodes.stage = 4
+    value = fetched[0] if len(fetched) == 1 else nodes.mix(fetched[0], fetched[1], group_in["Z"])
+    nodes.stage = 5
+    nodes.feed(nodes.node("NodeGroupOutput").inputs["Value"], value)
+    return tree
+
+
+def _coefficient_group(name, lookup, layout):
+    """Group: coefficient k at the shading point, mix(T(c_k), T(d_k) + u . T(g_k), Use Gradients).
+
+    Column ``("q", k)`` of a quantity q is its column of k = 0 plus k (AtlasLayout lays them out so)."""
+    tree = _group_tree(name, _COEFFICIENT_SOCKETS)
+    nodes = _Nodes(tree)
+    group_in = nodes.node("NodeGroupInput").outputs
+
+    def fetch(first_column):
+        nodes.stage = 1
+        column = nodes.math("ADD", group_in["Index"], float(layout.column(first_column)))
+        nodes.stage = 2
+        return nodes.group(lookup, Lower=group_in["Lower"], Upper=group_in["Upper"], Z=group_in["Z"],
+                           After=group_in["After"], Column=column)["Value"]
+
+    value = fetch(("c", 0))
+    if layout.with_gradients:
+        taylor = nodes.separate(group_in["Taylor"])
+        nodes.stage = 3
+        expanded = nodes.vector("ADD", fetch(("d", 0)), nodes.weighted_sum(
+            (taylor[axis], fetch(("g", axis, 0))) for axis in range(3)))
+        nodes.stage = 4
+        value = nodes.mix(value, expanded, group_in["Use Gradients"])
+    nodes.stage = 5
+    nodes.feed(nodes.node("NodeGroupOutput").inputs["Value"], value)
+    return tree
+
+
+def _build_graph(tree, volume, layout, lookup, coefficient):
     nodes = _Nodes(tree)
     group_in = nodes.node("NodeGroupInput").outputs
     geometry = nodes.node("ShaderNodeNewGeometry").outputs
@@ -386,27 +475,26 @@ def _build_graph(tree, volume, layout, image):
         coordinate = nodes.math("ADD", nodes.vector("DOT_PRODUCT", position, row), float(grid_from_world[axis, 3]))
         grid.append(nodes.clamp(coordinate, 0.0, count - 1.0))
         taylor.append(nodes.clamp(coordinate, -0.5, count - 0.5))
-    lookup = _Lookup(nodes, image, layout, grid)
+    slices = _slice_coordinates(nodes, layout, grid)
+    taylor = nodes.combine(*taylor)
 
-    # Each term is accumulated before the next one's lookups start (see _Nodes.after): Cycles' SVM has a
+    # Each term is accumulated before the next one's lookups start (the After inputs): Cycles' SVM has a
     # 255-float stack, and without that order it may fetch every texture first and hold them all.
     nodes.stage = 8
     lmax = min(volume.lmax, PREVIEW_LMAX)
     weights = _irradiance_weights(nodes, normal, lmax)
     irradiance = None
     for k, weight in enumerate(weights):
-        coefficient = lookup.trilinear(("c", k), irradiance)
-        if layout.with_gradients:
-            expanded = nodes.vector("ADD", lookup.trilinear(("d", k), irradiance), nodes.weighted_sum(
-                (taylor[axis], lookup.trilinear(("g", axis, k), irradiance)) for axis in range(3)))
-            coefficient = nodes.mix(coefficient, expanded, group_in["Use Gradients"])
-        term = nodes.vector("SCALE", coefficient, scale=weight)
+        value = nodes.group(coefficient, Index=float(k), Taylor=taylor, After=irradiance,
+                            **{"Use Gradients": group_in["Use Gradients"]}, **slices)["Value"]
+        term = nodes.vector("SCALE", value, scale=weight)
         irradiance = term if irradiance is None else nodes.vector("ADD", irradiance, term)
 
     nodes.stage = 12
     for number, lamp in enumerate(volume.lamps):
         if number % 3 == 0:
-            visibility = nodes.separate(lookup.trilinear(("vis", number // 3), irradiance))
+            visibility = nodes.separate(nodes.group(lookup, Column=float(layout.column(("vis", number // 3))),
+                                                    After=irradiance, **slices)["Value"])
         lit = _lamp_irradiance(nodes, lamp, nodes.after(irradiance, position), normal, lmax, weights)
         irradiance = nodes.vector("ADD", irradiance, nodes.vector("SCALE", lit, scale=visibility[number % 3]))
 
@@ -418,44 +506,23 @@ def _build_graph(tree, volume, layout, image):
     nodes.feed(group_out["Diffuse"], diffuse)
 
 
-class _Lookup:
-    """Trilinear atlas lookups at fixed grid coordinates: one bilinear fetch per z-slice, mixed in z."""
-
-    def __init__(self, nodes, image, layout, grid):
-        self.nodes, self.image, self.layout = nodes, image, layout
-        nz = layout.resolution[2]
-        width, height = layout.width, layout.height
-        tile_height = layout.tile_size[1]
-        nodes.stage = 3
-        # Texel centres of slice s: u = (column * tile_width + B + gx + 0.5) / W, v = (s * tile_height + B + gy + 0.5) / H.
-        u = nodes.math("MULTIPLY", nodes.math("ADD", grid[0], TILE_BORDER + 0.5), 1.0 / width)
-        row = nodes.math("ADD", grid[1], TILE_BORDER + 0.5)
-        if nz == 1:
-            self.z_fraction = None
-            v_slices = (nodes.math("MULTIPLY", row, 1.0 / height),)
-        else:
-            lower = nodes.math("MINIMUM", nodes.math("FLOOR", grid[2]), nz - 2.0)
-            self.z_fraction = nodes.math("SUBTRACT", grid[2], lower)
-            v_lower = nodes.math("MULTIPLY", nodes.math("MULTIPLY_ADD", lower, float(tile_height), row), 1.0 / height)
-            v_slices = (v_lower, nodes.math("ADD", v_lower, tile_height / height))
-        self.slices = [nodes.combine(u, v, 0.0) for v in v_slices]  # texel coordinates in tile column 0
-
-    def trilinear(self, name, after=None):
-        """Vector socket: the trilinearly filtered RGB of column ``name``, fetched once ``after`` is computed."""
-        nodes = self.nodes
-        stage = nodes.stage
-        nodes.stage = 4
-        offset = (self.layout.column(name) * self.layout.tile_size[0] / self.layout.width, 0.0, 0.0)
-        fetched = []
-        for base in self.slices:
-            uv = nodes.vector("ADD", base if after is None else nodes.after(after, base), offset)
-            nodes.stage = 5
-            fetched.append(nodes.texture(self.image, uv))
-            nodes.stage = 4
-        nodes.stage = 6
-        value = fetched[0] if self.z_fraction is None else nodes.mix(fetched[0], fetched[1], self.z_fraction)
-        nodes.stage = stage
-        return value
+def _slice_coordinates(nodes, layout, grid):
+    """Inputs Lower, Upper and Z of the inner groups at grid coordinates ``grid`` (three float sockets):
+    texel centres of the two z-slices around the point in tile column 0, and the fraction between them."""
+    nz = layout.resolution[2]
+    width, height = layout.width, layout.height
+    tile_height = layout.tile_size[1]
+    nodes.stage = 3
+    # Texel centres of slice s: u = (column * tile_width + B + gx + 0.5) / W, v = (s * tile_height + B + gy + 0.5) / H.
+    u = nodes.math("MULTIPLY", nodes.math("ADD", grid[0], TILE_BORDER + 0.5), 1.0 / width)
+    row = nodes.math("ADD", grid[1], TILE_BORDER + 0.5)
+    if nz == 1:
+        lower = nodes.combine(u, nodes.math("MULTIPLY", row, 1.0 / height), 0.0)
+        return {"Lower": lower, "Upper": lower, "Z": 0.0}
+    slice_lower = nodes.math("MINIMUM", nodes.math("FLOOR", grid[2]), nz - 2.0)
+    v_lower = nodes.math("MULTIPLY", nodes.math("MULTIPLY_ADD", slice_lower, float(tile_height), row), 1.0 / height)
+    return {"Lower": nodes.combine(u, v_lower, 0.0), "Upper": nodes.combine(u, nodes.math("ADD", v_lower, tile_height / height), 0.0),
+            "Z": nodes.math("SUBTRACT", grid[2], slice_lower)}
 
 
 def _irradiance_weights(nodes, normal, lmax):
@@ -661,7 +728,9 @@ def _restore(obj):
         slot.material = state.get("object_material")
         slot.link = state["link"]
     if backup["added_slot"] and obj.material_slots:
-        obj.data.materials.pop()
+        obj.material_slots[-1].material = None  # the slot's link is OBJECT: release the preview material
+        # The data had no material: clear(), since pop() leaves the objects their slot count (4.5 and 5.0).
+        obj.data.materials.clear()
     del obj[BACKUP_KEY]
 
 

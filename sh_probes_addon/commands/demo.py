@@ -1,0 +1,287 @@
+"""``demo``: bake the built-in demo room and compare the preview with a Cycles reference (``make demo``).
+
+Builds the room of ``blender/demo_scene.py``, bakes its volume with gradients, saves the EXR, and renders
+the same view four ways into one PNG (2 x 2): top left the Cycles reference (the previewed objects white
+diffuse in the real lighting), top right the preview with gradients, bottom left the preview without,
+bottom right the relative error of the preview with gradients (black 0, through red, to white at
+ERROR_SCALE and above; the rest of the picture in grey). Then prints the error numbers on stdout.
+
+The previewed objects are emitters for camera rays only (see ``preview.preview_material``), and white
+diffuse for every other ray, exactly like the reference's: so the rest of the room renders identically in
+all three pictures, and the preview renders show the previewed objects alone (every other object a
+holdout, the film transparent), composited over the reference's room by their alpha. Errors are
+measured over the pixels whose neighbourhood lies wholly on a previewed object (pixel centres found
+with ``scene.ray_cast``). The reference is the mean of two renders of
+independent seeds, each denoised (OpenImageDenoise); their difference estimates the reference's own
+error, printed as the noise floor.
+"""
+
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+HELP = "Bake the built-in demo room, preview it, render reference vs preview to OUT/demo_preview.png."
+
+ERROR_SCALE = 0.25  # relative error shown white in the heat map
+FULL = {"resolution": (6, 5, 4), "samples": 32, "capture_resolution": 12, "width": 256, "height": 192,
+        "reference_samples": 64}
+QUICK = {"resolution": (2, 2, 2), "samples": 4, "capture_resolution": 6, "width": 48, "height": 36,
+         "reference_samples": 4}
+PREVIEW_SAMPLES = 8  # the preview is emission for camera rays: samples only anti-alias the edges
+
+
+def add_arguments(parser):
+    parser.add_argument("--out", default="out", metavar="DIR", help="directory for demo_volume.exr and demo_preview.png")
+    parser.add_argument("--quick", action="store_true",
+                        help="a 2x2x2 grid, few samples and a tiny picture: seconds, for tests")
+    parser.add_argument("--resolution", nargs=3, type=int, metavar=("NX", "NY", "NZ"), help="probes along X, Y, Z")
+    parser.add_argument("--samples", type=int, metavar="N", help="bake samples per capture direction")
+    parser.add_argument("--reference-samples", type=int, metavar="N", help="Cycles samples of the reference picture")
+    parser.add_argument("--size", nargs=2, type=int, metavar=("W", "H"), help="pixels of each of the four pictures")
+
+
+def run(args):
+    import bpy
+
+    from ..blender import demo_scene, preview
+    from ..blender.bake import bake_volume
+    from ..errors import SHProbesError
+
+    options = dict(QUICK if args.quick else FULL)
+    for key, value in (("resolution", args.resolution), ("samples", args.samples),
+                       ("reference_samples", args.reference_samples)):
+        if value is not None:
+            options[key] = tuple(value) if key == "resolution" else value
+    if args.size is not None:
+        options["width"], options["height"] = args.size
+    if min(options["width"], options["height"]) < 8 or options["reference_samples"] < 2:
+        raise SHProbesError("the pictures need at least 8 x 8 pixels and the reference at least 2 samples")
+    os.makedirs(args.out, exist_ok=True)
+    started = time.perf_counter()
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    room = demo_scene.build_room(scene, options["resolution"], options["samples"], options["capture_resolution"])
+    _progress(started, f"built the demo room; baking {int(np.prod(options['resolution']))} probes")
+    result = bake_volume(scene, room.volume, room.settings,
+                         progress=lambda fraction, message: _progress(started, f"bake {100 * fraction:3.0f}% {message}"))
+    volume = result.volume
+    volume_path = os.path.join(args.out, "demo_volume.exr")
+    volume.save(volume_path)
+    _progress(started, f"wrote {volume_path}")
+
+    _render_settings(scene, options["width"], options["height"])
+    pixels = _visible_points(bpy, scene, room.preview_objects)
+    _progress(started, f"ray-cast {pixels.hit.size} pixel centres")
+    reference_material = _white_material(bpy)
+    for obj in room.preview_objects:
+        obj.material_slots[0].material = reference_material
+    half = options["reference_samples"] // 2
+    scene.cycles.use_denoising = True
+    references = [_render(bpy, scene, args.out, f"reference {seed}", half, seed, started)[..., :3] for seed in (1, 2)]
+    reference = 0.5 * (references[0] + references[1])
+    scene.cycles.use_denoising = False
+
+    # The preview renders show only the previewed objects, over a transparent film: every other object is a
+    # holdout. Their alpha is the objects' coverage, so they composite over the reference's room.
+    others = [obj for obj in scene.objects if obj.type == 'MESH' and obj not in room.preview_objects]
+    for obj in others:
+        obj.is_holdout = True
+    scene.render.film_transparent = True
+    previews = {}
+    for use_gradients in (True, False):
+        preview.apply_preview(room.preview_objects, volume, room.volume.name, use_gradients=use_gradients)
+        rendered = _render(bpy, scene, args.out, f"preview gradients={use_gradients}", PREVIEW_SAMPLES, 1, started)
+        previews[use_gradients] = rendered[..., :3] + (1.0 - rendered[..., 3:]) * reference
+
+    full = pixels.full
+    errors = {use: _relative_error(previews[use], reference) for use in (True, False)}
+    # Halves of independent error s: their difference has s sqrt 2, their mean s / sqrt 2, half the difference.
+    noise = _relative_error(references[0], references[1]) / 2.0
+    node_error = _node_group_error(volume, pixels, previews)
+
+    picture_path = os.path.join(args.out, "demo_preview.png")
+    exposure = 0.8 / max(float(np.percentile(reference, 99)), 1e-6)  # the same for all four pictures
+    shown = [_display(image, exposure) for image in (reference, previews[True], previews[False])]
+    shown.append(_heat_map(shown[0], full, errors[True]))
+    _save_png(bpy, picture_path, np.concatenate([np.concatenate(shown[:2], axis=1),
+                                                 np.concatenate(shown[2:], axis=1)], axis=0))
+    _progress(started, f"wrote {picture_path}")
+
+    print(f"demo: {volume.resolution[0]}x{volume.resolution[1]}x{volume.resolution[2]} probes, order {volume.lmax}, "
+          f"bake {result.report['timings']['total']:.1f} s, {result.report['invalid_probes']} invalid; "
+          f"{int(full.sum())} previewed pixels")
+    for label, values in (("preview with gradients", errors[True]), ("preview without gradients", errors[False]),
+                          ("reference noise floor", noise)):
+        print(f"demo: {label:<26} vs reference: relative error median {np.median(values[full]):.4f}, "
+              f"p90 {np.percentile(values[full], 90):.4f}; per object median " + ", ".join(
+                  f"{name} {np.median(values[mask]):.3f}" for name, mask in pixels.objects.items() if mask.any()))
+    if node_error is not None:
+        print(f"demo: node group vs ProbeVolume.irradiance on flat faces: max relative error {node_error:.2e}")
+    print(f"demo: total {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+def _progress(started, message):
+    print(f"sh_probes demo {time.perf_counter() - started:6.1f} s: {message}", file=sys.stderr, flush=True)
+
+
+def _render_settings(scene, width, height):
+    scene.render.engine = 'CYCLES'
+    scene.render.use_persistent_data = True  # the four renders share one scene sync
+    scene.cycles.device = 'CPU'
+    scene.cycles.denoiser = 'OPENIMAGEDENOISE'
+    scene.cycles.use_denoising = False
+    scene.cycles.use_adaptive_sampling = False
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = False
+    scene.view_settings.view_transform = 'Standard'
+    scene.view_settings.look = 'None'
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    image = scene.render.image_settings
+    if hasattr(image, "media_type"):  # Blender 5.0 picks the media type before the format
+        image.media_type = 'IMAGE'
+    image.file_format = 'OPEN_EXR'
+    image.color_depth = '32'
+
+
+def _render(bpy, scene, directory, label, samples, seed, started):
+    """Render the scene camera's view with ``samples`` at ``seed``: linear RGBA (H, W, 4), rows top to bottom."""
+    import OpenEXR
+
+    scene.cycles.samples = samples
+    scene.cycles.seed = seed
+    path = os.path.join(directory, "demo_render.exr")
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True)
+    with OpenEXR.File(path) as image:
+        rgba = np.array(image.channels()["RGBA"].pixels, dtype=np.float64)
+    os.remove(path)
+    _progress(started, f"rendered {label} ({samples} samples)")
+    return rgba
+
+
+def _white_material(bpy):
+    """The reference's material: white diffuse, what the preview material shows to every non-camera ray."""
+    material = bpy.data.materials.new("Demo reference white")
+    if material.node_tree is None:
+        material.use_nodes = True
+    tree = material.node_tree
+    tree.nodes.clear()
+    shader = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    shader.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    tree.links.new(shader.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    return material
+
+
+class _Pixels:
+    """What each pixel centre of the camera sees, as (H, W) masks and arrays over ``hit``.
+
+    ``hit``: a previewed object, at ``points`` with ``normals``; ``full``: nothing else within one pixel;
+    ``flat``: one flat-shaded face within two pixels (there the ray-cast face normal is the shading normal
+    over the whole pixel filter); ``objects``: name -> ``full`` pixels of it."""
+
+    def __init__(self, names, faces, points, normals, flat_faces):
+        self.hit = names != ""
+        self.points, self.normals = points, normals
+        self.full = ~_dilate(~self.hit)
+        self.flat = np.zeros_like(self.hit)
+        self.flat[self.hit] = flat_faces
+        for rows in range(-2, 3):  # (np.roll wraps around: border pixels rarely pass, which is safe)
+            for columns in range(-2, 3):
+                self.flat &= ((np.roll(faces, (rows, columns), axis=(0, 1)) == faces)
+                              & (np.roll(names, (rows, columns), axis=(0, 1)) == names))
+        self.objects = {name: ~_dilate(names != name) for name in np.unique(names[self.hit])}
+
+
+def _dilate(mask):
+    grown = mask.copy()
+    grown[1:] |= mask[:-1]
+    grown[:-1] |= mask[1:]
+    wide = grown.copy()
+    wide[:, 1:] |= grown[:, :-1]
+    wide[:, :-1] |= grown[:, 1:]
+    return wide
+
+
+def _visible_points(bpy, scene, objects):
+    """Ray-cast every pixel centre of the scene camera (a perspective camera), rows top to bottom."""
+    from mathutils import Vector
+
+    width, height = scene.render.resolution_x, scene.render.resolution_y
+    camera = scene.camera
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    top_right, _bottom_right, bottom_left, top_left = (Vector(corner) for corner in camera.data.view_frame(scene=scene))
+    rotation = camera.matrix_world.to_3x3()
+    origin = camera.matrix_world.translation
+    previewed = {obj.name for obj in objects}
+    names = np.full((height, width), "", dtype=object)
+    faces = np.full((height, width), -1)
+    points, normals, flat = [], [], []
+    for row in range(height):
+        for column in range(width):
+            local = (top_left + (column + 0.5) / width * (top_right - top_left)
+                     + (row + 0.5) / height * (bottom_left - top_left))
+            direction = (rotation @ local).normalized()
+            found, location, normal, face, obj, _matrix = scene.ray_cast(depsgraph, origin, direction)
+            if found and obj.original.name in previewed:
+                names[row, column], faces[row, column] = obj.original.name, face
+                normal = np.array(normal)
+                points.append(tuple(location))
+                normals.append(-normal if normal @ np.array(direction) > 0.0 else normal)
+                flat.append(not obj.original.data.polygons[face].use_smooth)
+    return _Pixels(names, faces, np.array(points).reshape(-1, 3), np.array(normals).reshape(-1, 3), np.array(flat, dtype=bool))
+
+
+def _relative_error(image, reference):
+    """Per pixel: the largest channel's |image - reference| over the reference's brightest channel."""
+    return np.max(np.abs(image - reference), axis=-1) / np.maximum(np.max(reference, axis=-1), 1e-6)
+
+
+def _node_group_error(volume, pixels, previews):
+    """Largest relative difference between the rendered preview and ``volume.irradiance() / pi`` over the
+    flat-shaded pixels, with and without gradients; None when the view has none."""
+    inside = (pixels.flat & pixels.full)[pixels.hit]
+    if not inside.any():
+        return None
+    selected = pixels.flat & pixels.full
+    worst = 0.0
+    for use_gradients, image in previews.items():
+        truth = volume.irradiance(pixels.points[inside], pixels.normals[inside], use_gradients=use_gradients) / math.pi
+        worst = max(worst, float(np.max(_relative_error(image[selected], truth))))
+    return worst
+
+
+def _display(linear, exposure):
+    """Linear RGB as sRGB-encoded display values in [0, 1]."""
+    value = np.clip(linear * exposure, 0.0, 1.0)
+    return np.where(value <= 0.0031308, 12.92 * value, 1.055 * np.power(value, 1.0 / 2.4) - 0.055)
+
+
+def _heat_map(reference_display, mask, error):
+    """Display values: the error over ``mask`` in a black-red-yellow-white ramp, elsewhere the reference in
+    dim grey."""
+    grey = np.repeat(0.4 * reference_display.mean(axis=-1, keepdims=True), 3, axis=-1)
+    level = np.clip(error / ERROR_SCALE, 0.0, 1.0)
+    stops = np.linspace(0.0, 1.0, 4)
+    ramp = np.array([[0.0, 0.0, 0.0], [0.8, 0.0, 0.0], [1.0, 0.8, 0.0], [1.0, 1.0, 1.0]])
+    colours = np.stack([np.interp(level, stops, ramp[:, channel]) for channel in range(3)], axis=-1)
+    return np.where(mask[..., None], colours, grey)
+
+
+def _save_png(bpy, path, grid):
+    """Save display values (H, W, 3), rows top to bottom, as an 8-bit PNG."""
+    height, width = grid.shape[:2]
+    rgba = np.concatenate([grid, np.ones((height, width, 1))], axis=-1)[::-1]  # Blender's rows run bottom to top
+    image = bpy.data.images.new("demo preview", width, height, alpha=False, float_buffer=False)
+    image.colorspace_settings.name = "sRGB"
+    image.pixels.foreach_set(np.ascontiguousarray(rgba, dtype=np.float32).ravel())
+    image.filepath_raw = path
+    image.file_format = 'PNG'
+    image.save()
+    bpy.data.images.remove(image)
