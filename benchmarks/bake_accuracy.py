@@ -1,0 +1,104 @@
+"""Bake accuracy on the demo room (sh_probes_addon.blender.demo_scene: window and sky, sun, point lamp,
+emissive ceiling panel, furniture) against Cycles ground truth (``blender.truth.plane_truth``).
+
+40 random points, uniform in the probe volume and at least ``MARGIN`` from every mesh's bounding box and
+every lamp, each with a uniform random normal. For each bake the irradiance the volume returns
+(``ProbeVolume.irradiance``, with gradients when the bake has them) is compared with the truth: the
+relative error of a point is |E - E_truth| / |E_truth| over the RGB vector. Bakes: gradients NONE,
+ANALYTIC and FINITE_DIFFERENCE with the default lamp storage (AUTO: sun baked, point lamp on the fly),
+then all lamps BAKED and all lamps ON_THE_FLY with analytic gradients. Target: median <= 3 % with
+gradients. The truth's own noise (standard error from its pixel spread) is printed so the error floor is
+known.
+
+Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
+"""
+
+import argparse
+import dataclasses
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  (puts the repository on sys.path)
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.scenes import free_points, random_normals  # noqa: E402
+from sh_probes_addon.blender import demo_scene  # noqa: E402
+from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
+from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+
+POINTS = 40
+MARGIN = 0.15  # metres from any mesh's bounding box and any lamp
+TARGET_MEDIAN = 0.03
+BAKES = (  # (gradient mode, lamp mode)
+    ("NONE", "AUTO"),
+    ("ANALYTIC", "AUTO"),
+    ("FINITE_DIFFERENCE", "AUTO"),
+    ("ANALYTIC", "BAKED"),
+    ("ANALYTIC", "ON_THE_FLY"),
+)
+
+
+def query_points(scene, volume, rng):
+    """POINTS free points (MARGIN clear of meshes, and of every local lamp's surface) and random unit normals."""
+    lamps = [obj for obj in scene.objects if obj.type == 'LIGHT' and obj.data.type != 'SUN']
+    centres = np.array([tuple(obj.matrix_world.translation) for obj in lamps]).reshape(-1, 3)
+    radii = np.array([obj.data.shadow_soft_size for obj in lamps])
+    candidates = free_points(scene, volume, 4 * POINTS, rng, margin=MARGIN)
+    clearance = np.linalg.norm(candidates[:, None, :] - centres[None], axis=2) - radii
+    points = candidates[np.all(clearance > MARGIN, axis=1)]
+    if len(points) < POINTS:
+        raise RuntimeError("not enough free points in the room")
+    return points[:POINTS], random_normals(POINTS, rng)
+
+
+def relative_errors(estimate, truth):
+    return np.linalg.norm(estimate - truth, axis=1) / np.linalg.norm(truth, axis=1)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a coarser, noisier bake and truth (< 3 minutes)")
+    parser.add_argument("--seed", type=int, default=7)
+    args = parser.parse_args(argv)
+    if args.quick:
+        grid, samples, capture_resolution, truth_samples = (5, 4, 3), 32, 8, 1024
+    else:
+        grid, samples, capture_resolution, truth_samples = (8, 7, 5), 64, 12, 4096
+
+    scene = common.fresh_scene()
+    room = demo_scene.build_room(scene, resolution=grid, samples=samples, capture_resolution=capture_resolution)
+    rng = np.random.default_rng(args.seed)
+    points, normals = query_points(scene, room.volume, rng)
+    truth_time = common.Timing()
+    truth, truth_error = truth_time.run(plane_truth, scene, points, normals, samples=truth_samples, pixels=4,
+                                        with_error=True)
+    truth_noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)
+
+    rows = []
+    for gradient_mode, lamp_mode in BAKES:
+        settings = dataclasses.replace(room.settings, gradient_mode=gradient_mode, lamp_mode=lamp_mode)
+        timing = common.Timing()
+        volume = timing.run(bake_volume, scene, room.volume, settings).volume
+        estimate = volume.irradiance(points, normals, use_gradients=gradient_mode != "NONE")
+        errors = relative_errors(estimate, truth)
+        median = float(np.median(errors))
+        rows.append((gradient_mode, lamp_mode, f"{100 * median:.2f} %", f"{100 * np.percentile(errors, 90):.2f} %",
+                     f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s",
+                     common.verdict(median <= TARGET_MEDIAN) if gradient_mode != "NONE" else "-"))
+
+    print(f"Demo room, {'x'.join(map(str, grid))} probes, SH order {room.settings.lmax}, {samples} samples per "
+          f"direction, capture resolution {capture_resolution}; {POINTS} random points at least {MARGIN} m from "
+          f"meshes and lamps, random normals (seed {args.seed}); Blender {bpy.app.version_string}.")
+    print(f"Truth: plane_truth, {truth_samples} samples x 16 pixels per point, {truth_time.wall:.1f} s; its own "
+          f"relative standard error: median {100 * np.median(truth_noise):.2f} %, "
+          f"max {100 * truth_noise.max():.2f} %.\n")
+    headers = ("gradients", "lamps", "median error", "p90 error", "max error", "bake wall",
+               f"median <= {100 * TARGET_MEDIAN:g} %")
+    print(common.markdown_table(headers, rows))
+
+
+if __name__ == "__main__":
+    main()
