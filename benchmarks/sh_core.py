@@ -71,7 +71,7 @@ def main():
         "Python share = chunks x (time of a 4 x 8 image) / full time; product ms = the matrix products alone.\n"
         "ns/(pix*K) roughly constant across lmax means the cost scales with pixels x coefficients, not calls.\n"
         "basis GB/s far below the copy bandwidth: moving the basis matrix is not the bound; the time goes to the\n"
-        "recurrence's vector passes (about ten per coefficient) and evaluate's strided stores into the (N, K) matrix."
+        "recurrence's vector passes (about ten per coefficient), written coefficient-major so each store is contiguous."
     )
 
 

@@ -1,6 +1,6 @@
 """Distributed bake on this machine: one Dask worker against two, the merge cost and memory per worker.
 
-Run: nice .venv/bin/python benchmarks/distributed.py [--resolution 4 4 2 --samples 64 --chunks 4]
+Run: nice .venv/bin/python benchmarks/distributed_scaling.py [--resolution 4 4 2 --samples 64 --chunks 4]
 Needs requirements-distributed.txt (Linux or macOS). A LocalCluster of spawned worker processes on 127.0.0.1 bakes the
 same scene (a furnace world and two emissive boxes) that a plain single-process ``bake`` bakes first;
 every distributed result is checked bit for bit against it. Prints one markdown table:
@@ -28,11 +28,8 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-# This file's own folder leaves the path: its name would hide the distributed package (here and in
-# the spawned workers, which inherit sys.path).
-sys.path[:] = [ROOT] + [entry for entry in sys.path if os.path.abspath(entry or os.curdir) != HERE]
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
 from sh_probes_addon import distributed  # noqa: E402
 from sh_probes_addon.volume import ProbeVolume  # noqa: E402
 

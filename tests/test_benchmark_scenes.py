@@ -1,0 +1,155 @@
+"""The benchmark's scene builders build valid scenes, and tradeoff.py's pure helpers (sweep, errors,
+Pareto front, preset rules, CSV) are right. No renders."""
+
+import csv
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from sh_probes_addon.settings import BakeSettings
+
+BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+if BENCHMARKS not in sys.path:
+    sys.path.insert(0, BENCHMARKS)
+
+import tradeoff  # noqa: E402
+
+
+# --- Pure helpers ------------------------------------------------------------------------------------
+
+
+def test_pareto_front_against_brute_force(rng):
+    times, errors = rng.random(200), rng.random(200)
+    expected = [not any(times[j] <= times[i] and errors[j] <= errors[i]
+                        and (times[j] < times[i] or errors[j] < errors[i]) for j in range(200)) for i in range(200)]
+    front = tradeoff.pareto_front(times, errors)
+    assert front.tolist() == expected
+    # The front is a staircase: sorted by time, its errors strictly fall.
+    order = np.argsort(times[front])
+    assert np.all(np.diff(errors[front][order]) < 0.0)
+
+
+def test_pareto_front_small_cases():
+    #                                 a    b    c    d (b beats d; duplicates of a both stay)
+    assert tradeoff.pareto_front([1.0, 2.0, 3.0, 2.5, 1.0], [0.5, 0.2, 0.1, 0.3, 0.5]).tolist() == [
+        True, True, True, False, True]
+
+
+def test_relative_errors_floor_and_summary():
+    truth = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0], [0.0, 0.0, 0.0]])
+    estimate = truth + np.array([[0.1, 0.0, 0.0], [0.0, 0.0, 0.2], [0.3, 0.0, 0.0], [0.0, 0.1, 0.0]])
+    errors = tradeoff.relative_errors(estimate, truth, floor_share=0.5)
+    # median |truth| is 1.5, so the floor is 0.75: the black point divides by 0.75, not 0.
+    np.testing.assert_allclose(errors, [0.1, 0.1, 0.1, 0.1 / 0.75])
+    median, p90, worst = tradeoff.error_summary([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
+    assert (median, worst) == (5.0, 10.0)
+    assert p90 == pytest.approx(9.0)
+
+
+def test_sweep_varies_one_knob_at_a_time():
+    default = BakeSettings(resolution=(4, 4, 2), lmax=2, samples=32)
+    runs = tradeoff.sweep(default, {"lmax": (1, 2, 3), "grid": (0.5, 1.0, 2.0), "window": ("NONE", "HANNING")})
+    assert [(knob, value) for knob, value, _ in runs] == [
+        ("default", "default"), ("lmax", 1), ("lmax", 3), ("grid", 0.5), ("grid", 2.0), ("window", "HANNING")]
+    base = default.to_dict()
+    for knob, value, settings in runs[1:]:
+        changed = {key for key, item in settings.to_dict().items() if item != base[key]}
+        assert changed == {"resolution" if knob == "grid" else knob}
+    assert runs[3][2].resolution == (2, 2, 1) and runs[4][2].resolution == (8, 8, 4)
+    assert tradeoff.with_knob(BakeSettings(resolution=(1, 1, 1)), "grid", 0.5).resolution == (1, 1, 1)
+
+
+def _row(scene, knob, value, seconds, error, settings=None):
+    return {"scene": scene, "knob": knob, "value": value, tradeoff.TIME: seconds, "err_median": error,
+            "settings": settings or BakeSettings()}
+
+
+def test_ratios_and_preset_rules():
+    rows = []
+    for scene, scale in (("a", 1.0), ("b", 4.0)):  # ratios are per scene, so the scenes' scales cancel
+        rows += [_row(scene, "default", "default", 2.0 * scale, 0.1 * scale),
+                 _row(scene, "samples", 8, 1.0 * scale, 0.14 * scale),
+                 _row(scene, "samples", 16, 1.1 * scale, 0.104 * scale),
+                 _row(scene, "samples", 128, 5.0 * scale, 0.06 * scale),
+                 _row(scene, "samples", 512, 20.0 * scale, 0.05 * scale)]
+    value_ratios = tradeoff.ratios(rows, "samples")
+    assert value_ratios[64] == (1.0, 1.0)  # BakeSettings' default samples, from the default row
+    np.testing.assert_allclose(value_ratios[8], (0.5, 1.4))
+    np.testing.assert_allclose(value_ratios[128], (2.5, 0.6))
+    # Draft: 8 and 16 tie on time (within 15%); 16 is the more accurate.
+    assert tradeoff.choose_value(value_ratios, max_error_ratio=1.5) == 16
+    assert tradeoff.choose_value(value_ratios, max_error_ratio=1.5, equal_time=0.0) == 8
+    assert tradeoff.choose_value(value_ratios, max_error_ratio=1.03) == 64
+    assert tradeoff.choose_value(value_ratios, max_error_ratio=0.9) == 128
+    assert tradeoff.choose_value(value_ratios, max_error_ratio=0.3) is None
+    assert tradeoff.choose_value(value_ratios, max_time_ratio=3.0) == 128
+    assert tradeoff.choose_value(value_ratios, max_time_ratio=0.1) is None
+    assert tradeoff.preset_choices(rows, ["samples"]) == {"Draft": {"samples": 16}, "Medium": {"samples": 16},
+                                                          "High": {"samples": 128}}
+
+
+def test_csv_round_trip(tmp_path):
+    rows = [{"scene": "outdoor", "knob": "grid", "value": 2.0, "resolution": (8, 8, 6), "bake_s": 1.23456789,
+             "err_median": 0.012345678, "is_default": False, "ignored": "x"},
+            {"scene": "room", "knob": "default", "value": "default", "resolution": (4, 4, 3), "bake_s": 2.0,
+             "err_median": 0.5, "is_default": True},
+            {"scene": "room", "knob": "preset", "value": {"samples": 8, "window": "NONE", "grid": 1.5}}]
+    path = tmp_path / "tradeoff.csv"
+    tradeoff.write_csv(path, rows)
+    with open(path, newline="") as handle:
+        read = list(csv.DictReader(handle))
+    assert list(read[0]) == list(tradeoff.CSV_COLUMNS)
+    assert read[0]["resolution"] == "8x8x6" and read[0]["bake_s"] == "1.23457" and read[0]["err_median"] == "0.0123457"
+    assert read[1]["is_default"] == "True" and read[1]["value"] == "default" and read[1]["err_p90"] == ""
+    assert "ignored" not in read[0]
+    assert read[2]["value"] == "samples=8;window=NONE;grid=1.5"
+
+
+# --- Scene builders (bpy, no render) -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["outdoor", "room", "sphere_light"])
+def test_scene_builds_a_valid_benchmark(blender, name, rng):
+    import mathutils
+
+    from benchmarks import scenes
+
+    scene = blender.context.scene
+    built = scenes.build(name, scene)
+    assert built.name == name
+    assert built.volume.type == 'EMPTY' and built.volume.empty_display_type == 'CUBE'
+    built.settings.validate()
+    assert scene.world is not None
+    matrix = np.asarray(built.volume.matrix_world)
+    grid_from_world = np.linalg.inv(matrix)
+
+    def local(points):
+        return (np.c_[points, np.ones(len(points))] @ grid_from_world.T)[:, :3]
+
+    # The white test sphere sits wholly inside the volume's box.
+    corners = np.array([tuple(built.test_object.matrix_world @ mathutils.Vector(c))
+                        for c in built.test_object.bound_box])
+    assert np.all(np.abs(local(corners)) < 1.0)
+    # Held-out points: inside the box, clear of every mesh's bounding box by the margin.
+    points = scenes.free_points(scene, built.volume, 200, rng, margin=0.05)
+    assert points.shape == (200, 3) and np.all(np.abs(local(points)) <= 0.98 + 1e-9)
+    lower, upper = scenes._mesh_boxes(scene)
+    assert len(lower) >= 3
+    inside = np.all((points[:, None] > lower - 0.05) & (points[:, None] < upper + 0.05), axis=2)
+    assert not inside.any()
+    kinds = sorted(obj.data.type for obj in scene.objects if obj.type == 'LIGHT')
+    emitters = [obj for obj in scene.objects if obj.type == 'MESH' and any(
+        node.type == 'EMISSION' for slot in obj.material_slots if slot.material
+        for node in slot.material.node_tree.nodes)]
+    expected = {"outdoor": (['SUN'], 0), "room": (['POINT', 'SUN'], 1), "sphere_light": ([], 1)}[name]
+    assert (kinds, len(emitters)) == expected
+
+
+def test_random_normals_are_unit_and_spread(rng):
+    from benchmarks import scenes
+
+    normals = scenes.random_normals(4000, rng)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, rtol=1e-12)
+    assert np.all(np.abs(normals.mean(axis=0)) < 0.05)  # uniform on the sphere: mean ~ 0 (sd 0.009)
