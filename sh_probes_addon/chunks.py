@@ -17,6 +17,7 @@ import numpy as np
 
 from . import validity
 from .errors import BakeError
+from .gradients import neighbour_limited_gradients
 from .settings import BakeSettings
 from .volume import ProbeVolume
 
@@ -160,17 +161,19 @@ def _rebuilt(volume, **changes):
 def apply_neighbour_steps(volume):
     """Run the steps that read neighbouring probes on a complete grid; returns a new ProbeVolume.
 
-    Today that is validity dilation: probes that are neither VALID nor RELOCATED are filled from valid
-    neighbours within ``settings['dilation_radius']`` cells and become DILATED (INVALID where none is
-    in reach). Only valid probes are sources, so applying it twice changes nothing. A single-machine
+    Validity dilation: probes that are neither VALID nor RELOCATED are filled from valid neighbours
+    within ``settings['dilation_radius']`` cells and become DILATED (INVALID where none is in reach).
+    Then the gradients are slope-limited by the neighbours (``gradients.neighbour_limited_gradients``).
+    Only valid probes are sources and the limiter is a clamp, so applying it twice changes nothing. A single-machine
     bake ends with this call and ``merge`` makes it after assembling the parts: both give the same bits.
     """
     settings = BakeSettings.from_dict(volume.settings)
     valid = np.isin(volume.probe_state, (validity.VALID, validity.RELOCATED))
-    coefficients, gradients, filled = validity.dilate(
-        volume.coefficients, valid, settings.dilation_radius, gradients=volume.gradients
-    )
+    coefficients, _, filled = validity.dilate(volume.coefficients, valid, settings.dilation_radius)
     probe_state = np.where(valid, volume.probe_state, np.where(filled, validity.DILATED, validity.INVALID))
+    gradients = volume.gradients
+    if gradients is not None:
+        gradients = neighbour_limited_gradients(coefficients, gradients, volume.world_from_grid, probe_state)
     return _rebuilt(volume, coefficients=coefficients, gradients=gradients, probe_state=probe_state)
 
 

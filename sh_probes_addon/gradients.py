@@ -1,17 +1,20 @@
 """Spatial gradients of probe SH coefficients (Annen et al. 2004), bpy-free.
 
 ``analytic_gradient`` differentiates one capture using its per-direction hit distance (and surface
-normal); ``finite_difference_gradient`` combines two shifted captures. Derivation, assumptions and
-the grazing clamp: docs/gradients.md. Gradients follow docs/conventions.md: shape (3, K, C),
+normal); ``finite_difference_gradient`` combines two shifted captures; ``neighbour_limited_gradients``
+(the bake's neighbour step) keeps them from extrapolating across geometry, with ``limit_gradients``.
+Derivation, assumptions, the grazing clamp and the limiter: docs/gradients.md. Gradients follow docs/conventions.md: shape (3, K, C),
 ``grad[a, k, c] = d coeff[k, c] / d x_a`` in radiance per metre.
 """
 
 import numpy as np
 
+from . import validity
 from .sh import evaluate, evaluate_gradient
 from .sh._validate import band_limit, finite_array, unit_vectors
 
-__all__ = ["DEFAULT_GRAZING_COSINE", "analytic_gradient", "finite_difference_gradient"]
+__all__ = ["DEFAULT_GRAZING_COSINE", "SLOPE_BOUND", "analytic_gradient", "finite_difference_gradient",
+           "limit_gradients", "neighbour_limited_gradients"]
 
 # Smallest |cos| between a hit surface's normal and the ray used in the foreshortening term: it
 # bounds that term's tan(theta) at about 20, so noisy normals of surfaces seen edge-on cannot blow up.
@@ -88,3 +91,77 @@ def finite_difference_gradient(plus, minus, step):
     if step <= 0.0:
         raise ValueError(f"step must be > 0, got {step}")
     return (plus - minus) / (2.0 * step)
+
+
+# The limiter's bound on a grid slope, in neighbour differences. The trilinear blend steps each corner's
+# Taylor expansion up to a whole cell; with 1 (minmod) that step cannot pass the neighbour's value and the
+# blend between two probes stays monotone. 2 (the MC limiter's bound) was measured worse (docs/gradients.md).
+SLOPE_BOUND = 1.0
+CLIP_TOLERANCE = 1e-4  # of a probe's largest grid slope (per coefficient): see limit_gradients
+
+
+def limit_gradients(coefficients, gradients, world_from_grid, usable=None, bound=SLOPE_BOUND):
+    """Slope-limited gradients of a probe grid, per coefficient and grid axis (docs/gradients.md, "The neighbour step").
+
+    coefficients (nx, ny, nz, K, C); gradients (nx, ny, nz, 3, K, C), d coefficient / d world position;
+    world_from_grid (4, 4) or (3, 3): its linear part maps a grid step to world metres; usable
+    (nx, ny, nz) bool or None (all): the probes whose values may bound a neighbour's slope.
+    Along grid axis a the slope per cell is s = grad . (world_from_grid column a). It is clipped so that
+    a step of 1 / bound cells towards each usable neighbour lands between the probe's value and that
+    neighbour's: s lies between 0 and bound * (c_neighbour - c) for each side, with the sign of that
+    difference. An extremum between two neighbours gets slope 0; a probe with no usable neighbour along
+    an axis keeps its slope there. A field linear in position keeps its gradient exactly (s equals both
+    differences). Returns float64 (nx, ny, nz, 3, K, C).
+    """
+    values = finite_array("coefficients", coefficients)
+    slopes = finite_array("gradients", gradients)
+    if values.ndim != 5 or slopes.shape != values.shape[:3] + (3,) + values.shape[3:]:
+        raise ValueError(f"coefficients must be (nx, ny, nz, K, C) and gradients (nx, ny, nz, 3, K, C), got "
+                         f"{values.shape} and {slopes.shape}")
+    linear = finite_array("world_from_grid", world_from_grid)
+    if linear.shape not in ((3, 3), (4, 4)):
+        raise ValueError(f"world_from_grid must be (4, 4) or (3, 3), got {linear.shape}")
+    linear = linear[:3, :3]
+    usable = np.ones(values.shape[:3], dtype=bool) if usable is None else np.asarray(usable)
+    if usable.dtype != bool or usable.shape != values.shape[:3]:
+        raise ValueError(f"usable must be a bool array of shape {values.shape[:3]}, got {usable.dtype} {usable.shape}")
+    if not bound > 0.0:
+        raise ValueError(f"bound must be > 0, got {bound}")
+
+    grid_slopes = np.einsum("ba,...bkc->...akc", linear, slopes)
+    # Slopes past a bound by float32 rounding of the frame change count as within it: a second pass
+    # (a merge of merges) then clips nothing and returns the same bits.
+    tolerance = CLIP_TOLERANCE * np.max(np.abs(grid_slopes), axis=3)
+    clipped = np.zeros(grid_slopes.shape, dtype=bool)
+    for axis in range(3):
+        low = np.full(values.shape, -np.inf)
+        high = np.full(values.shape, np.inf)
+        for side in (1, -1):
+            has = np.roll(usable, -side, axis=axis)[..., None, None]
+            edge = [slice(None)] * 3
+            edge[axis] = slice(-1, None) if side == 1 else slice(0, 1)
+            has[tuple(edge)] = False  # np.roll wraps around: the far face has no neighbour
+            # A step towards the neighbour at -1 changes the value by -s / bound: the bounds flip sign.
+            reach = side * bound * (np.roll(values, -side, axis=axis) - values)
+            low = np.maximum(low, np.where(has, np.minimum(reach, 0.0), -np.inf))
+            high = np.minimum(high, np.where(has, np.maximum(reach, 0.0), np.inf))
+        slope = grid_slopes[:, :, :, axis]
+        outside = (slope > high + tolerance) | (slope < low - tolerance)
+        grid_slopes[:, :, :, axis] = np.where(outside, np.clip(slope, low, high), slope)
+        clipped[:, :, :, axis] = outside
+    limited = np.einsum("ab,...akc->...bkc", np.linalg.inv(linear), grid_slopes)
+    return np.where(np.any(clipped, axis=3, keepdims=True), limited, slopes)  # unclipped: the exact input bits
+
+
+def neighbour_limited_gradients(coefficients, gradients, world_from_grid, probe_state):
+    """The bake's neighbour step for gradients, on a complete grid after dilation (chunks.apply_neighbour_steps).
+
+    Only a VALID probe's gradient was measured where the volume uses it: a RELOCATED probe was captured
+    elsewhere, just off the surface it was moved out of (where the gradient is largest), and a DILATED or
+    INVALID probe sits inside geometry. Their gradients become 0. Then ``limit_gradients`` bounds every
+    slope by the neighbours that hold values (all but INVALID). Returns float64 (nx, ny, nz, 3, K, C).
+    """
+    state = np.asarray(probe_state)
+    measured = (state == validity.VALID)[..., None, None, None]
+    return limit_gradients(coefficients, np.where(measured, gradients, 0.0), world_from_grid,
+                           usable=state != validity.INVALID)

@@ -3,8 +3,12 @@
 import numpy as np
 import pytest
 
-from sh_probes_addon import sh
-from sh_probes_addon.gradients import DEFAULT_GRAZING_COSINE, analytic_gradient, finite_difference_gradient
+from sh_probes_addon import sh, validity
+from sh_probes_addon.gradients import (
+    DEFAULT_GRAZING_COSINE, SLOPE_BOUND, analytic_gradient, finite_difference_gradient, limit_gradients,
+    neighbour_limited_gradients,
+)
+from sh_probes_addon.volume import ProbeVolume
 
 SKY = 0.5  # radiance of rays that leave the scene (distance inf): must not change any gradient
 
@@ -238,3 +242,122 @@ def test_finite_difference_gradient_is_exact_for_a_quadratic_field():
 def test_finite_difference_rejects_bad_input(plus, minus, step, name):
     with pytest.raises(ValueError, match=name):
         finite_difference_gradient(plus, minus, step)
+
+
+# Slope limiter ---------------------------------------------------------------------------------------
+
+# A rotated, non-uniformly scaled and sheared grid: the limiter works along grid axes, the gradients
+# are in world axes.
+WORLD_FROM_GRID = np.array([[0.5, 0.1, 0.0, -1.0],
+                            [-0.2, 0.6, 0.05, 0.3],
+                            [0.0, 0.1, 0.4, 2.0],
+                            [0.0, 0.0, 0.0, 1.0]])
+
+
+def _grid_points(resolution):
+    indices = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1)
+    return indices @ WORLD_FROM_GRID[:3, :3].T + WORLD_FROM_GRID[:3, 3]
+
+
+def _sphere_field(points, lmax=2):
+    """Coefficients (..., K, 2) and exact gradients (..., 3, K, 2) of a unit sphere light just beside the grid:
+    steep (1/d^2) near it, far from linear over a cell."""
+    centre = np.array([-1.6, 0.2, 1.9])
+    value, slope = sh.sphere_light(centre, 0.3, points, lmax)
+    return np.stack([value, 2.0 * value], axis=-1), np.stack([slope, 2.0 * slope], axis=-1)
+
+
+def test_limiter_keeps_the_exact_gradient_of_a_linear_field():
+    resolution = (4, 3, 5)
+    points = _grid_points(resolution)
+    rng = np.random.default_rng(3)
+    slope = rng.normal(size=(3, 4, 2))  # d c[k, c] / d x_a, the same everywhere
+    coefficients = np.einsum("...a,akc->...kc", points, slope) + rng.normal(size=(4, 2))
+    gradients = np.broadcast_to(slope, resolution + slope.shape)
+    limited = limit_gradients(coefficients, gradients, WORLD_FROM_GRID)
+    assert np.array_equal(limited, gradients)  # within the bounds: the input's exact bits
+
+
+def test_limited_taylor_step_of_a_cell_stays_between_the_neighbours():
+    resolution = (5, 4, 4)
+    coefficients, gradients = _sphere_field(_grid_points(resolution))
+    limited = limit_gradients(coefficients, gradients, WORLD_FROM_GRID)
+    grid_slopes = np.einsum("ba,...bkc->...akc", WORLD_FROM_GRID[:3, :3], limited)
+    raw_slopes = np.einsum("ba,...bkc->...akc", WORLD_FROM_GRID[:3, :3], gradients)
+    clipped = 0
+    for axis in range(3):
+        for side in (1, -1):
+            here = [slice(None)] * 3
+            there = [slice(None)] * 3
+            here[axis], there[axis] = (slice(0, -1), slice(1, None)) if side == 1 else (slice(1, None), slice(0, -1))
+            c, neighbour = coefficients[tuple(here)], coefficients[tuple(there)]
+            step = side * grid_slopes[tuple(here)][:, :, :, axis] / SLOPE_BOUND  # a 1 / bound cell step
+            low, high = np.minimum(c, neighbour), np.maximum(c, neighbour)
+            slack = 1e-4 * np.max(np.abs(grid_slopes[tuple(here)]), axis=3) + 1e-12
+            assert np.all(c + step >= low - slack) and np.all(c + step <= high + slack)
+            clipped += np.count_nonzero(np.abs(raw_slopes[tuple(here)][:, :, :, axis] / SLOPE_BOUND)
+                                        > np.abs(neighbour - c) + slack)
+    assert clipped > 100  # the field is steep enough that the raw gradients overshoot
+
+
+def test_limiter_zeroes_an_extremum_and_keeps_an_axis_without_neighbours():
+    # Three probes along x with a peak in the middle; y and z have one probe each.
+    coefficients = np.array([1.0, 3.0, 2.0]).reshape(3, 1, 1, 1, 1)
+    gradients = np.zeros((3, 1, 1, 3, 1, 1))
+    gradients[:, 0, 0, 0, 0, 0] = [5.0, 4.0, -0.5]  # d/dx: too steep, at the peak, within bounds
+    gradients[:, 0, 0, 1, 0, 0] = 7.0  # d/dy: no neighbours along y
+    limited = limit_gradients(coefficients, gradients, np.diag([2.0, 1.0, 1.0, 1.0]))
+    # Grid slope = 2 * d/dx: probe 0 is clipped to its difference 2, the peak to 0, probe 2 keeps -1.
+    assert np.allclose(limited[:, 0, 0, 0, 0, 0], [1.0, 0.0, -0.5])
+    assert np.array_equal(limited[:, 0, 0, 1, 0, 0], np.full(3, 7.0))
+    # An unusable neighbour bounds nothing: with probe 1 unusable the ends have no neighbour.
+    unusable = limit_gradients(coefficients, gradients, np.diag([2.0, 1.0, 1.0, 1.0]),
+                               usable=np.array([True, False, True]).reshape(3, 1, 1))
+    assert np.allclose(unusable[:, 0, 0, 0, 0, 0], [5.0, 0.0, -0.5])
+
+
+def test_neighbour_step_keeps_only_measured_gradients_and_are_idempotent_in_float32():
+    resolution = (4, 3, 3)
+    coefficients, gradients = _sphere_field(_grid_points(resolution))
+    state = np.full(resolution, validity.VALID)
+    state[1, 1, 1], state[2, 1, 1], state[3, 2, 2] = validity.RELOCATED, validity.DILATED, validity.INVALID
+    coefficients, gradients = coefficients.astype(np.float32), gradients.astype(np.float32)
+    once = neighbour_limited_gradients(coefficients, gradients, WORLD_FROM_GRID, state).astype(np.float32)
+    assert not np.any(once[state != validity.VALID])
+    twice = neighbour_limited_gradients(coefficients, once, WORLD_FROM_GRID, state).astype(np.float32)
+    assert np.array_equal(once, twice)
+
+
+def test_limited_gradients_cut_the_overshoot_of_a_steep_field():
+    # The sphere light's field along and across the grid: ProbeVolume.sample at mid-cell points against
+    # the closed form. Raw exact gradients extrapolate 1/d^2 over a whole cell and overshoot.
+    resolution = (5, 4, 4)
+    coefficients, gradients = _sphere_field(_grid_points(resolution))
+    limited = limit_gradients(coefficients, gradients, WORLD_FROM_GRID)
+    rng = np.random.default_rng(5)
+    grid = rng.uniform(0.0, np.array(resolution) - 1.0, size=(400, 3))
+    points = grid @ WORLD_FROM_GRID[:3, :3].T + WORLD_FROM_GRID[:3, 3]
+    truth, _ = _sphere_field(points)
+
+    def error(field, use_gradients):
+        volume = ProbeVolume(resolution, WORLD_FROM_GRID, 2, np.concatenate([coefficients, coefficients[..., :1]], -1),
+                             gradients=np.concatenate([field, field[..., :1]], -1))
+        sampled = volume.sample(points, use_gradients=use_gradients)[..., :2]
+        return np.linalg.norm(sampled - truth, axis=(1, 2)) / np.linalg.norm(truth, axis=(1, 2))
+
+    raw, capped = error(gradients, True), error(limited, True)
+    assert np.percentile(capped, 95) < 0.8 * np.percentile(raw, 95)  # the worst extrapolations are cut
+
+
+@pytest.mark.parametrize("change, name", [
+    ({"gradients": np.zeros((2, 1, 1, 3, 4, 2))}, "gradients"),
+    ({"world_from_grid": np.eye(2)}, "world_from_grid"),
+    ({"usable": np.ones((2, 1, 1), dtype=int)}, "usable"),
+    ({"bound": 0.0}, "bound"),
+])
+def test_limiter_rejects_bad_input(change, name):
+    arguments = {"coefficients": np.zeros((2, 1, 1, 1, 2)), "gradients": np.zeros((2, 1, 1, 3, 1, 2)),
+                 "world_from_grid": np.eye(4), "usable": None, "bound": 1.0}
+    arguments.update(change)
+    with pytest.raises(ValueError, match=name):
+        limit_gradients(**arguments)

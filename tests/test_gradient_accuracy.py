@@ -1,0 +1,58 @@
+"""Baked gradients against a Cycles plane truth in the demo room: the neighbour step (gradients.neighbour_limited_gradients)
+keeps the gradients of probes next to geometry from extrapolating across it (docs/gradients.md)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.render, pytest.mark.slow]
+
+
+def _surface_points():
+    """Points 5 mm off the demo room's cylinder (its side, facing out) and sphere (upper half), with normals."""
+    angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    heights = np.array([0.15, 0.45, 0.75])
+    side = np.stack(np.meshgrid(angles, heights, indexing="ij"), -1).reshape(-1, 2)
+    cylinder_normals = np.stack([np.cos(side[:, 0]), np.sin(side[:, 0]), np.zeros(len(side))], -1)
+    cylinder = np.array([0.9, -0.8, 0.0]) + 0.225 * cylinder_normals + side[:, 1:2] * [0.0, 0.0, 1.0]
+    azimuth = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    sphere_normals = np.stack([0.8 * np.cos(azimuth), 0.8 * np.sin(azimuth), np.full(8, 0.6)], -1)
+    sphere = np.array([-0.6, -0.1, 1.03]) + 0.255 * sphere_normals
+    return np.concatenate([cylinder, sphere]), np.concatenate([cylinder_normals, sphere_normals])
+
+
+def _relative_error(estimate, truth):
+    return np.max(np.abs(estimate - truth), axis=-1) / np.max(truth, axis=-1)
+
+
+def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
+    bpy = addon
+    from sh_probes_addon import chunks, validity
+    from sh_probes_addon.blender import demo_scene, truth
+    from sh_probes_addon.blender.bake import bake_volume
+    from sh_probes_addon.volume import ProbeVolume
+
+    scene = bpy.context.scene
+    room = demo_scene.build_room(scene, resolution=(6, 5, 4), samples=8, capture_resolution=8)
+    # Two parts: a part keeps the raw per-probe gradients, the merge applies the neighbour steps.
+    parts = [bake_volume(scene, room.volume, dataclasses.replace(room.settings, probes_per_render=60,
+                                                                 chunk=(index, 2))).volume for index in range(2)]
+    merged = chunks.merge(parts)
+    # The cylinder stands where two probes would be: they are relocated, just off its surface.
+    assert np.count_nonzero(merged.probe_state == validity.RELOCATED) >= 2
+    raw = ProbeVolume(merged.resolution, merged.world_from_grid, merged.lmax, merged.coefficients,
+                      gradients=parts[0].gradients + parts[1].gradients,  # each part is zero off its chunk
+                      probe_state=merged.probe_state, lamps=merged.lamps, lamp_visibility=merged.lamp_visibility)
+
+    points, normals = _surface_points()
+    reference = truth.plane_truth(scene, points, normals, samples=256)
+    errors = {name: _relative_error(volume.irradiance(points, normals, use_gradients=use), reference)
+              for name, volume, use in (("none", merged, False), ("raw", raw, True), ("limited", merged, True))}
+    median = {name: float(np.median(error)) for name, error in errors.items()}
+    p90 = {name: float(np.percentile(error, 90)) for name, error in errors.items()}
+    # Measured, median / p90: 5.0 none 0.170 / 0.48, raw 0.310 / 3.41, limited 0.156 / 0.51;
+    # 4.5 none 0.149 / 0.52, raw 0.230 / 1.63, limited 0.140 / 0.56.
+    assert p90["raw"] > 2.5 * p90["none"], p90  # the raw gradients spoil the worst points
+    assert p90["limited"] < 1.2 * p90["none"], p90  # the neighbour step undoes that
+    assert median["limited"] < median["none"] and median["limited"] < 0.8 * median["raw"], median
