@@ -93,10 +93,11 @@ def finite_difference_gradient(plus, minus, step):
     return (plus - minus) / (2.0 * step)
 
 
-# The limiter's bound on a grid slope, in neighbour differences. The trilinear blend steps each corner's
-# Taylor expansion up to a whole cell; with 1 (minmod) that step cannot pass the neighbour's value and the
-# blend between two probes stays monotone. 2 (the MC limiter's bound) was measured worse (docs/gradients.md).
-SLOPE_BOUND = 1.0
+# The limiter's bound on a grid slope, in neighbour differences. Inside the lattice ProbeVolume.sample steps
+# each corner's Taylor expansion half way to the point, at most half a cell; with 2 (the MC limiter's bound)
+# that step cannot pass the neighbour's value and the blend between two probes stays monotone. Measured
+# better than 1 (minmod) with half steps (docs/gradients.md).
+SLOPE_BOUND = 2.0
 CLIP_TOLERANCE = 1e-4  # of a probe's largest grid slope (per coefficient): see limit_gradients
 
 

@@ -4,11 +4,13 @@ Geometry (docs/conventions.md, contracts): a volume's box spans local [-s, s]^3;
 grid index i sits at local s * (-1 + (2i + 1) / n), a cell centre. ``world_from_grid`` maps homogeneous grid
 indices (i, j, k, 1) to world positions and may rotate, scale non-uniformly and shear.
 
-Interpolation is the trilinear blend of first-order Taylor expansions from the 8 surrounding probes
-(Annen et al. 2004). Outside the lattice of probe centres the blend weights clamp to the boundary probes,
-while the Taylor offset clamps to the volume's box: gradients extrapolate over the half cell between the
-outer probes and the box faces, and beyond the box every value is that of the nearest box point, so there
-are no black seams and no runaway extrapolation far outside.
+Interpolation is the trilinear blend of the 8 surrounding probes' first-order Taylor expansions (Annen et
+al. 2004), each stepped HALF way to the point inside the lattice of probe centres: the blend of whole steps
+errs by minus the trilinear blend's second-order error, half steps cancel it (docs/gradients.md). Outside
+the lattice the blend weights clamp to the boundary probes, while the Taylor point clamps to the volume's
+box: gradients extrapolate with whole steps over the half cell between the outer probes and the box faces,
+and beyond the box every value is that of the nearest box point, so there are no black seams and no runaway
+extrapolation far outside.
 
 The file format (OpenEXR, float32) is documented in docs/file-format.md; loading checks every byte of the
 structure itself before OpenEXR decodes anything, so malformed files raise ProbeFileError and never reach
@@ -205,9 +207,12 @@ class ProbeVolume:
     def sample(self, points, use_gradients=True):
         """SH of the baked radiance at world ``points`` (..., 3): float64 (..., K, 3).
 
-        Trilinear blend of the 8 surrounding probes' first-order Taylor expansions
-        sum_i w_i (c_i + g_i . (x - x_i)), or of their coefficients alone when ``use_gradients`` is False
-        or the volume has no gradients. Points outside clamp as the module docstring describes.
+        Trilinear blend of the 8 surrounding probes' half-step Taylor expansions
+        sum_i w_i (c_i + g_i . (x - x_i) / 2) inside the lattice, whole steps beyond it (per grid axis the
+        step from probe u_i is u_taylor - (u_weights + u_i) / 2, u_weights the point clamped to the lattice,
+        u_taylor to the box), or of the coefficients alone when ``use_gradients`` is False or the volume has
+        no gradients. Points outside clamp as the module docstring describes. Exact for any quadratic field
+        inside the lattice and for any linear field inside the box.
         """
         points = _points("points", points)
         flat = points.reshape(-1, 3)
@@ -273,15 +278,19 @@ class ProbeVolume:
         with_gradients = use_gradients and self.gradients is not None
         if with_gradients:
             gradients = self.gradients.reshape(-1, 3, count, 3)
-            # The Taylor offset stops at the box faces (half a cell beyond the outer probes).
+            # Half steps inside the lattice cancel the blend's second-order error; beyond it (up to the box
+            # faces, half a cell past the outer probes) the whole step remains: offset from corner u_i is
+            # u_taylor - (u_weights + u_i) / 2, continuous where u leaves the lattice (docs/gradients.md).
             taylor_point = np.clip(grid, -0.5, np.asarray(self.resolution) - 0.5)
+            weight_point = np.clip(grid, 0.0, np.asarray(self.resolution) - 1.0)
+            step_base = taylor_point - 0.5 * weight_point
             world_from_grid_linear = self.world_from_grid[:3, :3]
         result = np.zeros((len(grid), count, 3))
         for index, weight in self._corners(grid):
             probe = np.ravel_multi_index(index.T, self.resolution)
             value = coefficients[probe].astype(np.float64)
             if with_gradients:
-                offset = _transform(world_from_grid_linear, taylor_point - index)  # world metres from the probe
+                offset = _transform(world_from_grid_linear, step_base - 0.5 * index)  # world metres
                 corner_gradients = gradients[probe]
                 for axis in range(3):
                     value += offset[:, axis, None, None] * corner_gradients[:, axis]

@@ -307,8 +307,9 @@ def test_limiter_zeroes_an_extremum_and_keeps_an_axis_without_neighbours():
     gradients[:, 0, 0, 0, 0, 0] = [5.0, 4.0, -0.5]  # d/dx: too steep, at the peak, within bounds
     gradients[:, 0, 0, 1, 0, 0] = 7.0  # d/dy: no neighbours along y
     limited = limit_gradients(coefficients, gradients, np.diag([2.0, 1.0, 1.0, 1.0]))
-    # Grid slope = 2 * d/dx: probe 0 is clipped to its difference 2, the peak to 0, probe 2 keeps -1.
-    assert np.allclose(limited[:, 0, 0, 0, 0, 0], [1.0, 0.0, -0.5])
+    assert SLOPE_BOUND == 2.0  # the half steps of ProbeVolume.sample
+    # Grid slope = 2 * d/dx: probe 0 is clipped to twice its difference 2, the peak to 0, probe 2 keeps -1.
+    assert np.allclose(limited[:, 0, 0, 0, 0, 0], [2.0, 0.0, -0.5])
     assert np.array_equal(limited[:, 0, 0, 1, 0, 0], np.full(3, 7.0))
     # An unusable neighbour bounds nothing: with probe 1 unusable the ends have no neighbour.
     unusable = limit_gradients(coefficients, gradients, np.diag([2.0, 1.0, 1.0, 1.0]),
@@ -328,25 +329,42 @@ def test_neighbour_step_keeps_only_measured_gradients_and_are_idempotent_in_floa
     assert np.array_equal(once, twice)
 
 
-def test_limited_gradients_cut_the_overshoot_of_a_steep_field():
-    # The sphere light's field along and across the grid: ProbeVolume.sample at mid-cell points against
-    # the closed form. Raw exact gradients extrapolate 1/d^2 over a whole cell and overshoot.
-    resolution = (5, 4, 4)
-    coefficients, gradients = _sphere_field(_grid_points(resolution))
-    limited = limit_gradients(coefficients, gradients, WORLD_FROM_GRID)
+def _sphere_sampling_errors(resolution, coefficients, fields):
+    """Relative errors of ProbeVolume.sample against the closed-form sphere light at 400 points inside the
+    lattice, per gradient field in ``fields`` (None: the coefficients alone)."""
     rng = np.random.default_rng(5)
     grid = rng.uniform(0.0, np.array(resolution) - 1.0, size=(400, 3))
     points = grid @ WORLD_FROM_GRID[:3, :3].T + WORLD_FROM_GRID[:3, 3]
     truth, _ = _sphere_field(points)
-
-    def error(field, use_gradients):
+    errors = []
+    for field in fields:
+        gradients = None if field is None else np.concatenate([field, field[..., :1]], -1)
         volume = ProbeVolume(resolution, WORLD_FROM_GRID, 2, np.concatenate([coefficients, coefficients[..., :1]], -1),
-                             gradients=np.concatenate([field, field[..., :1]], -1))
-        sampled = volume.sample(points, use_gradients=use_gradients)[..., :2]
-        return np.linalg.norm(sampled - truth, axis=(1, 2)) / np.linalg.norm(truth, axis=(1, 2))
+                             gradients=gradients)
+        sampled = volume.sample(points)[..., :2]
+        errors.append(np.linalg.norm(sampled - truth, axis=(1, 2)) / np.linalg.norm(truth, axis=(1, 2)))
+    return errors
 
-    raw, capped = error(gradients, True), error(limited, True)
-    assert np.percentile(capped, 95) < 0.8 * np.percentile(raw, 95)  # the worst extrapolations are cut
+
+def test_exact_gradients_beat_the_plain_blend_on_a_steep_field():
+    # The half-step blend cancels the interpolation's second-order error (docs/gradients.md). Measured median
+    # 0.27% against 2.5% for the coefficients alone; whole steps gave 2.6%, no better than none.
+    resolution = (5, 4, 4)
+    coefficients, gradients = _sphere_field(_grid_points(resolution))
+    plain, exact = _sphere_sampling_errors(resolution, coefficients, [None, gradients])
+    assert np.median(exact) < 0.2 * np.median(plain), (np.median(exact), np.median(plain))
+    assert np.percentile(exact, 95) < 0.3 * np.percentile(plain, 95)
+
+
+def test_limited_gradients_cut_the_overshoot_of_too_steep_gradients():
+    # Gradients three times too steep, as measured next to geometry (docs/gradients.md), overshoot over a half
+    # cell; the limiter cuts the worst of it. Measured p95 18% raw, 7.2% limited.
+    resolution = (5, 4, 4)
+    coefficients, gradients = _sphere_field(_grid_points(resolution))
+    steep = 3.0 * gradients
+    raw, capped = _sphere_sampling_errors(resolution, coefficients,
+                                          [steep, limit_gradients(coefficients, steep, WORLD_FROM_GRID)])
+    assert np.percentile(capped, 95) < 0.6 * np.percentile(raw, 95), (np.percentile(capped, 95), np.percentile(raw, 95))
 
 
 @pytest.mark.parametrize("change, name", [

@@ -225,12 +225,12 @@ def test_atlas_holds_coefficients_offsets_gradients_and_visibility_in_bordered_s
     np.testing.assert_allclose(gradients[0, 0, 0, 0], np.einsum("a,akc->kc", step, volume.gradients[0, 0, 0]), rtol=1e-6)
     for i, j, k in ((0, 0, 0), (2, 3, 1), (1, 2, 0)):
         c = volume.coefficients[i, j, k].astype(np.float64)
-        g = gradients[i, j, k]
+        half = 0.5 * gradients[i, j, k]  # ProbeVolume.sample steps half the gradient inside the lattice
         for index in (0, 4, 8):
             np.testing.assert_allclose(_atlas_texel(pixels, layout, ("c", index), i, j, k), c[index], rtol=1e-6)
-            offset = c[index] - np.array([i, j, k]) @ g[:, index]  # d = c - g . u_i in grid-local units
+            offset = c[index] - np.array([i, j, k]) @ half[:, index]  # d = c - h . u_i in grid-local units
             np.testing.assert_allclose(_atlas_texel(pixels, layout, ("d", index), i, j, k), offset, rtol=1e-5, atol=1e-5)
-            np.testing.assert_allclose(_atlas_texel(pixels, layout, ("g", 2, index), i, j, k), g[2, index], rtol=1e-6)
+            np.testing.assert_allclose(_atlas_texel(pixels, layout, ("g", 2, index), i, j, k), half[2, index], rtol=1e-6)
         np.testing.assert_allclose(_atlas_texel(pixels, layout, ("vis", 1), i, j, k)[:2],
                                    volume.lamp_visibility[3:5, i, j, k], rtol=1e-6)
     # Each tile's border repeats its edge texels, so filtering up to half a texel outside stays in the tile.

@@ -57,11 +57,12 @@ def points_in_grid_box(vol, rng, count, low, high):
 
 
 def reference_sample(vol, point, use_gradients):
-    """The Taylor blend written out corner by corner for one point (independent of the vectorised code)."""
+    """The Taylor blend written out corner by corner for one point (independent of the vectorised code):
+    inside the lattice half the step from the corner to the point, beyond it the whole rest to the box face."""
     grid = vol.grid_from_world[:3, :3] @ point + vol.grid_from_world[:3, 3]
     total = 0.0
     for corner in np.ndindex(2, 2, 2):
-        weight, index = 1.0, []
+        weight, index, step = 1.0, [], []
         for axis in range(3):
             n = vol.resolution[axis]
             u = min(max(grid[axis], 0.0), n - 1.0)
@@ -69,10 +70,11 @@ def reference_sample(vol, point, use_gradients):
             t = u - i0
             index.append(min(i0 + corner[axis], n - 1))
             weight *= t if corner[axis] else 1.0 - t
+            taylor = min(max(grid[axis], -0.5), n - 0.5)
+            step.append((u - index[-1]) / 2.0 + (taylor - u))
         value = vol.coefficients[tuple(index)].astype(np.float64)
         if use_gradients:
-            taylor = np.clip(grid, -0.5, np.asarray(vol.resolution) - 0.5)
-            offset = vol.world_from_grid[:3, :3] @ (taylor - np.asarray(index, dtype=np.float64))
+            offset = vol.world_from_grid[:3, :3] @ np.array(step)
             value = value + np.einsum("a,akc->kc", offset, vol.gradients[tuple(index)].astype(np.float64))
         total = total + weight * value
     return total
@@ -200,8 +202,9 @@ def test_affine_field_is_exact_trilinearly_inside_the_lattice_and_clamped_beyond
 
 
 def test_quadratic_field_errors_have_the_closed_form_of_each_blend():
-    # f(x) = x^2 along a 2-probe axis of spacing h: at x = t h, the coefficient blend overshoots by t(1-t) h^2
-    # and the Taylor blend undershoots by the same amount.
+    # f(x) = x^2 along a 2-probe axis of spacing h. At x = t h the coefficient blend overshoots by t(1-t) h^2
+    # (a blend of whole Taylor steps would undershoot by as much); the half-step blend is exact. Beyond the
+    # last probe, at x = h + e, the whole step h^2 + 2 h e undershoots by e^2 (the first-order Taylor error).
     h = 0.8
     world_from_grid = np.diag([h, 1.0, 1.0, 1.0])
     coefficients = np.zeros((2, 1, 1, 1, 3))
@@ -213,7 +216,52 @@ def test_quadratic_field_errors_have_the_closed_form_of_each_blend():
     points = np.stack([t * h, np.zeros_like(t), np.zeros_like(t)], axis=1)
     excess = t * (1.0 - t) * h * h
     np.testing.assert_allclose(vol.sample(points, use_gradients=False)[:, 0, 0], (t * h) ** 2 + excess, atol=1e-7)
-    np.testing.assert_allclose(vol.sample(points)[:, 0, 0], (t * h) ** 2 - excess, atol=1e-7)
+    np.testing.assert_allclose(vol.sample(points)[:, 0, 0], (t * h) ** 2, atol=1e-7)
+    e = np.linspace(0.0, 0.5 * h, 6)  # up to the box face, half a cell out
+    beyond = np.stack([h + e, np.zeros_like(e), np.zeros_like(e)], axis=1)
+    np.testing.assert_allclose(vol.sample(beyond)[:, 0, 0], (h + e) ** 2 - e**2, atol=1e-7)
+
+
+def test_any_quadratic_field_is_exact_inside_the_lattice_of_a_sheared_grid(rng):
+    # sum_i w_i (c_i + g_i . (x - x_i) / 2) reproduces a + b . x + x^T Q x exactly (each x_a x_b term, mixed ones
+    # included, by the trilinear weights' exactness for functions linear per axis); a world quadratic stays
+    # one in grid coordinates under any affine map.
+    resolution = (4, 3, 5)
+    count = 4
+    base = ProbeVolume(resolution, skewed_world_from_grid(resolution), 1, np.zeros(resolution + (count, 3)))
+    constant = rng.normal(size=(count, 3))
+    linear = rng.normal(size=(3, count, 3))
+    quadratic = rng.normal(size=(3, 3, count, 3))
+    centre = base.probe_positions().mean(axis=(0, 1, 2))
+
+    def field(points):
+        d = points - centre
+        value = constant + np.einsum("...a,akc->...kc", d, linear) + np.einsum("...a,...b,abkc->...kc", d, d, quadratic)
+        slope = linear + np.einsum("...b,abkc->...akc", d, quadratic + quadratic.transpose(1, 0, 2, 3))
+        return value, slope
+
+    vol = ProbeVolume(resolution, base.world_from_grid, 1, *field(base.probe_positions()))
+    inside = points_in_grid_box(vol, rng, 400, 0.0, np.asarray(resolution) - 1.0)
+    truth = field(inside)[0]
+    np.testing.assert_allclose(vol.sample(inside), truth, atol=2e-6 * np.abs(truth).max())
+    plain_error = np.abs(vol.sample(inside, use_gradients=False) - truth).max()
+    assert plain_error > 0.05 * np.abs(truth).max()  # the coefficients alone are far from it
+
+
+def test_blend_is_continuous_where_a_point_leaves_the_lattice(rng):
+    # Along one axis at a time, across the outer probes' plane (the step turns from half to whole), the other
+    # axes anywhere in the box: the values on both sides agree to the size of the move.
+    resolution = (3, 4, 2)
+    vol = full_volume(rng, resolution, lmax=1, lamps=0)
+    last = np.asarray(resolution) - 1.0
+    for axis in range(3):
+        for plane in (0.0, last[axis]):
+            grid = rng.uniform(-0.5, last + 0.5, size=(50, 3))
+            sides = []
+            for shift in (-1e-9, 1e-9):
+                grid[:, axis] = plane + shift
+                sides.append(vol.sample(grid @ vol.world_from_grid[:3, :3].T + vol.world_from_grid[:3, 3]))
+            np.testing.assert_allclose(sides[0], sides[1], rtol=0, atol=1e-7)
 
 
 def test_vectorised_sample_matches_corner_by_corner_reference(rng):

@@ -2,17 +2,18 @@
 
 ``build_preview(volume, name)`` creates (or rebuilds in place) the node group "SH Probes Preview: <name>".
 Per shading point it computes what ``ProbeVolume.irradiance`` computes: the trilinear blend of the probes'
-first-order Taylor expansions, clamped as the volume clamps, convolved with the cosine lobe, plus every
-on-the-fly lamp times its interpolated visibility. See docs/preview.md.
+first-order Taylor expansions (half steps inside the lattice, whole ones beyond), clamped as the volume
+clamps, convolved with the cosine lobe, plus every on-the-fly lamp times its interpolated visibility. See
+docs/preview.md.
 
 Texture layout: one RGBA float32 atlas per volume, packed into the .blend. Tile column ``c`` holds one
 RGB quantity (a coefficient, a gradient component, or three lamps' visibility), tile row ``z`` one z-slice
 of nx by ny texels. Lookups stay within half a texel of the tile's outer texel centres, so bilinear
 filtering never reads a neighbouring tile; two slices are mixed in z.
 
-Gradients use sum_i w_i (c_i + g_i . (u - u_i)) = T(c - g . u_i) + u . T(g), T the trilinear filter,
-u grid coordinates (probe (i, j, k) at (i, j, k)) and g the gradient in grid units, so they cost texture
-lookups only. Bands 0 to 2 are evaluated; a volume of higher order is previewed with those bands.
+Gradients use sum_i w_i (c_i + g_i . (u_t - (u_w + u_i) / 2)) = T(c - h . u_i) + (2 u_t - u_w) . T(h), T the
+trilinear filter, u grid coordinates (probe (i, j, k) at (i, j, k)), u_w and u_t the point clamped to the
+lattice and to the box, g the gradient in grid units and h = g / 2, so they cost texture lookups only. Bands 0 to 2 are evaluated; a volume of higher order is previewed with those bands.
 
 Two inner groups per volume, "SH Probes Lookup: <name>" (one trilinear lookup) and "SH Probes
 Coefficient: <name>" (one interpolated coefficient), keep the main group small, and so fast to build.
@@ -67,7 +68,7 @@ class AtlasLayout:
     """Where each quantity sits in a volume's atlas.
 
     ``columns`` names the tile columns left to right: ``("c", k)`` coefficient k, ``("d", k)`` its
-    gradient offset c - g . u_i, ``("g", axis, k)`` its gradient along grid axis 0, 1 or 2, and
+    gradient offset c - h . u_i, ``("g", axis, k)`` h, half its gradient along grid axis 0, 1 or 2, and
     ``("vis", t)`` the visibility of lamps 3t, 3t+1, 3t+2 in R, G, B.
     """
 
@@ -132,13 +133,13 @@ def atlas_pixels(volume):
     for k in range(count):
         tiles[("c", k)] = coefficients[..., k, :]
     if layout.with_gradients:
-        gradients = grid_gradients(volume)[..., :count, :]
+        half_gradients = 0.5 * grid_gradients(volume)[..., :count, :]  # the half steps of ProbeVolume.sample
         probe_grid = np.moveaxis(np.indices(layout.resolution, dtype=np.float64), 0, -1)
-        offsets = coefficients - np.einsum("xyza,xyzakc->xyzkc", probe_grid, gradients)
+        offsets = coefficients - np.einsum("xyza,xyzakc->xyzkc", probe_grid, half_gradients)
         for k in range(count):
             tiles[("d", k)] = offsets[..., k, :]
             for axis in range(3):
-                tiles[("g", axis, k)] = gradients[..., axis, k, :]
+                tiles[("g", axis, k)] = half_gradients[..., axis, k, :]
     visibility = np.asarray(volume.lamp_visibility, dtype=np.float64)
     for name in layout.columns:
         if name[0] == "vis":
@@ -344,7 +345,7 @@ _LOOKUP_SOCKETS = _SLICE_SOCKETS + (
 )
 _COEFFICIENT_SOCKETS = _SLICE_SOCKETS + (
     ("INPUT", "Index", "NodeSocketFloat", "Coefficient index k"),
-    ("INPUT", "Taylor", "NodeSocketVector", "Grid coordinates of the Taylor point"),
+    ("INPUT", "Taylor", "NodeSocketVector", "2 u_taylor - u_weights: grid coordinates the half gradients step to"),
     ("INPUT", "Use Gradients", "NodeSocketFloat", "1: Taylor expansion, 0: plain coefficient"),
     ("OUTPUT", "Value", "NodeSocketVector", "Interpolated RGB coefficient k"),
 )
@@ -425,7 +426,7 @@ def _lookup_group(name, image, layout):
 
 
 def _coefficient_group(name, lookup, layout):
-    """Group: coefficient k at the shading point, mix(T(c_k), T(d_k) + u . T(g_k), Use Gradients).
+    """Group: coefficient k at the shading point, mix(T(c_k), T(d_k) + Taylor . T(g_k), Use Gradients).
 
     Column ``("q", k)`` of a quantity q is its column of k = 0 plus k (AtlasLayout lays them out so)."""
     tree = _group_tree(name, _COEFFICIENT_SOCKETS)
@@ -466,7 +467,7 @@ def _build_graph(tree, volume, layout, lookup, coefficient):
                             nodes.vector("SCALE", geometry["Position"], scale=unset_position))
 
     # Grid coordinates: interpolation weights clamp to the outer probes, the Taylor point to the box faces
-    # (half a cell further), exactly as ProbeVolume.sample does.
+    # (half a cell further), exactly as ProbeVolume.sample does; the half gradients step to 2 u_taylor - u_weights.
     nodes.stage = 2
     grid_from_world = volume.grid_from_world
     grid, taylor = [], []
@@ -474,7 +475,8 @@ def _build_graph(tree, volume, layout, lookup, coefficient):
         row = tuple(float(v) for v in grid_from_world[axis, :3])
         coordinate = nodes.math("ADD", nodes.vector("DOT_PRODUCT", position, row), float(grid_from_world[axis, 3]))
         grid.append(nodes.clamp(coordinate, 0.0, count - 1.0))
-        taylor.append(nodes.clamp(coordinate, -0.5, count - 0.5))
+        taylor.append(nodes.math("MULTIPLY_ADD", nodes.clamp(coordinate, -0.5, count - 0.5), 2.0,
+                                 nodes.math("MULTIPLY", grid[-1], -1.0)))
     slices = _slice_coordinates(nodes, layout, grid)
     taylor = nodes.combine(*taylor)
 
