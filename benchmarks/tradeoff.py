@@ -21,6 +21,12 @@ Outputs: out/tradeoff.csv (one row per scene and setting), out/tradeoff.png (med
 CPU time per scene, Pareto front marked, default circled, presets starred) and, printed, a markdown table
 of the presets Draft, Medium and High derived from the sweep (``PRESET_RULES``) and then baked and
 measured on every scene, plus the EEVEE comparison (benchmarks/eevee_compare.py) unless --no-eevee.
+
+``--auto TOL`` (with --quick: about 6 minutes of wall time on 2 shared cores) runs instead, per scene: Auto
+at tolerance TOL and the sweep's settings (then EXTRA_CANDIDATES, cheapest first, until one meets it), all
+scored in Auto's own measure at the probes; Auto and the cheapest setting that meets TOL are baked twice
+more for a median CPU time; it prints the ratio and writes out/auto.csv (docs/quality.md, "Auto against
+hand-picked settings").
 """
 
 import argparse
@@ -73,6 +79,23 @@ EQUAL_ERROR = 0.02
 # The time that decides: CPU seconds of the bake (every thread of this process, Cycles' included). On a
 # machine shared with other jobs wall time mostly measures the wait for a core; both are in the CSV.
 TIME = "bake_cpu_s"
+
+# --auto TOL: Auto against the cheapest hand-picked setting that meets the same tolerance (docs/quality.md,
+# "Auto against hand-picked settings"). Auto's tolerance bounds each probe's RMS irradiance error over all
+# normals relative to its mean irradiance, so that is scored at the probes themselves (valid ones clear of
+# every mesh), over the 12 icosahedron normals (a spherical 5-design: the mean and the RMS of an error up
+# to band 2 are exact), randomly turned per probe.
+AUTO_TRUTH_SAMPLES = 1024  # per pixel, 4 pixels per query: the truth noise must sit well under the tolerance
+# Finite differences give the probes the same SH as analytic gradients at 2.6-6x the time: never the cheapest.
+AUTO_SKIPPED = (("gradient_mode", "FINITE_DIFFERENCE"),)
+# Every combination, tried when no sweep setting meets the tolerance: capture resolution and samples are what
+# the sweep's settings lack most there (a small bright source needs fine captures).
+EXTRA_CANDIDATES = {"lmax": (8,), "samples": (96, 256), "capture_resolution": (16, 24)}
+# "Meets the tolerance", both net of the truth's noise: the target uses every probe (max), which is what
+# Auto's tolerance bounds; the quadratic mean over the probes is reported beside it.
+AUTO_CRITERIA = {"err_probe_bake_max": "every probe", "err_probe_bake": "RMS over probes"}
+AUTO_REPEATS = 2  # more bakes of Auto and of the cheapest setting, for a median CPU time
+AUTO_TARGET_RATIO = 1.5  # issue 5: Auto within 1.5x the time of the cheapest hand-picked setting
 
 CSV_COLUMNS = (
     "scene", "knob", "value", "resolution", "probes", "spacing_m", "lmax", "samples", "capture_resolution",
@@ -187,6 +210,58 @@ def preset_choices(rows, knobs):
     return chosen
 
 
+def icosahedron_normals():
+    """The 12 unit vertices of an icosahedron (12, 3): a spherical 5-design."""
+    phi = (1.0 + np.sqrt(5.0)) / 2.0
+    vertices = []
+    for a in (-1.0, 1.0):
+        for b in (-phi, phi):
+            vertices += [(0.0, a, b), (a, b, 0.0), (b, 0.0, a)]
+    vertices = np.array(vertices)
+    return vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
+
+
+def probe_normals(count, rng):
+    """(count, 12, 3): the icosahedron's normals turned by an independent uniform random rotation per probe."""
+    quaternions = rng.normal(size=(count, 4))
+    w, x, y, z = (quaternions / np.linalg.norm(quaternions, axis=1, keepdims=True)).T
+    rotations = np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1)], axis=1)
+    return np.einsum("nab,kb->nka", rotations, icosahedron_normals())
+
+
+def probe_rms_errors(estimate, truth):
+    """Auto's error measure per probe from (n, k, 3) RGB irradiance at k normals each: the RMS over the
+    normals of the luminance error, over the mean luminance of the truth. Returns (n,)."""
+    from sh_probes_addon.capture import LUMINANCE
+
+    estimate = np.asarray(estimate, dtype=np.float64) @ LUMINANCE
+    truth = np.asarray(truth, dtype=np.float64) @ LUMINANCE
+    return np.sqrt(np.mean((estimate - truth) ** 2, axis=1)) / np.mean(truth, axis=1)
+
+
+def pooled_rms(errors):
+    """The quadratic mean of per-probe errors: what a tolerance met by every probe bounds."""
+    return float(np.sqrt(np.mean(np.square(errors))))
+
+
+def cheapest_meeting(rows, tolerance, error_key="err_probe_bake"):
+    """The row of least TIME whose ``error_key`` is within ``tolerance``; None when none is."""
+    meeting = [row for row in rows if row[error_key] <= tolerance]
+    return min(meeting, key=lambda row: row[TIME]) if meeting else None
+
+
+def extra_candidates(default, grid=EXTRA_CANDIDATES):
+    """[(knob, value, settings)]: every combination of ``grid``'s values on ``default`` (knob 'extra')."""
+    runs = [("extra", {}, default)]
+    for knob, values in grid.items():
+        runs = [("extra", dict(value, **{knob: item}), with_knob(settings, knob, item))
+                for _, value, settings in runs for item in values]
+    return runs
+
+
 def write_csv(path, rows, columns=CSV_COLUMNS):
     """Write ``rows`` (dicts) with ``columns`` to ``path``; floats with 6 significant digits."""
     with open(path, "w", newline="") as handle:
@@ -256,7 +331,31 @@ class SceneBench:
         timing = common.Timing()
         with silenced_stdout():
             result = timing.run(bake_volume, self.scene, self.built.volume, settings)
+        self.last_report = result.report
         return result.volume, timing.wall, timing.cpu
+
+    def add_probe_truth(self, volume, samples, seed=11):
+        """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
+        12 icosahedron normals each (``probe_normals``); ``score`` then adds err_probe_rms."""
+        from sh_probes_addon.blender.truth import plane_truth
+        from sh_probes_addon.volume import PROBE_INVALID
+
+        from benchmarks import scenes
+
+        positions = volume.probe_positions().reshape(-1, 3)
+        kept = (volume.probe_state.reshape(-1) != PROBE_INVALID) & scenes.clear_of_meshes(self.scene, positions)
+        self.probe_points = positions[kept]
+        self.probe_normal_sets = probe_normals(len(self.probe_points), np.random.default_rng(seed))
+        count = self.probe_normal_sets.shape[1]
+        started = time.perf_counter()
+        with silenced_stdout():
+            truth, error = plane_truth(self.scene, np.repeat(self.probe_points, count, axis=0),
+                                       self.probe_normal_sets.reshape(-1, 3), samples=samples, with_error=True)
+        self.probe_truth_seconds = time.perf_counter() - started
+        self.probe_truth = truth.reshape(-1, count, 3)
+        # The truth's own noise in the same measure, per probe: the error floor any bake is scored with.
+        self.probe_truth_noises = probe_rms_errors(self.probe_truth + error.reshape(-1, count, 3), self.probe_truth)
+        self.probe_truth_noise = pooled_rms(self.probe_truth_noises)
 
     def score(self, knob, value, settings):
         volume, wall, cpu = self.bake(settings)
@@ -277,7 +376,19 @@ class SceneBench:
             "err_median": median, "err_p90": p90, "err_max": worst, "min_irradiance": lowest,
             "min_irradiance_rel": lowest / float(np.median(np.linalg.norm(self.truth, axis=1))),
             "is_default": knob == "default", "pareto": False, "preset": "",
+            **self._probe_score(volume),
         }
+
+    def _probe_score(self, volume):
+        if not hasattr(self, "probe_truth"):
+            return {}
+        count = self.probe_normal_sets.shape[1]
+        estimate = volume.irradiance(np.repeat(self.probe_points, count, axis=0), self.probe_normal_sets.reshape(-1, 3))
+        errors = probe_rms_errors(estimate.reshape(-1, count, 3), self.probe_truth)
+        # The truth's noise adds in quadrature to the bake's error; take it out so a tolerance is judged on the bake.
+        bake = np.sqrt(np.maximum(0.0, errors**2 - self.probe_truth_noises**2))
+        return {"err_probe_rms": pooled_rms(errors), "err_probe_max": float(errors.max()),
+                "err_probe_bake": pooled_rms(bake), "err_probe_bake_max": float(bake.max())}
 
 
 def mark_pareto(rows):
@@ -367,12 +478,107 @@ def summary_table(rows):
                                   "Pareto"], body)
 
 
+def describe(settings):
+    return (f"order {settings.lmax}, {settings.samples} spp, capture {settings.capture_resolution}, "
+            f"{settings.gradient_mode}, window {settings.window}, grid {'x'.join(map(str, settings.resolution))}")
+
+
+def run_auto(names, tolerance, values, points, truth_samples):
+    """Per scene: Auto at ``tolerance`` and the sweep's settings (then EXTRA_CANDIDATES until every
+    AUTO_CRITERIA has a setting that meets it), all scored at the probes; returns (rows, summaries), one
+    summary per scene and criterion."""
+    rows, summaries = [], []
+    candidate_values = {knob: tuple(v for v in knob_values if (knob, v) not in AUTO_SKIPPED)
+                        for knob, knob_values in values.items()}
+    for name in names:
+        bench = SceneBench(name, points, truth_samples)
+        warm_up, _, _ = bench.bake(bench.built.settings)  # untimed; Auto keeps its grid, so its probes are these
+        bench.add_probe_truth(warm_up, AUTO_TRUTH_SAMPLES)
+        print(f"{name}: truth at {len(bench.probe_points)} probes x 12 normals, {AUTO_TRUTH_SAMPLES} spp x 4 px, "
+              f"{bench.probe_truth_seconds:.1f} s, its own noise {bench.probe_truth_noise:.4f} in Auto's measure",
+              flush=True)
+        auto = bench.score("auto", tolerance, dataclasses.replace(bench.built.settings, quality="AUTO",
+                                                                  tolerance=tolerance))
+        report = bench.last_report
+        plan = report["auto"]
+        auto.update(auto_order=plan["order"]["chosen"], auto_samples=plan.get("samples", {}).get("used_max", 0),
+                    auto_gradients=plan.get("gradients", {}).get("kept"), renders=report["renders"],
+                    timings=report["timings"], probe_truth_noise=bench.probe_truth_noise)
+        rows.append(auto)
+        print(f"  auto {auto[TIME]:6.2f} s CPU  probe RMS {auto['err_probe_rms']:.4f} (bake {auto['err_probe_bake']:.4f}, "
+              f"max {auto['err_probe_bake_max']:.4f})  median {auto['err_median']:.4f}  "
+              f"order {auto['auto_order']}, {auto['auto_samples']} samples per direction, gradients "
+              f"{auto['auto_gradients']}, {auto['renders']} renders, wall timings {report['timings']}, noise "
+              f"{plan.get('samples')}, skipped {plan['skipped']}", flush=True)
+        mine = []
+        for runs in (sweep(bench.built.settings, candidate_values), extra_candidates(bench.built.settings)):
+            for knob, value, settings in runs:
+                mine.append(bench.score(knob, value, settings))
+                row = mine[-1]
+                print(f"  {knob:18s} {str(value):26s} {row[TIME]:6.2f} s CPU  probe RMS {row['err_probe_rms']:.4f} "
+                      f"(bake {row['err_probe_bake']:.4f}, max {row['err_probe_bake_max']:.4f})  "
+                      f"median {row['err_median']:.4f}", flush=True)
+                if knob == "extra" and all_met(mine, tolerance):  # the extras come roughly cheapest first
+                    break
+            if all_met(mine, tolerance):
+                break
+        rows += mine
+        cheapest = {key: cheapest_meeting(mine, tolerance, key) for key in AUTO_CRITERIA}
+        # One CPU time jitters by ~30% under load: the ratios compare medians.
+        retime([auto] + list({id(row): row for row in cheapest.values() if row is not None}.values()), bench)
+        for key, row in cheapest.items():
+            summaries.append({"scene": name, "criterion": AUTO_CRITERIA[key], "auto": auto, "cheapest": row,
+                              "ratio": auto[TIME] / row[TIME] if row else float("nan"), "error_key": key,
+                              "auto_meets": auto[key] <= tolerance})
+    return rows, summaries
+
+
+def all_met(rows, tolerance):
+    return all(cheapest_meeting(rows, tolerance, key) is not None for key in AUTO_CRITERIA)
+
+
+def retime(rows, bench, repeats=AUTO_REPEATS):
+    """Bake each row's settings ``repeats`` more times, interleaved, and set its TIME to the median CPU time."""
+    times = [[row[TIME]] for row in rows]
+    for _ in range(repeats):
+        for row, seen in zip(rows, times):
+            seen.append(bench.bake(row["settings"])[2])
+    for row, seen in zip(rows, times):
+        row[TIME], row["bake_cpu_all"] = float(np.median(seen)), seen
+
+
+def auto_table(summaries, tolerance):
+    body = []
+    for item in summaries:
+        auto, cheapest, key = item["auto"], item["cheapest"], item["error_key"]
+        body.append([
+            item["scene"], item["criterion"], f"{auto['probe_truth_noise']:.4f}",
+            f"order {auto['auto_order']}, {auto['auto_samples']} spp", f"{auto[TIME]:.2f}", f"{auto[key]:.4f}",
+            f"{auto['err_median']:.4f}", common.verdict(item["auto_meets"]),
+            describe(cheapest["settings"]) if cheapest else "none", f"{cheapest[TIME]:.2f}" if cheapest else "-",
+            f"{cheapest[key]:.4f}" if cheapest else "-", f"{cheapest['err_median']:.4f}" if cheapest else "-",
+            f"{item['ratio']:.2f}", common.verdict(item["ratio"] <= AUTO_TARGET_RATIO),
+            " ".join(f"{t:.2f}" for t in auto["bake_cpu_all"]) + " / "
+            + " ".join(f"{t:.2f}" for t in (cheapest or {}).get("bake_cpu_all", []))])
+    return common.markdown_table(
+        ["scene", "meets means", "truth noise (RMS)", "Auto chose", "Auto CPU s", "Auto error", "Auto median at points",
+         f"Auto <= {tolerance:g}", "cheapest hand-picked meeting it", "its CPU s", "its error", "its median",
+         "ratio", f"<= {AUTO_TARGET_RATIO:g}x", "CPU s of every bake: Auto / cheapest"], body)
+
+
+AUTO_CSV_COLUMNS = CSV_COLUMNS[:-3] + ("err_probe_rms", "err_probe_bake", "err_probe_max", "err_probe_bake_max",
+                                       "auto_order", "auto_samples", "renders")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer values, points and truth samples (< 5 min)")
     parser.add_argument("--no-eevee", action="store_true", help="skip the EEVEE volume-probe comparison")
     parser.add_argument("--scenes", nargs="+", default=None, help="benchmark scenes (default: all three)")
     parser.add_argument("--out", default="out", help="output folder (default: out)")
+    parser.add_argument("--auto", type=float, metavar="TOL", default=None,
+                        help="instead of the sweep: Auto at tolerance TOL against the cheapest hand-picked setting "
+                             "that meets it, scored at the probes (out/auto.csv)")
     args = parser.parse_args(argv)
     from benchmarks import scenes
 
@@ -381,6 +587,13 @@ def main(argv=None):
     points, truth_samples = (64, 512) if args.quick else (256, 2048)
     os.makedirs(args.out, exist_ok=True)
     started = time.perf_counter()
+    if args.auto is not None:
+        rows, summaries = run_auto(names, args.auto, values, points, truth_samples)
+        write_csv(os.path.join(args.out, "auto.csv"), rows, AUTO_CSV_COLUMNS)
+        print()
+        print(auto_table(summaries, args.auto))
+        print(f"\nwrote {os.path.join(args.out, 'auto.csv')}; total {time.perf_counter() - started:.0f} s")
+        return
     rows, truths = [], {}
     for name in names:
         bench = SceneBench(name, points, truth_samples)

@@ -139,6 +139,7 @@ def test_scene_builds_a_valid_benchmark(blender, name, rng):
     assert len(lower) >= 3
     inside = np.all((points[:, None] > lower - 0.05) & (points[:, None] < upper + 0.05), axis=2)
     assert not inside.any()
+    assert scenes.clear_of_meshes(scene, points).all() and not scenes.clear_of_meshes(scene, (lower + upper) / 2).any()
     kinds = sorted(obj.data.type for obj in scene.objects if obj.type == 'LIGHT')
     emitters = [obj for obj in scene.objects if obj.type == 'MESH' and any(
         node.type == 'EMISSION' for slot in obj.material_slots if slot.material
@@ -153,3 +154,49 @@ def test_random_normals_are_unit_and_spread(rng):
     normals = scenes.random_normals(4000, rng)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, rtol=1e-12)
     assert np.all(np.abs(normals.mean(axis=0)) < 0.05)  # uniform on the sphere: mean ~ 0 (sd 0.009)
+
+
+# --- Auto against hand-picked settings (--auto) ------------------------------------------------------
+
+
+def test_probe_normals_are_a_five_design(rng):
+    """Averages over the turned icosahedron equal the sphere's for every monomial up to degree 5
+    (sphere means: x^2 1/3, x^4 1/5, x^2 y^2 1/15, odd ones 0), and the rotations are proper."""
+    base = tradeoff.icosahedron_normals()
+    assert base.shape == (12, 3)
+    np.testing.assert_allclose(np.linalg.norm(base, axis=1), 1.0)
+    sets = tradeoff.probe_normals(5, rng)
+    assert sets.shape == (5, 12, 3)
+    for normals in sets:
+        x, y, z = normals.T
+        np.testing.assert_allclose([np.mean(x**2), np.mean(y**4), np.mean(x**2 * z**2)], [1 / 3, 1 / 5, 1 / 15],
+                                   atol=1e-12)
+        np.testing.assert_allclose([np.mean(x), np.mean(x * y), np.mean(x**3 * y * z), np.mean(y**5)], 0.0, atol=1e-12)
+        # A rotation of the icosahedron: the same pairwise angles as the base set.
+        np.testing.assert_allclose(np.sort((normals @ normals.T).ravel()), np.sort((base @ base.T).ravel()),
+                                   atol=1e-12)
+    assert not np.allclose(sets[0], sets[1])  # each probe turned independently
+
+
+def test_probe_rms_errors_is_autos_measure():
+    """E(n) = 1 + 0.3 n_z, estimate off by 0.06 n_x: the RMS over the sphere of 0.06 n_x is 0.06 / sqrt(3)
+    and the mean irradiance 1, which the 5-design reproduces exactly; grey light so luminance = value."""
+    normals = tradeoff.icosahedron_normals()
+    truth = np.repeat((1.0 + 0.3 * normals[:, 2])[:, None], 3, axis=1)
+    estimate = truth + 0.06 * normals[:, :1]
+    errors = tradeoff.probe_rms_errors(np.stack([estimate, 2.0 * estimate]), np.stack([truth, 2.0 * truth]))
+    np.testing.assert_allclose(errors, [0.06 / np.sqrt(3.0)] * 2, rtol=1e-12)  # scale-free
+    assert tradeoff.pooled_rms([0.03, 0.04]) == pytest.approx(np.sqrt(0.00125))
+
+
+def test_cheapest_meeting_and_extra_candidates():
+    rows = [{tradeoff.TIME: 3.0, "err_probe_bake": 0.01}, {tradeoff.TIME: 1.0, "err_probe_bake": 0.06},
+            {tradeoff.TIME: 2.0, "err_probe_bake": 0.05}]
+    assert tradeoff.cheapest_meeting(rows, 0.05) is rows[2]  # within the tolerance counts as meeting it
+    assert tradeoff.cheapest_meeting(rows, 0.02) is rows[0]
+    assert tradeoff.cheapest_meeting(rows, 0.005) is None
+    default = BakeSettings(resolution=(4, 4, 3), lmax=2, samples=32)
+    runs = tradeoff.extra_candidates(default, {"lmax": (4, 8), "samples": (96, 256)})
+    assert [value for _, value, _ in runs] == [{"lmax": 4, "samples": 96}, {"lmax": 4, "samples": 256},
+                                                {"lmax": 8, "samples": 96}, {"lmax": 8, "samples": 256}]
+    assert all((s.lmax, s.samples) == (v["lmax"], v["samples"]) and s.resolution == (4, 4, 3) for _, v, s in runs)

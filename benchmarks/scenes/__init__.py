@@ -14,7 +14,7 @@ import numpy as np
 
 from sh_probes_addon.settings import BakeSettings
 
-__all__ = ["BenchScene", "SCENES", "build", "free_points", "random_normals", "add_volume"]
+__all__ = ["BenchScene", "SCENES", "build", "clear_of_meshes", "free_points", "random_normals", "add_volume"]
 
 SCENES = ("outdoor", "room", "sphere_light")
 
@@ -62,19 +62,24 @@ def _mesh_boxes(scene):
     return np.array(lower).reshape(-1, 3), np.array(upper).reshape(-1, 3)
 
 
+def clear_of_meshes(scene, points, margin=0.05):
+    """(N,) bool: which world ``points`` (N, 3) lie at least ``margin`` metres outside every mesh's bounding box."""
+    lower, upper = _mesh_boxes(scene)
+    points = np.asarray(points, dtype=np.float64)
+    inside = np.all((points[:, None, :] > lower - margin) & (points[:, None, :] < upper + margin), axis=2)
+    return ~np.any(inside, axis=1)
+
+
 def free_points(scene, volume, count, rng, margin=0.05, inset=0.02):
     """``count`` uniform random world points (count, 3) inside ``volume``'s box shrunk by ``inset`` (a
     fraction of each half extent), each at least ``margin`` metres outside every mesh's bounding box."""
     matrix = np.asarray(volume.matrix_world, dtype=np.float64)
     size = volume.empty_display_size * (1.0 - inset)
-    lower, upper = _mesh_boxes(scene)
     found = []
     for _ in range(1000):
         local = rng.uniform(-size, size, size=(4 * count, 3))
         points = local @ matrix[:3, :3].T + matrix[:3, 3]
-        inside = np.any(np.all((points[:, None, :] > lower - margin) & (points[:, None, :] < upper + margin),
-                               axis=2), axis=1)
-        found.extend(points[~inside])
+        found.extend(points[clear_of_meshes(scene, points, margin)])
         if len(found) >= count:
             return np.array(found[:count])
     raise ValueError(f"could not place {count} free points in {volume.name!r}: the volume is nearly all solid")
