@@ -1,0 +1,22 @@
+"""The numerical core imports numpy and OpenEXR only: importing all of it loads no bpy."""
+
+import subprocess
+import sys
+
+CORE_MODULES = (
+    "sh_probes_addon.sh", "sh_probes_addon.volume", "sh_probes_addon.lamps", "sh_probes_addon.capture",
+    "sh_probes_addon.validity", "sh_probes_addon.gradients", "sh_probes_addon.chunks",
+    "sh_probes_addon.quality", "sh_probes_addon.environment", "sh_probes_addon.settings",
+    "sh_probes_addon.errors", "sh_probes_addon.cli",
+)
+
+
+def test_core_modules_do_not_import_bpy():
+    script = (
+        "import importlib, sys\n"
+        f"for name in {CORE_MODULES!r}:\n"
+        "    importlib.import_module(name)\n"
+        "print(sorted(name for name in sys.modules if name == 'bpy' or name.startswith('bpy.')))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
