@@ -81,20 +81,23 @@ def test_wheels_cover_every_platform_and_leave_numpy_out(manifest):
     assert not any("numpy" in name.lower() for name in names)
 
 
-def downloaded_wheels():
+def downloaded_wheels(manifest):
+    """The wheels in wheels/, downloading them first as `make package` does (skipped only offline)."""
+    try:
+        package.ensure_wheels(manifest)
+    except package.WheelDownloadError as error:
+        pytest.skip(f"cannot download the bundled OpenEXR wheels: {error}")
     directory = package.WHEELS_DIR
-    if not os.path.isdir(directory) or not any(name.endswith(".whl") for name in os.listdir(directory)):
-        pytest.skip("wheels/ holds no downloaded wheels yet (`make package` downloads them)")
     return sorted(name for name in os.listdir(directory) if name.endswith(".whl"))
 
 
 def test_downloaded_wheels_match_the_list(manifest):
-    assert downloaded_wheels() == sorted(package.manifest_wheel_names(manifest))
+    assert downloaded_wheels(manifest) == sorted(package.manifest_wheel_names(manifest))
 
 
 @pytest.mark.blender
 def test_bundled_extension_tool_validates_the_source(manifest, tmp_path):
-    downloaded_wheels()
+    downloaded_wheels(manifest)
     build_dir = package.assemble(str(tmp_path / "source"), package.ensure_wheels(manifest))
     assert "Success" in package.validate(build_dir)
 
@@ -102,7 +105,7 @@ def test_bundled_extension_tool_validates_the_source(manifest, tmp_path):
 @pytest.mark.blender
 def test_bundled_extension_tool_rejects_a_reason_over_the_limit(manifest, tmp_path):
     """The validator is strict enough to catch a bad manifest, so its success above means something."""
-    downloaded_wheels()
+    downloaded_wheels(manifest)
     build_dir = package.assemble(str(tmp_path / "source"), package.ensure_wheels(manifest))
     path = os.path.join(build_dir, "blender_manifest.toml")
     with open(path) as file:
