@@ -130,14 +130,9 @@ class _Renderer:
         """Settings shared by every render of the step, and the datablocks the capture needs."""
         scene, changes = self.scene, self.changes
         user_camera = scene.camera
-        changes.set(scene.render, "engine", 'CYCLES')
-        for name, value in _RENDER_CAPTURE.items():
-            changes.set(scene.render, name, value)
-        use_exr_output(changes, scene.render.image_settings)
+        use_capture_film(changes, scene)
         if len(self.view_layer.name.encode("utf-8")) > CAPTURE_LAYER_NAME_BYTES:
             changes.set(self.view_layer, "name", "sh_probes capture")  # 4.5 cuts longer EXR channel names
-        for name, value in _CYCLES_CAPTURE.items():
-            changes.set(scene.cycles, name, value)
         if scene.cycles.dicing_camera is None and user_camera is not None:
             changes.set(scene.cycles, "dicing_camera", user_camera)  # adaptive subdivision as the user renders
 
@@ -238,18 +233,11 @@ class _Renderer:
         stem = os.path.join(self.directory, f"capture_{self._renders:05d}")
         changes.set(scene.render, "filepath", stem)
         started = time.perf_counter()
-        result = bpy.ops.render.render(write_still=True, scene=scene.name, layer=self.view_layer.name)
+        passes, cycles_sync = render_capture(scene, self.view_layer, stem, "capture image")
         self.bake.timer.add("render", started)
-        files = glob.glob(glob.escape(stem) + "*.exr")
-        if 'FINISHED' not in result or len(files) != 1:
-            raise BakeError("Cycles did not write the capture image (render cancelled or failed)")
-        started = time.perf_counter()
-        passes, cycles_sync = _read_capture(files[0])
-        os.remove(files[0])
         # Cycles' own scene synchronisation counts as sync, not render.
         self.bake.timer.seconds["render"] -= cycles_sync
         self.bake.timer.seconds["sync"] += cycles_sync
-        self.bake.timer.add("render", started)
         self.bake.render_count += 1
         self.bake.rendered_rays += int(width) * int(height) * int(samples)
         return passes
@@ -322,6 +310,37 @@ class _Renderer:
             self.bake.warn("NaN or Inf capture pixels (fireflies) were repaired from the other copy or the probe's "
                            "mean; the report's non_finite_pixels counts them")
         return copies.mean(axis=0), copies[0], copies[1]
+
+
+def render_view_layer(scene):
+    """The view layer a render of ``scene`` uses: the context's when it is this scene's, else the first."""
+    context_layer = getattr(bpy.context, "view_layer", None)
+    if bpy.context.scene == scene and context_layer is not None:
+        return context_layer
+    return scene.view_layers[0]
+
+
+def use_capture_film(changes, scene):
+    """Cycles with the capture's film and render settings and EXR output, through ``changes``."""
+    changes.set(scene.render, "engine", 'CYCLES')
+    for name, value in _RENDER_CAPTURE.items():
+        changes.set(scene.render, name, value)
+    for name, value in _CYCLES_CAPTURE.items():
+        changes.set(scene.cycles, name, value)
+    use_exr_output(changes, scene.render.image_settings)
+
+
+def render_capture(scene, view_layer, stem, what):
+    """Render ``scene`` through ``view_layer`` to the EXR at ``stem`` (the render filepath, set by the
+    caller), read it and delete it: ``_read_capture``'s (passes, sync seconds). BakeError when Cycles
+    wrote no image; ``what`` names it in the message."""
+    result = bpy.ops.render.render(write_still=True, scene=scene.name, layer=view_layer.name)
+    files = glob.glob(glob.escape(stem) + "*.exr")
+    if 'FINISHED' not in result or len(files) != 1:
+        raise BakeError(f"Cycles did not write the {what} (render cancelled or failed)")
+    passes_and_sync = _read_capture(files[0])
+    os.remove(files[0])
+    return passes_and_sync
 
 
 def use_exr_output(changes, image):
@@ -423,7 +442,7 @@ class Bake:
         if not np.all(np.isfinite(self.world_from_grid)) or abs(np.linalg.det(linear)) < 1e-12 * max(
                 1e-300, np.max(np.abs(linear))) ** 3:
             raise BakeError(f"volume {obj.name!r} has zero size or scale along an axis")
-        self.view_layer = self._view_layer()
+        self.view_layer = render_view_layer(self.scene)
         self.capture_path = osl_camera.choose_capture_path(self.scene, self.requested_path)
         self.layout = _Layout(self.capture_path, settings.capture_resolution, settings.lmax)
         self.samples_per_copy = -(-settings.samples // capture.COPIES)
@@ -560,12 +579,6 @@ class Bake:
         if self.volume_object is None or not hasattr(self.volume_object, "sh_probes"):
             raise BakeError("no bake settings given and the object has no SH probe settings (register the add-on)")
         return bake_settings_from_object(self.volume_object)
-
-    def _view_layer(self):
-        context_layer = getattr(bpy.context, "view_layer", None)
-        if bpy.context.scene == self.scene and context_layer is not None:
-            return context_layer
-        return self.scene.view_layers[0]
 
     def _depsgraph(self):
         if bpy.context.scene == self.scene and getattr(bpy.context, "view_layer", None) == self.view_layer:

@@ -90,8 +90,14 @@ def capture_source(positions, resolution, copies=capture.COPIES):
         probes=probes,
         tiles=tiles,
         origin_count=3 * probes,
-        origins=", ".join(f"{value:.9g}" for value in positions.ravel()),
+        origins=osl_floats(positions),
     )
+
+
+def osl_floats(values):
+    """``values`` (any shape) as the items of an OSL float array literal: numbers only, 9 significant
+    digits (enough to round-trip the float32 OSL computes in)."""
+    return ", ".join(f"{value:.9g}" for value in np.asarray(values, dtype=np.float64).ravel())
 
 
 def compile_source(source, directory):

@@ -31,7 +31,7 @@ import numpy as np
 from .. import capture
 from ..errors import BakeError
 from . import demo_scene, osl_camera
-from .bake import _CYCLES_CAPTURE, _RENDER_CAPTURE, _read_capture, use_exr_output
+from .bake import render_capture, render_view_layer, use_capture_film
 from .scene_state import SceneChanges
 
 __all__ = ["plane_truth", "PLANE_SIZE"]
@@ -91,14 +91,11 @@ def truth_source(points, normals, pixels, size=PLANE_SIZE):
     blocks = len(points)
     columns, _rows = capture.tile_grid(blocks)
     width, height = _render_size(blocks, pixels)
-
-    def listed(values):
-        return ", ".join(f"{value:.9g}" for value in np.asarray(values, dtype=np.float64).ravel())
-
     return _TEMPLATE.format(
         pixels=int(pixels), columns=columns, blocks=blocks, width=width, height=height, count=3 * blocks,
-        origins=listed(points + RAY_OFFSET * size * normals),
-        across=listed(SPREAD * size * u), upward=listed(SPREAD * size * v), towards=listed(-normals),
+        origins=osl_camera.osl_floats(points + RAY_OFFSET * size * normals),
+        across=osl_camera.osl_floats(SPREAD * size * u), upward=osl_camera.osl_floats(SPREAD * size * v),
+        towards=osl_camera.osl_floats(-normals),
     )
 
 
@@ -122,7 +119,7 @@ def plane_truth(scene, points, normals, samples=1024, pixels=2, size=PLANE_SIZE,
         raise BakeError("a standard error needs at least 2 x 2 pixels per point")
     if not hasattr(scene, "cycles"):
         raise BakeError("the Cycles add-on is not enabled, and the plane truth renders with Cycles")
-    view_layer = view_layer or _view_layer(scene)
+    view_layer = view_layer or render_view_layer(scene)
     if view_layer.material_override is not None:
         raise BakeError("the plane truth needs the view layer's material override off (it would repaint the planes)")
     if len(points) == 0:
@@ -149,9 +146,9 @@ def plane_truth(scene, points, normals, samples=1024, pixels=2, size=PLANE_SIZE,
             render_size = _render_size(len(chosen), pixels)
             changes.set(scene.render, "resolution_x", render_size[0])
             changes.set(scene.render, "resolution_y", render_size[1])
-            stem = f"truth_{layer:04d}"
-            changes.set(scene.render, "filepath", os.path.join(directory, stem))
-            image = _render(scene, view_layer, directory, stem)
+            stem = os.path.join(directory, f"truth_{layer:04d}")
+            changes.set(scene.render, "filepath", stem)
+            image = _render(scene, view_layer, stem)
             width, height = capture.image_size(len(chosen), pixels)
             blocks[chosen] = capture.split_tiles(image[:height, :width], pixels, len(chosen))
     except (RuntimeError, ValueError, TypeError, OSError) as error:
@@ -213,13 +210,6 @@ def _checked(points, normals):
     return points, normals / length
 
 
-def _view_layer(scene):
-    context_layer = getattr(bpy.context, "view_layer", None)
-    if bpy.context.scene == scene and context_layer is not None:
-        return context_layer
-    return scene.view_layers[0]
-
-
 def _white_material(changes):
     """Albedo 1 Lambertian (a Diffuse BSDF at its default roughness 0)."""
     return changes.adopt("materials", demo_scene._diffuse("sh_probes truth white", (1.0, 1.0, 1.0)))
@@ -242,31 +232,21 @@ def _add_planes(scene, changes, points, normals, size, material):
 
 
 def _configure(scene, changes, samples, seed):
-    render, cycles = scene.render, scene.cycles
-    changes.set(render, "engine", 'CYCLES')
+    cycles = scene.cycles
+    use_capture_film(changes, scene)
     if osl_camera.choose_capture_path(scene) != 'TILED':
         changes.set(cycles, "device", 'CPU')  # this GPU back end cannot run OSL cameras
-    for name, value in _RENDER_CAPTURE.items():
-        changes.set(render, name, value)
-    changes.set(render, "film_transparent", True)  # alpha 1 proves a ray hit its plane
-    for name, value in _CYCLES_CAPTURE.items():
-        changes.set(cycles, name, value)
+    changes.set(scene.render, "film_transparent", True)  # alpha 1 proves a ray hit its plane
     for name in ("max_bounces", "diffuse_bounces"):
         changes.set(cycles, name, getattr(cycles, name) + 1)
     changes.set(cycles, "sample_clamp_direct", 0.0)
     changes.set(cycles, "sample_clamp_indirect", 0.0)
     changes.set(cycles, "samples", samples)
     changes.set(cycles, "seed", int(seed))
-    use_exr_output(changes, render.image_settings)
 
 
-def _render(scene, view_layer, directory, stem):
-    result = bpy.ops.render.render(write_still=True, scene=scene.name, layer=view_layer.name)
-    files = [name for name in os.listdir(directory) if name.startswith(stem) and name.endswith(".exr")]
-    if 'FINISHED' not in result or len(files) != 1:
-        raise BakeError("Cycles did not write the plane truth image (render cancelled or failed)")
-    passes, _sync = _read_capture(os.path.join(directory, files[0]))
-    image = passes["combined"]
+def _render(scene, view_layer, stem):
+    image = render_capture(scene, view_layer, stem, "plane truth image")[0]["combined"]
     if image.ndim != 3 or image.shape[2] != 4:
         raise BakeError(f"the plane truth image has shape {image.shape}, expected RGBA")
     return image
