@@ -27,7 +27,9 @@ from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from .. import sh
 from ..errors import SHProbesError
+from ..sh.filtering import _fibonacci_sphere
 from . import props
+from .operators import poll_object_mode
 
 __all__ = [
     "PREVIEW_PREFIX",
@@ -299,18 +301,11 @@ def basis_weights(lmax):
     construction; entries below 1e-12 (rounding of an exact zero) are dropped.
     """
     count = sh.coeff_count(lmax)
-    directions = _fibonacci_directions(4 * count)
+    directions = _fibonacci_sphere(4 * count)
     design = np.stack([_polynomial_values(directions, p) for p in _BASIS_POLYNOMIALS[:count]], axis=1)
     weights = np.linalg.lstsq(design, sh.evaluate(directions, lmax), rcond=None)[0].T
     weights[np.abs(weights) < 1e-12] = 0.0
     return weights
-
-
-def _fibonacci_directions(count):
-    z = 1.0 - (2.0 * np.arange(count) + 1.0) / count
-    phi = np.arange(count) * (math.pi * (3.0 - math.sqrt(5.0)))
-    radius = np.sqrt(1.0 - z * z)
-    return np.stack([radius * np.cos(phi), radius * np.sin(phi), z], axis=-1)
 
 
 def preview_name(volume_object_name):
@@ -797,8 +792,7 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != "OBJECT":
-            cls.poll_message_set("Switch to Object Mode")
+        if not poll_object_mode(cls, context):
             return False
         volume_object = _volume_object(context, "")
         if volume_object is None:
@@ -841,8 +835,7 @@ class SH_PROBES_OT_remove_preview(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != "OBJECT":
-            cls.poll_message_set("Switch to Object Mode")
+        if not poll_object_mode(cls, context):
             return False
         if not any(has_preview(obj) for obj in context.selected_objects):
             cls.poll_message_set("No selected object shows a probe preview")

@@ -25,8 +25,6 @@ _DEFAULTS = BakeSettings()
 UI_EXCLUDED_SETTINGS = ("chunk",)
 UI_MAX_LMAX = 8
 
-PROBE_STATE_INVALID = 3  # ProbeVolume.probe_state: 0 valid, 1 relocated, 2 dilated, 3 invalid
-
 
 def tag_view3d_redraw(_self=None, context=None):
     """Redraw the 3D viewports, whose probe display depends on the scene settings."""
@@ -285,13 +283,15 @@ def store_volume(obj, volume, bake_time=None):
 
     ``bake_time`` in seconds; None takes ``volume.metadata['timings']['total']`` when present.
     """
+    from ..volume import PROBE_INVALID
+
     props = obj.sh_probes
     props.baked_data = base64.b64encode(volume.to_bytes()).decode("ascii")
     if bake_time is None:
         bake_time = volume.metadata.get("timings", {}).get("total", 0.0)
     props.bake_time = float(bake_time)
     props.probe_count = int(np.prod(volume.resolution))
-    props.invalid_probes = int(np.count_nonzero(volume.probe_state == PROBE_STATE_INVALID))
+    props.invalid_probes = int(np.count_nonzero(volume.probe_state == PROBE_INVALID))
     props.mean_noise = float(np.mean(volume.noise)) if volume.noise is not None else 0.0
 
 

@@ -76,7 +76,8 @@ def run(args):
     _render_settings(scene, options["width"], options["height"])
     pixels = _visible_points(bpy, scene, room.preview_objects)
     _progress(started, f"ray-cast {pixels.hit.size} pixel centres")
-    reference_material = _white_material(bpy)
+    # White diffuse: what the preview material shows to every non-camera ray.
+    reference_material = demo_scene._diffuse("Demo reference white", (1.0, 1.0, 1.0))
     for obj in room.preview_objects:
         obj.material_slots[0].material = reference_material
     half = options["reference_samples"] // 2
@@ -166,19 +167,6 @@ def _render(bpy, scene, directory, label, samples, seed, started):
     return rgba
 
 
-def _white_material(bpy):
-    """The reference's material: white diffuse, what the preview material shows to every non-camera ray."""
-    material = bpy.data.materials.new("Demo reference white")
-    if material.node_tree is None:
-        material.use_nodes = True
-    tree = material.node_tree
-    tree.nodes.clear()
-    shader = tree.nodes.new("ShaderNodeBsdfDiffuse")
-    shader.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-    tree.links.new(shader.outputs[0], tree.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
-    return material
-
-
 class _Pixels:
     """What each pixel centre of the camera sees, as (H, W) masks and arrays over ``hit``.
 
@@ -246,10 +234,10 @@ def _relative_error(image, reference):
 def _node_group_error(volume, pixels, previews):
     """Largest relative difference between the rendered preview and ``volume.irradiance() / pi`` over the
     flat-shaded pixels, with and without gradients; None when the view has none."""
-    inside = (pixels.flat & pixels.full)[pixels.hit]
+    selected = pixels.flat & pixels.full
+    inside = selected[pixels.hit]
     if not inside.any():
         return None
-    selected = pixels.flat & pixels.full
     worst = 0.0
     for use_gradients, image in previews.items():
         truth = volume.irradiance(pixels.points[inside], pixels.normals[inside], use_gradients=use_gradients) / math.pi
