@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 from sh_probes_addon import capture, sh  # noqa: E402
 from sh_probes_addon.blender import demo_scene, osl_camera  # noqa: E402
 from sh_probes_addon.blender.bake import (  # noqa: E402
-    _CYCLES_CAPTURE, _RENDER_CAPTURE, _read_capture, Bake, bake_volume, use_exr_output,
+    _read_capture, Bake, bake_volume, use_capture_film,
 )
 from sh_probes_addon.blender.scene_state import SceneChanges  # noqa: E402
 from sh_probes_addon.volume import local_from_grid  # noqa: E402
@@ -56,12 +56,7 @@ TARGET_OVER_SINGLE = 1.15
 def capture_film(changes, scene, directory, stem, side, samples):
     """The capture's Cycles, film and EXR output settings through ``changes``, a ``side`` x ``side``
     image at ``samples`` written to ``directory``/``stem``."""
-    changes.set(scene.render, "engine", 'CYCLES')
-    for name, value in _RENDER_CAPTURE.items():
-        changes.set(scene.render, name, value)
-    for name, value in _CYCLES_CAPTURE.items():
-        changes.set(scene.cycles, name, value)
-    use_exr_output(changes, scene.render.image_settings)
+    use_capture_film(changes, scene)
     changes.set(scene.render, "filepath", os.path.join(directory, stem))
     changes.set(scene.render, "resolution_x", side)
     changes.set(scene.render, "resolution_y", side)

@@ -28,9 +28,8 @@ import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from sh_probes_addon import distributed  # noqa: E402
+import common  # noqa: E402  (puts the repository on sys.path)
+from sh_probes_addon import chunks, distributed  # noqa: E402
 from sh_probes_addon.volume import ProbeVolume  # noqa: E402
 
 SCENE_SCRIPT = """
@@ -63,7 +62,7 @@ bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-1])
 
 
 def _cli(*argv):
-    result = subprocess.run([sys.executable, "-m", "sh_probes_addon", *argv], cwd=ROOT, capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "sh_probes_addon", *argv], cwd=common.ROOT, capture_output=True, text=True)
     if result.returncode != 0:
         sys.exit(f"{' '.join(argv[:2])} failed:\n{result.stderr[-2000:]}")
 
@@ -122,7 +121,7 @@ def main():
     with open(report_path, encoding="utf-8") as stream:
         single_rss = json.load(stream)["memory"]["peak_rss_mb"]
     probes = options.resolution[0] * options.resolution[1] * options.resolution[2]
-    render_chunks = -(-probes // options.probes_per_render)
+    render_chunks = chunks.render_chunk_count(options.resolution, options.probes_per_render)
 
     rows = [("single process, no Dask", 1, 1, single_seconds, single_cpu, None, single_rss, None, True)]
     cluster_start = {}
@@ -151,13 +150,13 @@ def main():
         print(f"load average (1 min) {load_before:.1f} before, {os.getloadavg()[0]:.1f} after: "
               "other processes shared these cores")
     print()
-    print("| run | workers | chunks | wall (s) | speed-up | bake CPU (s) | CPU overhead / chunk (s) | merge (s) "
-          "| bake RSS / worker (MiB) | worker RSS (MiB) | bit-identical |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, workers, chunk_count, wall, cpu, merge, bake_rss, worker_rss, identical in rows:
-        print(f"| {name} | {workers} | {chunk_count} | {wall:.2f} | {single_seconds / wall:.2f} | {cpu:.2f} "
-              f"| {(cpu - single_cpu) / chunk_count:.2f} | {_cell(merge, 3)} | {_cell(bake_rss, 0)} "
-              f"| {_cell(worker_rss, 0)} | {'yes' if identical else 'NO'} |")
+    print(common.markdown_table(
+        ["run", "workers", "chunks", "wall (s)", "speed-up", "bake CPU (s)", "CPU overhead / chunk (s)", "merge (s)",
+         "bake RSS / worker (MiB)", "worker RSS (MiB)", "bit-identical"],
+        [(name, workers, chunk_count, f"{wall:.2f}", f"{single_seconds / wall:.2f}", f"{cpu:.2f}",
+          f"{(cpu - single_cpu) / chunk_count:.2f}", _cell(merge, 3), _cell(bake_rss, 0), _cell(worker_rss, 0),
+          "yes" if identical else "NO")
+         for name, workers, chunk_count, wall, cpu, merge, bake_rss, worker_rss, identical in rows]))
     shutil.rmtree(directory)
     if not all(row[-1] for row in rows):
         sys.exit("a distributed bake differs from the single-process bake")

@@ -19,7 +19,7 @@ from . import validity
 from .errors import BakeError
 from .gradients import neighbour_limited_gradients
 from .settings import BakeSettings
-from .volume import ProbeVolume
+from .volume import _resolution
 
 __all__ = [
     "PARTITION",
@@ -42,13 +42,6 @@ _PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state"
 
 # Metadata keys that describe a part rather than the bake; a merged volume drops them.
 _PART_KEYS = ("chunk", "probes")
-
-
-def _resolution(resolution):
-    values = tuple(resolution)
-    if len(values) != 3 or any(isinstance(n, bool) or int(n) != n or n < 1 for n in values):
-        raise ValueError(f"resolution must be three integers >= 1, got {resolution!r}")
-    return tuple(int(n) for n in values)
 
 
 def _positive_int(name, value):
@@ -139,25 +132,6 @@ def _from_probe_rows(field, rows, shape):
     return rows.reshape(shape)
 
 
-def _rebuilt(volume, **changes):
-    fields = dict(
-        resolution=volume.resolution,
-        world_from_grid=volume.world_from_grid,
-        lmax=volume.lmax,
-        coefficients=volume.coefficients,
-        gradients=volume.gradients,
-        backface_fraction=volume.backface_fraction,
-        probe_state=volume.probe_state,
-        noise=volume.noise,
-        lamps=volume.lamps,
-        lamp_visibility=volume.lamp_visibility,
-        settings=volume.settings,
-        metadata=volume.metadata,
-    )
-    fields.update(changes)
-    return ProbeVolume(**fields)
-
-
 def apply_neighbour_steps(volume):
     """Run the steps that read neighbouring probes on a complete grid; returns a new ProbeVolume.
 
@@ -174,7 +148,7 @@ def apply_neighbour_steps(volume):
     gradients = volume.gradients
     if gradients is not None:
         gradients = neighbour_limited_gradients(coefficients, gradients, volume.world_from_grid, probe_state)
-    return _rebuilt(volume, coefficients=coefficients, gradients=gradients, probe_state=probe_state)
+    return volume.replace(coefficients=coefficients, gradients=gradients, probe_state=probe_state)
 
 
 def _part_chunk(volume, name):
@@ -284,6 +258,6 @@ def merge(parts, names=None):
     settings = dict(first.settings, chunk=[0, 1])
     metadata = {key: value for key, value in first.metadata.items() if key not in _PART_KEYS}
     metadata["merged_from"] = {"chunk_count": count, "partition": PARTITION, "probes_per_render": chunk_of[0][2]}
-    merged = _rebuilt(first, settings=settings, metadata=metadata, **fields)
+    merged = first.replace(settings=settings, metadata=metadata, **fields)
     return apply_neighbour_steps(merged)
 

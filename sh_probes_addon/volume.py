@@ -17,6 +17,7 @@ structure itself before OpenEXR decodes anything, so malformed files raise Probe
 the C++ library.
 """
 
+import inspect
 import io
 import json
 import math
@@ -184,6 +185,12 @@ class ProbeVolume:
         self.lamp_visibility = _fraction_field("lamp_visibility", lamp_visibility, (len(self.lamps),) + grid, 1.0)
         self.settings = _json_object("settings", settings)
         self.metadata = _json_object("metadata", metadata)
+
+    def replace(self, **changes):
+        """A new ProbeVolume with this one's constructor fields, ``changes`` taking their place; it is
+        checked as any new volume is."""
+        names = list(inspect.signature(ProbeVolume.__init__).parameters)[1:]
+        return ProbeVolume(**{name: getattr(self, name) for name in names} | changes)
 
     def __repr__(self):
         return (
