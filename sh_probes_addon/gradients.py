@@ -3,7 +3,8 @@
 ``analytic_gradient`` differentiates one capture using its per-direction hit distance (and surface
 normal); ``finite_difference_gradient`` combines two shifted captures; ``neighbour_limited_gradients``
 (the bake's neighbour step) keeps them from extrapolating across geometry, with ``limit_gradients``.
-Derivation, assumptions, the grazing clamp and the limiter: docs/gradients.md. Gradients follow docs/conventions.md: shape (3, K, C),
+Derivation, assumptions, the grazing clamp and the limiter: docs/gradients.md. Gradients follow
+docs/conventions.md: shape (3, K, C),
 ``grad[a, k, c] = d coeff[k, c] / d x_a`` in radiance per metre.
 """
 

@@ -435,12 +435,14 @@ class AutoPlan:
             return coefficients, gradients
         kind, width = settings.window.lower(), settings.window_width or None
         l, _ = sh.degree_order(order)
-        windowed = np.empty_like(coefficients)
-        factors = np.empty((len(coefficients), len(l)))
-        for number, probe in enumerate(coefficients):
-            strength = sh.min_ringing_strength(probe, "irradiance") if kind == "min_ringing" else None
-            factors[number] = sh.window_factors(order, kind, width, strength)[l]
-            windowed[number] = probe * factors[number][:, None]
+        if kind == "min_ringing":  # the strength is solved per probe
+            factors = np.empty((len(coefficients), len(l)))
+            for number, probe in enumerate(coefficients):
+                strength = sh.min_ringing_strength(probe, "irradiance")
+                factors[number] = sh.window_factors(order, kind, strength=strength)[l]
+        else:
+            factors = np.broadcast_to(sh.window_factors(order, kind, width)[l], (len(coefficients), len(l)))
+        windowed = coefficients * factors[:, :, None]
         worst = int(np.argmin(factors[:, -1])) if len(factors) else 0
         cost = window_cost(coefficients[worst], windowed[worst])
         self.report["window"] = {"kind": settings.window, **{k: float(v) for k, v in cost.items()}}
