@@ -29,9 +29,10 @@ from mathutils.bvhtree import BVHTree
 from ..lamps import Lamp, resolve_mode
 from .scene_state import SceneChanges, ViewLayerHide
 
-__all__ = ["collect_lamps", "lamp_visibility", "Occluders", "render_evaluation"]
+__all__ = ["collect_lamps", "lamp_visibility", "Occluders", "render_evaluation", "render_collections",
+           "instance_renders", "GEOMETRY_TYPES"]
 
-_GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
+GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
 # Triangles merged into one world-space BVH (its Python build lists cost ~250 bytes per triangle, briefly).
 _MERGE_BUDGET = 1_000_000
 # Shadow rays start this far along their direction and stop this far short of the lamp (metres),
@@ -43,7 +44,7 @@ _RAY_OFFSET_RELATIVE = 1e-6
 # Visibility of objects for the render -------------------------------------------------------------------
 
 
-def _render_collections(scene):
+def render_collections(scene):
     """Pointers of the collections whose objects render: reachable from the scene's collection through
     collections without ``hide_render``."""
     visible, stack = set(), [scene.collection]
@@ -61,7 +62,7 @@ def _object_renders(obj, collections):
     return any(collection.as_pointer() in collections for collection in original.users_collection)
 
 
-def _instance_renders(depsgraph, instance, collections):
+def instance_renders(depsgraph, instance, collections):
     """Whether an object instance of the depsgraph appears in the render. A render depsgraph has already
     dropped everything hidden; a viewport one still holds ``hide_render`` objects, so check those."""
     if depsgraph.mode == "RENDER":
@@ -199,12 +200,12 @@ def collect_lamps(depsgraph, lamp_mode="AUTO", notes=None):
     list, receives one sentence per lamp skipped or approximated.
     """
     notes = notes if notes is not None else []
-    collections = _render_collections(depsgraph.scene)
+    collections = render_collections(depsgraph.scene)
     lamps, instance_counts = [], {}
     with render_evaluation(depsgraph):
         for instance in depsgraph.object_instances:
             obj = instance.object
-            if obj.type != "LIGHT" or not _instance_renders(depsgraph, instance, collections):
+            if obj.type != "LIGHT" or not instance_renders(depsgraph, instance, collections):
                 continue
             light = obj.data
             name = obj.name
@@ -245,15 +246,15 @@ class Occluders:
     """
 
     def __init__(self, scene, depsgraph, merge_budget=_MERGE_BUDGET):
-        collections = _render_collections(scene)
+        collections = render_collections(scene)
         shapes, trees, pieces, merged = {}, {}, [], 0
         self.instances = []  # (tree, local_from_world (4, 4), box_min (3,), box_max (3,))
         with render_evaluation(depsgraph):
             for instance in depsgraph.object_instances:
                 obj = instance.object
-                if obj.type not in _GEOMETRY_TYPES or not obj.visible_shadow:
+                if obj.type not in GEOMETRY_TYPES or not obj.visible_shadow:
                     continue
-                if not _instance_renders(depsgraph, instance, collections):
+                if not instance_renders(depsgraph, instance, collections):
                     continue
                 key = (obj.name, obj.data.as_pointer() if obj.data is not None else 0)
                 if key not in shapes:

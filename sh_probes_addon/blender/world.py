@@ -70,7 +70,8 @@ def _constant_input(world, socket, what):
 
 
 def _socket(node, identifier):
-    """An input socket by identifier (a Mix node's inputs share their names across data types)."""
+    """An input socket by identifier, disabled ones included (lookup by name skips those, and a Mix node's
+    inputs share their names across data types)."""
     return next(socket for socket in node.inputs if socket.identifier == identifier)
 
 
@@ -164,12 +165,11 @@ def _read_environment(world, node):
     lookup = np.eye(3)
     vector_node, vector_output = _source(node.inputs["Vector"])
     while vector_node is not None and vector_node.bl_idname == "ShaderNodeMapping":
-        if vector_node.mute:
-            vector_node, vector_output = _source(vector_node.inputs["Vector"])
-            continue
-        values = {name: _constant_input(world, vector_node.inputs[name], f"the {name} of Mapping '{vector_node.name}'")
-                  for name in ("Location", "Rotation", "Scale")}
-        lookup = environment.mapping_matrix(vector_node.vector_type, **{k.lower(): v for k, v in values.items()}) @ lookup
+        if not vector_node.mute:  # a muted Mapping passes its Vector through
+            values = {name.lower(): _constant_input(world, _socket(vector_node, name),
+                                                    f"the {name} of Mapping '{vector_node.name}'")
+                      for name in ("Location", "Rotation", "Scale")}
+            lookup = lookup @ environment.mapping_matrix(vector_node.vector_type, **values)  # walking upstream
         vector_node, vector_output = _source(vector_node.inputs["Vector"])
     if vector_node is not None and not (
         vector_node.bl_idname == "ShaderNodeTexCoord" and vector_output.identifier == "Generated"
@@ -277,17 +277,18 @@ def world_volume(source, lmax, world=None, path="", location=(0.0, 0.0, 0.0), si
 
 # Object types that can occlude, reflect or scatter light: any of them in the render means a probe's
 # light is not distant only. Lamps' own geometry types plus hair curves, point clouds and volumes.
-_SCENE_GEOMETRY_TYPES = frozenset(lamp_glue._GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
+_SCENE_GEOMETRY_TYPES = frozenset(lamp_glue.GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
 
 
 def distant_world(scene, depsgraph, lmax):
     """(coefficients (K, 3), reason) when the render holds no geometry, so probes see only the world and
     unshadowed lamps and need no render; (None, reason) otherwise. ``reason`` is a sentence for the report."""
-    collections = lamp_glue._render_collections(scene)
-    for instance in depsgraph.object_instances:
-        obj = instance.object
-        if obj.type in _SCENE_GEOMETRY_TYPES and lamp_glue._instance_renders(depsgraph, instance, collections):
-            return None, f"the render holds geometry ('{obj.name}'), which occludes and reflects light"
+    collections = lamp_glue.render_collections(scene)
+    with lamp_glue.render_evaluation(depsgraph):  # what renders, viewport-hidden objects included
+        for instance in depsgraph.object_instances:
+            obj = instance.object
+            if obj.type in _SCENE_GEOMETRY_TYPES and lamp_glue.instance_renders(depsgraph, instance, collections):
+                return None, f"the render holds geometry ('{obj.name}'), which occludes and reflects light"
     try:
         light = read_world(scene.world)
     except SHProbesError as error:
