@@ -12,7 +12,7 @@ from sh_probes_addon.settings import BakeSettings
 
 BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 if BENCHMARKS not in sys.path:
-    sys.path.insert(0, BENCHMARKS)
+    sys.path.append(BENCHMARKS)  # last, so the tests' own `scenes` module still wins for other test files
 
 import tradeoff  # noqa: E402
 
