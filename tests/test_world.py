@@ -345,22 +345,16 @@ def test_operator_adds_a_one_probe_volume(addon):
     np.testing.assert_allclose(volume.irradiance([[5.0, 5.0, 5.0]], [[0.0, 1.0, 0.0]]), [[math.pi * 0.25] * 3], rtol=1e-6)
 
 
-@pytest.mark.render
-def test_orientation_matches_a_cycles_panorama(blender, tmp_path):
-    """Cycles renders the world through an equirect panorama camera (+X at the centre, Z up): projecting
-    that render must give what project_world computes from the node tree, with no render."""
-    from sh_probes_addon.blender import world as world_module
-
-    truth = known_coefficients(lmax=2)
+def panorama_coefficients(blender, path, lmax=2):
+    """The scene's world rendered by Cycles through an equirect panorama camera (+X at the centre,
+    Z up), 64 x 32 at 4 samples, projected to SH."""
     scene = blender.context.scene
-    scene.world = environment_world(blender, make_image(blender, equirect_of(truth, 64, 128)),
-                                    rotation=ROTATION, strength=2.0, multiply=(1.0, 0.5, 0.25))
     scene.render.engine = "CYCLES"
     scene.cycles.samples = 4
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 64, 32, 100
     scene.render.filter_size = 0.01
     scene.render.image_settings.file_format = "OPEN_EXR"
-    scene.render.filepath = str(tmp_path / "panorama.exr")
+    scene.render.filepath = str(path)
     camera_data = blender.data.cameras.new("Panorama")
     camera_data.type = "PANO"
     camera_data.panorama_type = "EQUIRECTANGULAR"
@@ -371,7 +365,20 @@ def test_orientation_matches_a_cycles_panorama(blender, tmp_path):
     blender.ops.render.render(write_still=True)
     rendered = OpenEXR.File(scene.render.filepath).channels()["RGBA"].pixels[..., :3].astype(np.float64)
     assert rendered.max() > 0.5, "the panorama rendered black"
-    from_render = sh.project_equirect(rendered, 2)
+    return sh.project_equirect(rendered, lmax)
+
+
+@pytest.mark.render
+def test_orientation_matches_a_cycles_panorama(blender, tmp_path):
+    """Cycles renders the world through an equirect panorama camera (+X at the centre, Z up): projecting
+    that render must give what project_world computes from the node tree, with no render."""
+    from sh_probes_addon.blender import world as world_module
+
+    truth = known_coefficients(lmax=2)
+    scene = blender.context.scene
+    scene.world = environment_world(blender, make_image(blender, equirect_of(truth, 64, 128)),
+                                    rotation=ROTATION, strength=2.0, multiply=(1.0, 0.5, 0.25))
+    from_render = panorama_coefficients(blender, tmp_path / "panorama.exr")
     computed = world_module.read_world(scene.world).coefficients(2)
     # Measured: L00 within 7e-4, bands 1-2 within 1.3% of their largest entry (the 64 x 32 render's
     # quadrature and 4-sample jitter).
@@ -380,3 +387,41 @@ def test_orientation_matches_a_cycles_panorama(blender, tmp_path):
     np.testing.assert_allclose(computed[1:], from_render[1:], atol=3e-2 * directional)
     wrong_way = sh.rotate(truth, environment.euler_xyz_matrix(ROTATION)) * [2.0, 1.0, 0.5]
     assert np.abs(wrong_way[1:] - from_render[1:]).max() > 0.5 * directional  # the check tells the frames apart
+
+
+@pytest.mark.render
+def test_chained_point_and_vector_mappings_compose_like_cycles(blender, tmp_path):
+    """Texture <- POINT Mapping <- VECTOR Mapping <- Generated: the nearer Mapping applies last, and a
+    Vector-type Mapping (its Location socket disabled) is read, as Cycles renders it."""
+    from sh_probes_addon.blender import world as world_module
+
+    truth = known_coefficients(lmax=2)
+    world = blender.data.worlds.new("Chained mappings")
+    use_world_nodes(blender, world)
+    tree = world.node_tree
+    texture = tree.nodes.new("ShaderNodeTexEnvironment")
+    texture.image = make_image(blender, equirect_of(truth, 64, 128))
+    near = tree.nodes.new("ShaderNodeMapping")
+    near.inputs["Rotation"].default_value = (0.0, 0.0, 1.2)
+    far = tree.nodes.new("ShaderNodeMapping")
+    far.vector_type = "VECTOR"
+    far.inputs["Rotation"].default_value = (1.0, 0.0, 0.0)
+    coordinates = tree.nodes.new("ShaderNodeTexCoord")
+    tree.links.new(texture.outputs["Color"], tree.nodes["Background"].inputs["Color"])
+    tree.links.new(near.outputs[0], texture.inputs["Vector"])
+    tree.links.new(far.outputs[0], near.inputs["Vector"])
+    tree.links.new(coordinates.outputs["Generated"], far.inputs["Vector"])
+    blender.context.scene.world = world
+
+    from_render = panorama_coefficients(blender, tmp_path / "chained.exr")
+    computed = world_module.read_world(world).coefficients(2)
+    # Measured: L00 within 1.2e-3, bands 1-2 within 2.4% of their largest entry; the reversed
+    # composition is off by about 1.07 of it.
+    np.testing.assert_allclose(computed[0], from_render[0], rtol=3e-3)
+    directional = np.abs(from_render[1:]).max()
+    np.testing.assert_allclose(computed[1:], from_render[1:], atol=3e-2 * directional)
+    near_matrix = environment.mapping_matrix("POINT", (0.0, 0.0, 0.0), (0.0, 0.0, 1.2), (1.0, 1.0, 1.0))
+    far_matrix = environment.mapping_matrix("VECTOR", (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    reversed_order = environment.project_environment(2, image=equirect_of(truth, 64, 128),
+                                                     lookup_from_world=far_matrix @ near_matrix)
+    assert np.abs(reversed_order[1:] - from_render[1:]).max() > 0.5 * directional  # the check tells the orders apart
