@@ -6,7 +6,8 @@ probes is what the SH gradients must carry; a point lamp would be evaluated exac
 
 import bpy
 
-from sh_probes_addon.blender.demo_scene import _diffuse, _emission, _node_tree, _slab, _sphere
+from sh_probes_addon.blender.compat import node_tree
+from sh_probes_addon.blender.demo_scene import _diffuse, _emission, _slab, _sphere
 from sh_probes_addon.settings import BakeSettings
 
 from . import BenchScene, add_volume
@@ -20,7 +21,7 @@ def build(scene):
     collection = bpy.data.collections.new("Sphere Light")
     scene.collection.children.link(collection)
     world = bpy.data.worlds.new("Sphere Light Dim Sky")
-    background = next(node for node in _node_tree(world).nodes if node.type == 'BACKGROUND')
+    background = next(node for node in node_tree(world).nodes if node.type == 'BACKGROUND')
     background.inputs["Color"].default_value = (0.05, 0.06, 0.08, 1.0)
     scene.world = world
 

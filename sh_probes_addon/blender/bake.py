@@ -22,6 +22,7 @@ import numpy as np
 import OpenEXR
 
 from .. import capture, chunks, quality, sh, validity
+from .compat import node_tree
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..gradients import analytic_gradient, finite_difference_gradient
 from ..volume import ProbeVolume, local_from_grid
@@ -178,7 +179,7 @@ class _Renderer:
 
     def _make_survey_world(self):
         world = self.changes.adopt("worlds", bpy.data.worlds.new("sh_probes survey"))
-        _ensure_nodes(world)
+        node_tree(world)
         world.cycles.sampling_method = 'NONE'
         background = next(node for node in world.node_tree.nodes if node.type == 'BACKGROUND')
         background.inputs["Color"].default_value = (0.0, 0.0, capture.SURVEY_MISS_BLUE, 1.0)
@@ -188,7 +189,7 @@ class _Renderer:
     def _make_survey_material(self):
         """Emission of (ray length, back-facing, 1) on every surface: the geometry pass's encoding."""
         material = self.changes.adopt("materials", bpy.data.materials.new("sh_probes survey"))
-        _ensure_nodes(material)
+        node_tree(material)
         nodes, links = material.node_tree.nodes, material.node_tree.links
         nodes.clear()
         output = nodes.new("ShaderNodeOutputMaterial")
@@ -795,12 +796,6 @@ def bake_volume(scene, volume_object, settings=None, progress=None, capture_path
     except Exception as error:
         bake.cancel()
         raise BakeError(f"bake failed: {type(error).__name__}: {error}") from error
-
-
-def _ensure_nodes(datablock):
-    """Give a new world or material its node tree (Blender 5.0 always has one; 4.5 needs use_nodes)."""
-    if datablock.node_tree is None:
-        datablock.use_nodes = True
 
 
 def _peak_rss_mb():

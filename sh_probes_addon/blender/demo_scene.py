@@ -18,6 +18,7 @@ import bpy
 import mathutils
 
 from ..settings import BakeSettings
+from .compat import node_tree
 
 __all__ = ["Room", "ROOM_LOWER", "ROOM_UPPER", "WINDOW", "build_room"]
 
@@ -97,17 +98,10 @@ def build_room(scene, resolution=(6, 5, 4), samples=32, capture_resolution=12, l
 # --- Helpers -----------------------------------------------------------------------------------------
 
 
-def _node_tree(datablock):
-    """The node tree of a new world or material (5.0 always has one; 4.5 needs use_nodes)."""
-    if datablock.node_tree is None:
-        datablock.use_nodes = True
-    return datablock.node_tree
-
-
 def _sky(scene):
     """A sky world: a blue zenith fading to a pale horizon, and a dim ground below it."""
     world = bpy.data.worlds.new("Demo Sky")
-    tree = _node_tree(world)
+    tree = node_tree(world)
     nodes, links = tree.nodes, tree.links
     background = next(node for node in nodes if node.type == 'BACKGROUND')
     coordinates = nodes.new("ShaderNodeTexCoord")
@@ -143,7 +137,7 @@ def _material(name, color, shader_type, **inputs):
     """A material of one ``shader_type`` node, its Color ``color`` and its other ``inputs`` set by name."""
     material = bpy.data.materials.new(name)
     material.diffuse_color = tuple(color) + (1.0,)
-    tree = _node_tree(material)
+    tree = node_tree(material)
     tree.nodes.clear()
     shader = tree.nodes.new(shader_type)
     shader.inputs["Color"].default_value = tuple(color) + (1.0,)

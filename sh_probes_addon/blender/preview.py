@@ -29,6 +29,7 @@ from .. import sh
 from ..errors import SHProbesError
 from ..sh.filtering import _fibonacci_sphere
 from . import props
+from .compat import node_tree
 from .operators import poll_object_mode
 
 __all__ = [
@@ -665,8 +666,7 @@ def preview_material(volume_object_name, tree, use_gradients=True, exposure=0.0)
     other ray a white diffuse surface, so the previewed objects still bounce light and cast shadows."""
     name = preview_name(volume_object_name)
     material = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    if material.node_tree is None:
-        material.use_nodes = True  # Blender 4.5; 5.0 materials always have a tree
+    node_tree(material)
     material.diffuse_color = (1.0, 1.0, 1.0, 1.0)
     nodes = _Nodes(material.node_tree)
     material.node_tree.nodes.clear()
