@@ -14,8 +14,9 @@ it in closed form. Every lamp is a uniform-radiance shape seen from the query po
   exact for every normal that sees the whole cap; one-sided, emitting towards the lamp's -Z.
   ``spread`` is taken as 180 degrees.
 
-``exact_irradiance`` evaluates the direct irradiance without SH truncation (and, for area lamps,
-from the true polygon rather than the cap), for tests and calibration. docs/lamps.md derives the
+``direct_irradiance`` evaluates a lamp's model without SH truncation: what an on-the-fly lamp adds at a
+query point. ``exact_irradiance`` does the same from an area lamp's true polygon rather than its cap,
+for tests and calibration. docs/lamps.md derives the
 units and the approximations.
 """
 
@@ -254,15 +255,6 @@ class Lamp:
         scale = self._colour_scale()
         return unit[:, :, None] * scale, gradient[..., None] * scale
 
-    def irradiance(self, points, normals, lmax):
-        """Unshadowed irradiance (N, 3) at ``points`` (N, 3) for ``normals`` (N, 3) through the lamp's SH
-        up to band ``lmax`` (``sh.irradiance``): a white Lambertian surface shows irradiance / pi."""
-        points = _points(points)
-        normals = unit_vectors("normals", normals)
-        if normals.shape != points.shape:
-            raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
-        return sh.irradiance(self.sh(points, lmax), normals)
-
     def _colour_scale(self):
         return self.strength * self.emitter_scale()
 
@@ -377,13 +369,27 @@ class Lamp:
         polygon (Lambert's formula after clipping it to the normal's hemisphere; disk and ellipse as
         1024-gons). SPOT uses the cone factor of the direction to its centre, like ``sh``.
         """
+        return self._unshadowed_irradiance(points, normals, self._area_exact_unit_irradiance)
+
+    def direct_irradiance(self, points, normals):
+        """Unshadowed direct irradiance (N, 3) as ``ProbeVolume.irradiance`` adds an on-the-fly lamp: the
+        lamp's model at infinite SH order, so no band truncation (at order 2 a small source is off by up to
+        8% in front of it and lights surfaces facing away).
+
+        As ``exact_irradiance``, except AREA lamps: the unit-radiance cap about the emitter's vector
+        irradiance V with pi sin^2(tau) = |V|, exact for every normal that sees the whole emitter (E = n . V)
+        and evaluated for all points at once (``exact_irradiance`` clips the polygon point by point).
+        """
+        return self._unshadowed_irradiance(points, normals, self._area_cap_unit_irradiance)
+
+    def _unshadowed_irradiance(self, points, normals, area_unit_irradiance):
         points = _points(points)
         normals = unit_vectors("normals", normals)
         if normals.shape != points.shape:
             raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
-        return self._exact_unit_irradiance(points, normals)[:, None] * self._colour_scale()
+        return self._unit_irradiance(points, normals, area_unit_irradiance)[:, None] * self._colour_scale()
 
-    def _exact_unit_irradiance(self, points, normals):
+    def _unit_irradiance(self, points, normals, area_unit_irradiance):
         if self.kind == "SUN":
             incident = -self.emission_direction
             cosine = normals @ incident
@@ -391,7 +397,7 @@ class Lamp:
                 return np.maximum(cosine, 0.0)
             return _cap_irradiance(cosine, np.full(len(points), 0.5 * self.angle))
         if self.kind == "AREA":
-            return self._area_exact_unit_irradiance(points, normals)
+            return area_unit_irradiance(points, normals)
         offset = self.position - points
         distance = np.linalg.norm(offset, axis=-1)
         cosine = np.einsum("na,na->n", normals, offset) / np.maximum(distance, 1e-300)
@@ -406,6 +412,21 @@ class Lamp:
         if self.kind == "SPOT":
             value = value * self._spot_factor(points)[0]
         return value
+
+    def _area_cap_unit_irradiance(self, points, normals):
+        out = np.zeros(len(points))
+        if self.emitter_area() == 0.0:
+            return out
+        polygon = self.emitter_polygon()
+        lit = np.flatnonzero(self._area_lit(points))
+        for start in range(0, len(lit), _AREA_CHUNK):
+            rows = lit[start:start + _AREA_CHUNK]
+            vector, _ = _vector_irradiance(polygon, points[rows], jacobian=False)
+            length = np.linalg.norm(vector, axis=-1)
+            axis = vector / np.maximum(length, 1e-300)[:, None]
+            tau = np.arcsin(np.sqrt(np.clip(length / np.pi, 0.0, 1.0)))
+            out[rows] = _cap_irradiance(np.einsum("na,na->n", normals[rows], axis), tau)
+        return out
 
     def _area_exact_unit_irradiance(self, points, normals):
         out = np.zeros(len(points))

@@ -141,7 +141,7 @@ class ProbeVolume:
     backface_fraction float32 (nx, ny, nz) in [0, 1], default 0
     probe_state       uint8 (nx, ny, nz): PROBE_VALID, _RELOCATED, _DILATED or _INVALID, default valid
     noise             float32 (nx, ny, nz) >= 0, relative standard error of L00; default 0 (not estimated)
-    lamps             on-the-fly lamps (objects with ``irradiance(points, normals, lmax)`` and ``to_dict()``)
+    lamps             on-the-fly lamps (objects with ``direct_irradiance(points, normals)`` and ``to_dict()``)
     lamp_visibility   float32 (n_lamps, nx, ny, nz) in [0, 1], default 1
     settings, metadata  JSON-able dicts (BakeSettings.to_dict(); Blender version, scene, timings, ...)
 
@@ -180,8 +180,8 @@ class ProbeVolume:
             raise ValueError("noise must be >= 0")
         self.lamps = list(lamps)
         for number, lamp in enumerate(self.lamps):
-            if not (callable(getattr(lamp, "irradiance", None)) and callable(getattr(lamp, "to_dict", None))):
-                raise ValueError(f"lamps[{number}] must provide irradiance() and to_dict()")
+            if not (callable(getattr(lamp, "direct_irradiance", None)) and callable(getattr(lamp, "to_dict", None))):
+                raise ValueError(f"lamps[{number}] must provide direct_irradiance() and to_dict()")
         self.lamp_visibility = _fraction_field("lamp_visibility", lamp_visibility, (len(self.lamps),) + grid, 1.0)
         self.settings = _json_object("settings", settings)
         self.metadata = _json_object("metadata", metadata)
@@ -234,7 +234,8 @@ class ProbeVolume:
 
         E is the integral of L cos over the hemisphere (a white Lambertian surface shows E / pi): the baked
         SH through ``sh.irradiance``, plus, when ``include_lamps``, every on-the-fly lamp's irradiance at the
-        point itself times its trilinearly interpolated visibility. Normals need not be unit length.
+        point itself (``Lamp.direct_irradiance``: in closed form, not truncated to the volume's order) times
+        its trilinearly interpolated visibility. Normals need not be unit length.
         """
         points = _points("points", points)
         normals = unit_vectors("normals", normals)
@@ -249,7 +250,7 @@ class ProbeVolume:
             if lamps:
                 visibility = self._interpolate(self.lamp_visibility, grid)
                 for lamp, seen in zip(lamps, visibility):
-                    lit = lamp.irradiance(flat_points[part], flat_normals[part], self.lmax)
+                    lit = lamp.direct_irradiance(flat_points[part], flat_normals[part])
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
         return result.reshape(points.shape)
 

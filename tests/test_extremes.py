@@ -210,7 +210,7 @@ def test_sphere_lamp_irradiance_is_continuous_outside_and_exact_inside():
     np.testing.assert_allclose(outside[0], math.pi * radiance, rtol=1e-4)  # a full hemisphere facing up
     far = np.array([[0.0, 0.0, -1e6 * radius]])
     np.testing.assert_allclose(sphere.exact_irradiance(far, up), point.exact_irradiance(far, up), rtol=1e-9)
-    np.testing.assert_allclose(sphere.irradiance(far, up, 2), point.irradiance(far, up, 2), rtol=1e-9)
+    np.testing.assert_allclose(sphere.sh(far, 2), point.sh(far, 2), rtol=1e-9)
 
 
 # Finite-difference step --------------------------------------------------------------------------------

@@ -81,6 +81,11 @@ def spot_attenuation_reference(lamp, towards_point):
     return x * x * (3 - 2 * x)
 
 
+def sh_irradiance(lamp, points, normals, lmax):
+    """The lamp's irradiance through its SH truncated to band ``lmax``."""
+    return sh.irradiance(lamp.sh(points, lmax), normals)
+
+
 LMAX = 4
 
 
@@ -269,7 +274,49 @@ def test_area_sh_irradiance_is_exact_where_the_normal_sees_the_whole_lamp(lamp):
     centre = lamp.position - point[0]
     normal = (centre / np.linalg.norm(centre))[None]
     exact = lamp.exact_irradiance(point, normal)[0, 0]
-    assert abs(lamp.irradiance(point, normal, 12)[0, 0] - exact) < 5e-3 * exact
+    assert abs(sh_irradiance(lamp, point, normal, 12)[0, 0] - exact) < 5e-3 * exact
+
+
+@pytest.mark.parametrize("lamp", AREA_LAMPS, ids=lambda lamp: lamp.shape)
+def test_area_direct_irradiance_is_exact_where_the_normal_sees_the_whole_lamp(lamp):
+    """The on-the-fly model (a unit cap with the emitter's vector irradiance) is n . V wherever the whole
+    emitter is above the horizon; measured across the horizon it stays within 6.1% of the peak."""
+    point = np.array([[0.1, -0.1, 0.0]])
+    centre = lamp.position - point[0]
+    towards = (centre / np.linalg.norm(centre))[None]
+    exact = lamp.exact_irradiance(point, towards)[0, 0]
+    rtol = 1e-12 if lamp.shape in ("SQUARE", "RECTANGLE") else 1e-6  # round shapes: 64-gon against 1024-gon
+    assert abs(lamp.direct_irradiance(point, towards)[0, 0] - exact) <= rtol * exact
+    normals = np.random.default_rng(2).normal(size=(300, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points = np.repeat(point, len(normals), axis=0)
+    direct, exact = lamp.direct_irradiance(points, normals)[:, 0], lamp.exact_irradiance(points, normals)[:, 0]
+    assert np.abs(direct - exact).max() <= 0.065 * exact.max()
+    assert np.all(direct >= 0.0) and np.all(direct[normals @ towards[0] < -0.9] == 0.0)
+
+
+DIRECT_LAMPS = [
+    Lamp("SUN", power=2.0, angle=math.radians(20.0)),
+    Lamp("POINT", power=50.0, radius=0.3, matrix_world=translation(0, 0, 1.0)),
+    Lamp("POINT", power=50.0, radius=0.3, soft_falloff=False, matrix_world=translation(0, 0, 0.8)),
+    Lamp("SPOT", power=50.0, radius=0.2, spot_size=math.radians(70.0), spot_blend=0.4,
+         matrix_world=translation(0.2, 0, 1.0)),
+]
+
+
+@pytest.mark.parametrize("lamp", DIRECT_LAMPS, ids=lambda lamp: lamp.kind)
+def test_direct_irradiance_is_the_limit_of_the_truncated_sh(lamp):
+    """Snyder's closed form against the zonal SH series: the series converges to it band by band
+    (measured max error over the peak: 5-6% at order 2, 4e-5 to 8e-5 at order 48)."""
+    normals = np.random.default_rng(1).normal(size=(400, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points = np.zeros((len(normals), 3))
+    direct = lamp.direct_irradiance(points, normals)[:, 0]
+    peak = direct.max()
+    errors = [np.abs(sh_irradiance(lamp, points, normals, lmax)[:, 0] - direct).max() / peak for lmax in (2, 8, 16, 48)]
+    assert errors[0] > 0.04  # order 2 truncation is what the closed form removes
+    assert errors == sorted(errors, reverse=True) and errors[-1] < 1.5e-4
+    np.testing.assert_array_equal(direct, lamp.exact_irradiance(points, normals)[:, 0])
 
 
 def test_point_irradiance_is_power_over_four_pi_d_squared():
@@ -334,15 +381,15 @@ def test_irradiance_lights_the_side_facing_the_lamp(axis, sign):
     matrix[:3, 0], matrix[:3, 1], matrix[:3, 2] = x, y, z
     sun = Lamp("SUN", power=3.0, angle=math.radians(1.0), matrix_world=matrix)
     point = np.zeros((1, 3))
-    facing = sun.irradiance(point, towards[None], 2)[0, 0]
-    away = sun.irradiance(point, -towards[None], 2)[0, 0]
-    side = sun.irradiance(point, x[None], 2)[0, 0]
+    facing = sh_irradiance(sun, point, towards[None], 2)[0, 0]
+    away = sh_irradiance(sun, point, -towards[None], 2)[0, 0]
+    side = sh_irradiance(sun, point, x[None], 2)[0, 0]
     # L2 irradiance of a Dirac: sum_l A_l (2l+1)/(4 pi) P_l(cos) = 17/16 facing, 1/16 away, 3/32 side-on.
     assert abs(facing - 3.0 * 17 / 16) < 1e-3 and abs(away - 3.0 / 16) < 1e-3 and abs(side - 3.0 * 3 / 32) < 1e-3
     lamp = Lamp("POINT", power=100.0, radius=0.1, matrix_world=translation(*(2.0 * towards)))
     assert lamp.exact_irradiance(point, towards[None])[0, 0] > 0.0
     assert lamp.exact_irradiance(point, -towards[None])[0, 0] == 0.0
-    assert lamp.irradiance(point, towards[None], 2)[0, 0] > 10 * abs(lamp.irradiance(point, -towards[None], 2)[0, 0])
+    assert sh_irradiance(lamp, point, towards[None], 2)[0, 0] > 10 * abs(sh_irradiance(lamp, point, -towards[None], 2)[0, 0])
 
 
 def test_sun_shining_down_lights_upward_normals():
@@ -350,8 +397,8 @@ def test_sun_shining_down_lights_upward_normals():
     up, down = np.array([[0, 0, 1.0]]), np.array([[0, 0, -1.0]])
     assert sun.exact_irradiance(np.zeros((1, 3)), up)[0, 0] == 1.0
     assert sun.exact_irradiance(np.zeros((1, 3)), down)[0, 0] == 0.0
-    assert sun.irradiance(np.zeros((1, 3)), up, 8)[0, 0] > 0.9
-    assert abs(sun.irradiance(np.zeros((1, 3)), down, 8)[0, 0]) < 0.05
+    assert sh_irradiance(sun, np.zeros((1, 3)), up, 8)[0, 0] > 0.9
+    assert abs(sh_irradiance(sun, np.zeros((1, 3)), down, 8)[0, 0]) < 0.05
 
 
 def test_colour_power_and_exposure_scale_linearly():
@@ -399,7 +446,7 @@ def test_invalid_points_raise_value_error():
     with pytest.raises(ValueError, match="points"):
         lamp.sh(np.zeros(3), 2)
     with pytest.raises(ValueError, match="normals"):
-        lamp.irradiance(np.zeros((2, 3)), np.zeros((2, 3)), 2)
+        lamp.direct_irradiance(np.zeros((2, 3)), np.zeros((2, 3)))
 
 
 @pytest.mark.parametrize("lamp", GRADIENT_LAMPS, ids=lambda lamp: f"{lamp.kind}-{lamp.shape}")

@@ -188,7 +188,7 @@ class PlainLamp:
     def __init__(self, name):
         self.name = name
 
-    def irradiance(self, points, normals, lmax):
+    def direct_irradiance(self, points, normals):
         return np.zeros((len(points), 3))
 
     def to_dict(self):

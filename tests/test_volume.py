@@ -89,8 +89,8 @@ class FakeLamp:
         self.name, self.scale = name, tuple(scale)
         self.calls = []
 
-    def irradiance(self, points, normals, lmax):
-        self.calls.append((np.array(points), lmax))
+    def direct_irradiance(self, points, normals):
+        self.calls.append(np.array(points))
         return (2.0 + points[:, :1]) * np.asarray(self.scale)
 
     def to_dict(self):
@@ -427,8 +427,7 @@ def test_on_the_fly_lamps_add_visibility_weighted_irradiance(rng):
     seen = np.clip(x, 0.0, 1.0)
     expected = np.pi + seen[:, None] * (2.0 + x[:, None]) * [1.0, 2.0, 3.0]
     np.testing.assert_allclose(vol.irradiance(points, normals), expected, rtol=1e-6)
-    np.testing.assert_array_equal(lamp.calls[-1][0], points)  # the lamp sees the query points, unclamped
-    assert lamp.calls[-1][1] == 1
+    np.testing.assert_array_equal(lamp.calls[-1], points)  # the lamp sees the query points, unclamped
     np.testing.assert_allclose(vol.irradiance(points, normals, include_lamps=False), np.pi, rtol=1e-6)
 
 
@@ -449,7 +448,7 @@ def test_real_lamp_survives_the_file_and_adds_its_irradiance(rng, tmp_path):
     points = np.array([[-0.5, 0.0, 0.0], [0.0, 0.1, 0.2], [0.5, -0.3, 0.4]])
     normals = np.tile([0.0, 0.0, 1.0], (3, 1))
     direct = loaded.irradiance(points, normals) - loaded.irradiance(points, normals, include_lamps=False)
-    expected = np.array([0.25, 0.5, 0.75])[:, None] * lamp.irradiance(points, normals, 2)
+    expected = np.array([0.25, 0.5, 0.75])[:, None] * lamp.exact_irradiance(points, normals)
     np.testing.assert_allclose(direct, expected, rtol=1e-9)
     assert np.all(expected > 0.0)
 

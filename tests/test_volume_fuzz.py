@@ -29,7 +29,7 @@ class StrictFakeLamp:
     def __init__(self, name, power):
         self.name, self.power = name, power
 
-    def irradiance(self, points, normals, lmax):
+    def direct_irradiance(self, points, normals):
         return np.full((len(points), 3), self.power)
 
     def to_dict(self):

@@ -493,7 +493,7 @@ def _build_graph(tree, volume, layout, lookup, coefficient):
         if number % 3 == 0:
             visibility = nodes.separate(nodes.group(lookup, Column=float(layout.column(("vis", number // 3))),
                                                     After=irradiance, **slices)["Value"])
-        lit = _lamp_irradiance(nodes, lamp, nodes.after(irradiance, position), normal, lmax, weights)
+        lit = _lamp_irradiance(nodes, lamp, nodes.after(irradiance, position), normal)
         irradiance = nodes.vector("ADD", irradiance, nodes.vector("SCALE", lit, scale=visibility[number % 3]))
 
     nodes.stage = 14
@@ -550,82 +550,61 @@ def _irradiance_weights(nodes, normal, lmax):
     return weights
 
 
-def _lamp_irradiance(nodes, lamp, position, normal, lmax, weights):
+def _lamp_irradiance(nodes, lamp, position, normal):
     """Socket: the unshadowed irradiance of an on-the-fly ``lamp`` (a lamps.Lamp) at the shading point,
-    through its SH up to band ``lmax``, exactly as ``Lamp.irradiance`` computes it.
-
-    Every lamp is a uniform cap (or a Dirac) about the direction ``a`` towards it. A cap of half angle tau
-    and unit radiance has E(n) = sum_l (2l+1)/2 A_l I_l P_l(a . n) with I_l = integral of P_l from cos tau
-    to 1 (I_0 = 1 - cos tau, I_1 = sin^2 tau / 2, I_2 = sin^2 tau cos tau / 2); a Dirac of unit intensity
-    has E(n) = sum_l (2l+1)/(4 pi) A_l P_l(a . n). Both are written with sin^2 tau, which has no cancellation.
-    """
+    in closed form exactly as ``Lamp.direct_irradiance`` computes it: a uniform cap (or a Dirac) about the
+    direction towards the lamp, cut by the normal's horizon."""
     colour = tuple(float(v) for v in lamp.strength * lamp.emitter_scale())
     if lamp.kind == "SUN":
-        # The same SH everywhere: evaluate it once here, exactly, and reuse the basis weights.
-        constant = lamp.sh(np.zeros((1, 3)), lmax)[0]
-        return nodes.weighted_sum((weight, tuple(float(v) for v in row)) for weight, row in zip(weights, constant))
-    if lamp.kind == "AREA":
+        incident = tuple(float(v) for v in -lamp.emission_direction)
+        cosine = nodes.vector("DOT_PRODUCT", normal, incident)
+        if lamp.angle == 0.0:
+            unit = nodes.math("MAXIMUM", cosine, 0.0)
+        else:
+            unit = _cap_irradiance(nodes, cosine, math.sin(0.5 * lamp.angle) ** 2)
+    elif lamp.kind == "AREA":
         axis, sin_sq = _area_cap(nodes, lamp, position)
-        unit = _cap_irradiance(nodes, axis, normal, sin_sq, lmax)
+        unit = _cap_irradiance(nodes, nodes.vector("DOT_PRODUCT", axis, normal), sin_sq)
         lit = nodes.math("GREATER_THAN", nodes.vector("DOT_PRODUCT", nodes.vector("SUBTRACT", position, tuple(lamp.position)),
                                                       tuple(lamp.emission_direction)), 0.0)
         unit = nodes.math("MULTIPLY", unit, lit)
     else:
         offset = nodes.vector("SUBTRACT", tuple(lamp.position), position)
         distance_sq = nodes.vector("DOT_PRODUCT", offset, offset)
-        axis = nodes.vector("NORMALIZE", offset)
+        cosine = nodes.vector("DOT_PRODUCT", nodes.vector("NORMALIZE", offset), normal)
         radius_sq = lamp.radius**2
-        if lamp.radius == 0.0:
-            unit = nodes.math("DIVIDE", _dirac_irradiance(nodes, axis, normal, lmax), distance_sq)  # 1/d^2 intensity
+        if lamp.radius == 0.0:  # a Dirac of intensity falling as 1/d^2
+            unit = nodes.math("DIVIDE", nodes.math("MAXIMUM", cosine, 0.0), distance_sq)
         elif lamp.soft_falloff:  # a disc facing the point: tan tau = r / d
-            sin_sq = nodes.math("DIVIDE", radius_sq, nodes.math("ADD", distance_sq, radius_sq))
-            unit = _cap_irradiance(nodes, axis, normal, sin_sq, lmax)
+            unit = _cap_irradiance(nodes, cosine, nodes.math("DIVIDE", radius_sq, nodes.math("ADD", distance_sq, radius_sq)))
         else:  # a sphere: sin tau = r / d outside; inside, light from every direction (E = pi)
             outside = nodes.math("GREATER_THAN", distance_sq, radius_sq)
-            sin_sq = nodes.math("MULTIPLY", outside, nodes.math("MINIMUM", nodes.math("DIVIDE", radius_sq, distance_sq), 1.0))
-            unit = _cap_irradiance(nodes, axis, normal, sin_sq, lmax, outside)
+            sin_sq = nodes.math("MINIMUM", nodes.math("DIVIDE", radius_sq, distance_sq), 1.0)
+            unit = nodes.math("MULTIPLY_ADD", outside, nodes.math("SUBTRACT", _cap_irradiance(nodes, cosine, sin_sq), math.pi),
+                              math.pi)
         if lamp.kind == "SPOT":
             unit = nodes.math("MULTIPLY", unit, _spot_attenuation(nodes, lamp, position))
     return nodes.vector("SCALE", colour, scale=unit)
 
 
-def _zonal_sum(nodes, axis, normal, lmax, band_factors, constant):
-    """constant * factor_0 + sum_{l >= 1} band_factors[l] * factor_l * P_l(axis . normal), lmax <= 2,
-    where factor_l = (2l+1)/2 A_l; ``band_factors[0]`` is unused (the constant carries band 0)."""
-    lobe = sh.cosine_lobe(lmax)
-    factors = [(2 * l + 1) / 2.0 * lobe[l] for l in range(lmax + 1)]
-    total = nodes.math("MULTIPLY", constant, factors[0])
-    if lmax == 0:
-        return total
-    cosine = nodes.vector("DOT_PRODUCT", axis, normal)
-    legendre = [None, cosine]
-    if lmax >= 2:
-        legendre.append(nodes.math("MULTIPLY_ADD", nodes.math("MULTIPLY", cosine, cosine), 1.5, -0.5))
-    for l in range(1, lmax + 1):
-        term = legendre[l] if band_factors[l] is None else nodes.math("MULTIPLY", legendre[l], band_factors[l])
-        total = nodes.math("MULTIPLY_ADD", term, float(factors[l]), total)
-    return total
-
-
-def _dirac_irradiance(nodes, axis, normal, lmax):
-    """Irradiance of a unit-intensity Dirac towards ``axis``: I_l = 1 / (2 pi) for every band."""
-    half_over_pi = 1.0 / (2.0 * math.pi)
-    return _zonal_sum(nodes, axis, normal, lmax, [None] + [half_over_pi] * lmax, half_over_pi)
-
-
-def _cap_irradiance(nodes, axis, normal, sin_sq, lmax, outside=None):
-    """Irradiance of a unit-radiance cap with sin^2(tau) ``sin_sq`` (tau <= pi/2) about ``axis``.
-
-    ``outside`` (a 0/1 socket) switches to the full sphere where it is 0: cos tau = -1, I_0 = 2."""
-    cos_tau = nodes.math("SQRT", nodes.math("SUBTRACT", 1.0, sin_sq))
-    one_minus_cos = nodes.math("DIVIDE", sin_sq, nodes.math("ADD", 1.0, cos_tau))
-    if outside is not None:
-        inside = nodes.math("SUBTRACT", 1.0, outside)
-        cos_tau = nodes.math("MULTIPLY_ADD", inside, -2.0, cos_tau)  # sqrt(1 - 0) - 2 = -1
-        one_minus_cos = nodes.math("MULTIPLY_ADD", inside, 2.0, one_minus_cos)
-    half_sin_sq = nodes.math("MULTIPLY", sin_sq, 0.5)
-    integrals = [one_minus_cos, half_sin_sq, nodes.math("MULTIPLY", half_sin_sq, cos_tau) if lmax >= 2 else None]
-    return _zonal_sum(nodes, axis, normal, lmax, integrals, one_minus_cos)
+def _cap_irradiance(nodes, cosine, sin_sq):
+    """Irradiance of a unit-radiance cap with sin^2(tau) ``sin_sq`` whose axis makes ``cosine`` with the
+    normal, the part below the horizon removed: Snyder's closed form, as ``lamps._cap_irradiance``.
+    Divisors are floored so every branch stays finite in float32 (the branches are mixed by 0/1 factors)."""
+    sin_tau = nodes.math("SQRT", sin_sq)
+    cot_tau = nodes.math("DIVIDE", nodes.math("SQRT", nodes.math("SUBTRACT", 1.0, sin_sq)), nodes.math("MAXIMUM", sin_tau, 1e-12))
+    sine = nodes.math("SQRT", nodes.math("MAXIMUM", nodes.math("MULTIPLY_ADD", cosine, nodes.math("MULTIPLY", cosine, -1.0), 1.0), 0.0))
+    y = nodes.clamp(nodes.math("DIVIDE", nodes.math("MULTIPLY", cot_tau, nodes.math("MULTIPLY", cosine, -1.0)),
+                               nodes.math("MAXIMUM", sine, 1e-12)), -1.0, 1.0)
+    root = nodes.math("MULTIPLY", sine, nodes.math("SQRT", nodes.math("MAXIMUM", nodes.math("MULTIPLY_ADD", y, nodes.math("MULTIPLY", y, -1.0), 1.0), 0.0)))
+    partial = nodes.math("MULTIPLY_ADD",
+                         nodes.math("SUBTRACT", nodes.math("MULTIPLY", cosine, nodes.math("ARCCOSINE", y)), nodes.math("MULTIPLY", cot_tau, root)),
+                         sin_sq, nodes.math("ARCTAN2", root, cot_tau))
+    full = nodes.math("MULTIPLY", nodes.math("MULTIPLY", sin_sq, cosine), math.pi)
+    above = nodes.math("GREATER_THAN", cosine, sin_tau)  # the whole cap above the horizon
+    crossing = nodes.math("MULTIPLY", nodes.math("SUBTRACT", 1.0, above),
+                          nodes.math("GREATER_THAN", cosine, nodes.math("MULTIPLY", sin_tau, -1.0)))
+    return nodes.math("ADD", nodes.math("MULTIPLY", above, full), nodes.math("MULTIPLY", crossing, partial))
 
 
 def _spot_attenuation(nodes, lamp, position):
