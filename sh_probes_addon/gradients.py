@@ -68,12 +68,19 @@ def analytic_gradient(directions, solid_angles, radiance, distances, normals, lm
         cosine = np.maximum(-n_dot_w, grazing_cosine)
         solid_angle_term = solid_angle_term + (n - n_dot_w[..., None] * w) / cosine[..., None]
 
+    # Both parts as batched matrix products over the samples P (einsum here does not reach BLAS, and
+    # an order-16 bake spent most of its projection time in it); shapes stay (..., P, K) or smaller
+    # per probe, since a shared tile layout's basis is not copied per probe.
     basis = evaluate(w, lmax)  # (..., P, K)
     surface_gradient = evaluate_gradient(w, lmax)  # (..., P, K, 3)
-    direction_part = -np.einsum("...pka,...pc->...akc", surface_gradient, weighted_radiance, optimize=True)
-    solid_angle_part = np.einsum("...pk,...pa,...pc->...akc", basis, solid_angle_term, weighted_radiance,
-                                 optimize=True)
-    return direction_part + solid_angle_part
+    count, colours = basis.shape[-1], weighted_radiance.shape[-1]
+    along_surface = np.swapaxes(surface_gradient.reshape(surface_gradient.shape[:-2] + (3 * count,)), -1, -2)
+    direction_part = -np.matmul(along_surface, weighted_radiance)  # (..., K*3, C)
+    direction_part = direction_part.reshape(direction_part.shape[:-2] + (count, 3, colours))
+    terms = solid_angle_term[..., :, None] * weighted_radiance[..., None, :]  # (..., P, 3, C)
+    solid_angle_part = np.matmul(np.swapaxes(basis, -1, -2), terms.reshape(terms.shape[:-2] + (3 * colours,)))
+    solid_angle_part = solid_angle_part.reshape(solid_angle_part.shape[:-1] + (3, colours))  # (..., K, 3, C)
+    return np.swapaxes(direction_part + solid_angle_part, -3, -2)
 
 
 def finite_difference_gradient(plus, minus, step):
