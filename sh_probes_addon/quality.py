@@ -8,8 +8,11 @@ Parseval's theorem for the cosine-convolved difference ``delta`` divided by the 
 pi c_00 / sqrt(4 pi) of the probe (both over sqrt(4 pi)), on Rec. 709 luminance. A Dirac sun has
 err 0.144 at order 2 and 0.032 at order 8; a constant sky has 0 at every order.
 
-The tolerance is split in quadrature: noise gets ``NOISE_SHARE`` of it, truncation and the
-interpolation checks the rest, so truncation^2 + noise^2 <= tolerance^2.
+The tolerance is split in quadrature into three shares: truncation, noise and the capture's
+resolution, so truncation^2 + resolution^2 + noise^2 <= tolerance^2. Before anything is rendered the
+shares are fixed (``error_budget``); after the first pass, truncation keeps only what the highest
+order needs and noise and resolution share the rest (``shared_budget``); a probe's truncation target
+is what the noise target and its measured resolution error leave (``truncation_targets``).
 """
 
 import math
@@ -17,20 +20,33 @@ import math
 import numpy as np
 
 from . import sh
-from .capture import COPIES, LUMINANCE, noise_estimate
+from .capture import COPIES, LUMINANCE, noise_estimate, project
 from .sh._validate import finite_array
 
 __all__ = [
     "AUTO_REFERENCE_ORDER",
     "AUTO_MAX_ORDER",
     "NOISE_SHARE",
+    "RESOLUTION_SHARE",
+    "TRUNCATION_MARGIN",
+    "TRUNCATION_FLOOR",
+    "MAX_RESOLUTION_FACTOR",
+    "MAX_CAPTURE_RESOLUTION",
+    "MIN_SAMPLES_PER_COPY",
     "GRADIENT_GAIN",
     "MAX_SAMPLE_FACTOR",
     "NOISE_AIM",
     "REJECT_NON_FINITE_FRACTION",
     "error_budget",
+    "shared_budget",
     "relative_irradiance_error",
     "truncation_errors",
+    "truncation_targets",
+    "binned",
+    "resolution_errors",
+    "resolution_bound",
+    "resolution_for",
+    "samples_at_resolution",
     "choose_order",
     "irradiance_noise_gain",
     "samples_for_noise",
@@ -46,6 +62,12 @@ __all__ = [
 AUTO_REFERENCE_ORDER = 16  # Auto bakes this many bands, measures the truncation error, then truncates
 AUTO_MAX_ORDER = 8  # the UI's and the preview's highest order
 NOISE_SHARE = 0.5  # noise may use this fraction of the tolerance
+RESOLUTION_SHARE = 0.5  # the capture's discretisation may use this fraction (docs/quality.md, "Error budget")
+TRUNCATION_MARGIN = 1.5  # after the first pass truncation keeps this times what AUTO_MAX_ORDER leaves ...
+TRUNCATION_FLOOR = 0.25  # ... and at least this fraction of the tolerance
+MAX_RESOLUTION_FACTOR = 4  # Auto captures at most this many times the requested resolution ...
+MAX_CAPTURE_RESOLUTION = 48  # ... and at most this (unless the request is finer)
+MIN_SAMPLES_PER_COPY = 4  # fewer and Cycles samples every pixel at the same spot: copies alike, edges biased
 GRADIENT_GAIN = 0.5  # gradients stay when their Taylor prediction at least halves the neighbour error
 MAX_SAMPLE_FACTOR = 16  # adaptive sampling renders at most this many times the requested samples
 NOISE_AIM = 0.9  # adaptive sampling aims this far under the target: the two-copy estimate is itself noisy
@@ -65,12 +87,33 @@ def _band_energies(luminance):
 
 
 def error_budget(tolerance):
-    """(truncation target, noise target) of a tolerance: noise NOISE_SHARE of it, the rest in quadrature."""
+    """(truncation, noise, resolution) targets of a tolerance: noise NOISE_SHARE of it, resolution
+    RESOLUTION_SHARE, truncation the rest in quadrature."""
     tolerance = float(tolerance)
     if not tolerance > 0.0:
         raise ValueError(f"tolerance must be > 0, got {tolerance}")
-    noise = NOISE_SHARE * tolerance
-    return math.sqrt(tolerance**2 - noise**2), noise
+    noise, resolution = NOISE_SHARE * tolerance, RESOLUTION_SHARE * tolerance
+    return math.sqrt(tolerance**2 - noise**2 - resolution**2), noise, resolution
+
+
+def shared_budget(tolerance, truncation_needed):
+    """(truncation, noise, resolution) targets once a first pass has measured ``truncation_needed``,
+    the worst probe's truncation error at AUTO_MAX_ORDER: truncation keeps TRUNCATION_MARGIN times
+    that, at least TRUNCATION_FLOOR of the tolerance and at most its ``error_budget`` share; noise and
+    resolution split what is left equally. More samples and pixels cost render time, a higher order
+    only storage, so the order takes no more of the tolerance than it needs."""
+    fixed, _, _ = error_budget(tolerance)
+    tolerance = float(tolerance)
+    truncation = min(fixed, max(TRUNCATION_FLOOR * tolerance, TRUNCATION_MARGIN * float(truncation_needed)))
+    rest = math.sqrt((tolerance**2 - truncation**2) / 2.0)
+    return truncation, rest, rest
+
+
+def truncation_targets(tolerance, noise, resolution_error):
+    """Per probe, the truncation target that the noise target and the measured resolution error (n,)
+    leave of the tolerance: sqrt(t^2 - noise^2 - resolution_error^2), 0 when nothing is left."""
+    left = float(tolerance) ** 2 - noise**2 - np.square(np.asarray(resolution_error, dtype=np.float64))
+    return np.sqrt(np.maximum(left, 0.0))
 
 
 def relative_irradiance_error(delta, reference):
@@ -126,6 +169,82 @@ def choose_order(coefficients, target, max_order=AUTO_MAX_ORDER, mask=None):
     return order, per_probe, errors
 
 
+def binned(images, height, width):
+    """Captures (n, H*W, C), rows top to bottom, with every pixel replaced by the mean of its 2 x 2
+    block: the same pixels at half the resolution, kept on the fine grid.
+
+    Both layouts nest: a coarse tile pixel is the union of four fine ones (the equal-area map cuts
+    [-1, 1]^2 into R x R equal squares), and so is a coarse panorama pixel. Cycles' value of a pixel
+    is the mean over its raster area, so the block mean is what the half-resolution render would
+    hold, and its coarse basis integral is the sum of the four fine ones: projecting this through
+    the fine basis is the exact half-resolution projection.
+    """
+    images = np.asarray(images, dtype=np.float64)
+    if height % 2 or width % 2:
+        raise ValueError(f"binning needs an even capture, got {height} x {width}")
+    blocks = images.reshape(images.shape[0], height // 2, 2, width // 2, 2, images.shape[-1])
+    means = blocks.mean(axis=(2, 4), keepdims=True)
+    return np.broadcast_to(means, blocks.shape).reshape(images.shape)
+
+
+def resolution_errors(copy_a, copy_b, height, width, basis):
+    """Discretisation error (n,) of each probe's capture at its resolution, in err's measure, and the
+    noise (n,) of that estimate.
+
+    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its
+    projection. With first-order convergence, e(R) = C / R, the half-resolution projection errs
+    by 2 e(R), so c_R - c_(R/2) = -e(R): err of that difference estimates the error at R. Faster
+    convergence makes it an overestimate (3x for second order). The difference's own noise is
+    removed in quadrature: (a - b) / 2 has the noise of the copies' mean; that noise is returned,
+    because on a noisy capture it is as large as what is left.
+    """
+    mean, half_difference = 0.5 * (copy_a + copy_b), 0.5 * (copy_a - copy_b)
+    coarse_change = project(mean - binned(mean, height, width), basis)
+    noise_change = project(half_difference - binned(half_difference, height, width), basis)
+    reference = project(mean, basis)[:, :1]
+    signal = relative_irradiance_error(coarse_change, reference)
+    noise = relative_irradiance_error(noise_change, reference)
+    return np.sqrt(np.maximum(signal**2 - noise**2, 0.0)), noise
+
+
+def resolution_bound(copy_a, copy_b, height, width, basis):
+    """What Auto takes as a probe's resolution error (n,): the ``resolution_errors`` estimate plus its
+    noise, so that a noisy first pass errs towards more pixels, which cost no rays."""
+    estimate, noise = resolution_errors(copy_a, copy_b, height, width, basis)
+    return estimate + noise
+
+
+def resolution_for(error, resolution, target, requested=None):
+    """(capture resolution, capped) meeting ``target`` from a discretisation ``error`` at ``resolution``.
+
+    First order: the error at R' is error * R / R', so R' = R * error / target, rounded up to even
+    (binning, and the tile map's kink along pixel diagonals, need even R). The cap is
+    MAX_RESOLUTION_FACTOR times ``requested`` (default ``resolution``) or MAX_CAPTURE_RESOLUTION,
+    whichever is less, never below ``requested``; ``capped`` says the cap stopped short of the target.
+    """
+    requested = int(resolution if requested is None else requested)
+    cap = max(requested, min(MAX_RESOLUTION_FACTOR * requested, MAX_CAPTURE_RESOLUTION))
+    cap -= cap % 2
+    if error <= target:
+        return int(resolution), False
+    wanted = math.ceil(resolution * error / target * (1.0 - 1e-12))  # an exact multiple is not rounded up
+    wanted += wanted % 2
+    return max(int(resolution), min(wanted, cap)), wanted > cap
+
+
+def samples_at_resolution(noise, samples, resolution, new_resolution, target, max_rays):
+    """Samples per copy at ``new_resolution`` for a probe whose relative noise is ``noise`` with
+    ``samples`` per copy at ``resolution``.
+
+    The noise of a probe's SH falls with its rays, R^2 x samples, whatever the pixel count: the
+    rays ``samples_for_noise`` asks for at R are spread over R'^2 pixels, at least
+    MIN_SAMPLES_PER_COPY each and at most ``max_rays`` per copy in all.
+    """
+    rays = resolution**2 * samples_for_noise(noise, samples, target, math.inf)
+    ceiling = max(MIN_SAMPLES_PER_COPY, int(max_rays // new_resolution**2))
+    return int(min(ceiling, max(MIN_SAMPLES_PER_COPY, math.ceil(rays / new_resolution**2))))
+
+
 def irradiance_noise_gain(lmax):
     """G with err(noise) = G * (relative noise of c_00) for white pixel noise (every coefficient of
     the same variance): G^2 = sum_l (2l+1) (A_l / A_0)^2; 1.63 for lmax >= 4."""
@@ -135,7 +254,7 @@ def irradiance_noise_gain(lmax):
 
 
 def samples_for_noise(noise, samples, target, max_samples):
-    """Samples per direction that bring a relative noise ``noise`` at ``samples`` under ``target``:
+    """Samples (per copy or per direction alike) that bring a relative noise ``noise`` at ``samples`` under ``target``:
     noise falls as 1/sqrt(samples), so samples (noise / (NOISE_AIM target))^2, rounded up, within
     [samples, max_samples]; ``samples`` when the noise is within the target already."""
     if noise <= target:
@@ -311,24 +430,78 @@ class AutoPlan:
         if settings.chunk[1] > 1:
             raise BakeError("Auto quality decides from the whole volume: bake it in one part, not in chunks")
         self.settings = settings
-        self.truncation_target, self.noise_target = error_budget(settings.tolerance)
-        self.noise_target_l00 = self.noise_target / irradiance_noise_gain(AUTO_REFERENCE_ORDER)
+        self._set_budget(*error_budget(settings.tolerance))
         values = settings.to_dict()
         values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
-                      gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC")
+                      gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC",
+                      capture_resolution=settings.capture_resolution + settings.capture_resolution % 2)
         self.working_settings = BakeSettings.from_dict(values)
         self.distant = None  # set by the bake: the world's SH when the volume sees only distant light
-        self.samples_used = []  # per copy, one entry per render chunk
-        self.report = {"tolerance": settings.tolerance, "truncation_target": self.truncation_target,
-                       "noise_target": self.noise_target, "modelled": [], "skipped": []}
+        self.samples_used = []  # (capture resolution, samples per copy), one entry per render
+        self.resolution_error = np.zeros(int(np.prod(settings.resolution)))  # per probe, at its final capture
+        self.captures = []  # per render chunk: what choose_capture decided, with its numbers
+        self.report = {"tolerance": settings.tolerance, "modelled": [], "skipped": []}
 
-    def sample_to_target(self, render, first, samples, solid_angles):
-        """``sample_to_target`` for this bake's noise target, from ``samples`` (per copy) up to
-        MAX_SAMPLE_FACTOR times that; records the samples each chunk used."""
-        captured, total, _ = sample_to_target(render, first, samples, solid_angles, self.noise_target_l00,
-                                              MAX_SAMPLE_FACTOR * samples)
-        self.samples_used.append(total)
+    def _set_budget(self, truncation, noise, resolution):
+        self.truncation_target, self.noise_target, self.resolution_target = truncation, noise, resolution
+        self.noise_target_l00 = noise / irradiance_noise_gain(AUTO_REFERENCE_ORDER)
+
+    def max_rays(self):
+        """Rays per copy and probe adaptive sampling may spend: MAX_SAMPLE_FACTOR x the requested
+        samples per copy at the working resolution, whatever resolution they end up at."""
+        working = self.working_settings
+        return MAX_SAMPLE_FACTOR * -(-working.samples // COPIES) * working.capture_resolution**2
+
+    def sample_to_target(self, render, first, samples, solid_angles, resolution):
+        """``sample_to_target`` for this bake's noise target, from ``samples`` (per copy) at capture
+        ``resolution`` up to ``max_rays``; records the samples each render used."""
+        ceiling = max(samples, self.max_rays() // resolution**2)
+        captured, total, _ = sample_to_target(render, first, samples, solid_angles, self.noise_target_l00, ceiling)
+        self.samples_used.append((int(resolution), total))
         return captured
+
+    def choose_capture(self, flat, first, height, width, basis, solid_angles, valid, samples):
+        """After a render chunk's first pass (``samples`` per copy, layout H x W, ``basis``): the
+        probes to capture again, the resolution and the samples per copy to capture them with.
+
+        ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. A probe goes again
+        when its ``resolution_bound`` exceeds the resolution target; all of them go at the finest
+        resolution any needs (``resolution_for``), with the rays their worst noise needs
+        (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
+        """
+        mean, copy_a, copy_b = first
+        resolution = int(height)  # a tile is R x R, a panorama R x 2R
+        if not self.captures and np.any(valid):  # the first render chunk shares out the budget
+            truncation = truncation_errors(project(mean, basis))[:, AUTO_MAX_ORDER]
+            needed = float(truncation[np.asarray(valid, dtype=bool)].max())
+            self._set_budget(*shared_budget(self.settings.tolerance, needed))
+            self.report["budget"] = {"truncation_needed_first_pass": needed}
+        errors = resolution_bound(copy_a, copy_b, height, width, basis)
+        self.resolution_error[flat] = errors
+        again = np.asarray(valid, dtype=bool) & (errors > self.resolution_target)
+        worst = float(errors[valid].max()) if np.any(valid) else 0.0
+        record = {"probes": int(len(flat)), "again": int(np.count_nonzero(again)), "error_max": worst,
+                  "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}
+        self.captures.append(record)
+        if not np.any(again):
+            return again, resolution, int(samples)
+        chosen, capped = resolution_for(float(errors[again].max()), resolution, self.resolution_target,
+                                        self.settings.capture_resolution)
+        if chosen == resolution:  # the cap is the resolution already: more pixels are not allowed
+            record["capped"] = True
+            return np.zeros_like(again), resolution, int(samples)
+        noise = float(noise_estimate(copy_a[again], copy_b[again], solid_angles).max())
+        spread = samples_at_resolution(noise, samples, resolution, chosen, self.noise_target_l00,
+                                       self.max_rays())
+        record.update(resolution=chosen, capped=capped, samples_per_copy=spread, noise_max=noise)
+        return again, chosen, spread
+
+    def record_capture(self, flat, copy_a, copy_b, height, width, basis):
+        """The resolution errors of probes captured again (``flat``), measured at their new capture."""
+        errors = resolution_bound(copy_a, copy_b, height, width, basis)
+        self.resolution_error[flat] = errors
+        record = self.captures[-1]
+        record["error_max_after"] = max(record.get("error_max_after", 0.0), float(errors.max()))
 
     def distant_light(self, positions, lamps, with_gradient):
         """Coefficients (n, K, 3) and gradients (n, 3, K, 3) or None at ``positions`` (n, 3) for a volume
@@ -358,21 +531,33 @@ class AutoPlan:
             report["modelled"].append("distant light only (world and unshadowed lamps), projected analytically")
             report["skipped"].append("rendering: the volume sees no geometry, so nothing occludes or bounces light")
         else:
-            samples = COPIES * max(self.samples_used) if self.samples_used else settings.samples
+            self._report_resolution(valid)
+            finest = max(self.samples_used) if self.samples_used else (settings.capture_resolution, settings.samples)
+            samples = COPIES * finest[1]
             noise = volume.noise.reshape(-1)[valid]
-            report["samples"] = {"requested": settings.samples, "used_max": samples,
+            report["samples"] = {"requested": settings.samples, "used_max": samples, "at_resolution": finest[0],
                                  "noise_target_l00": self.noise_target_l00,
                                  "noise_max": float(noise.max()) if noise.size else 0.0}
-            report["modelled"].append(f"adaptive sampling: up to {samples} samples per direction to reach relative "
-                                      f"L00 noise {self.noise_target_l00:.3g}")
+            report["modelled"].append(f"adaptive sampling: up to {samples} samples per direction at capture "
+                                      f"{finest[0]} to reach relative L00 noise {self.noise_target_l00:.3g}")
             if report["samples"]["noise_max"] > self.noise_target_l00:
                 report["skipped"].append(
-                    f"part of the noise target: {MAX_SAMPLE_FACTOR}x the requested samples left relative L00 noise "
+                    f"part of the noise target: {MAX_SAMPLE_FACTOR}x the requested rays left relative L00 noise "
                     f"{report['samples']['noise_max']:.3g}; raise Samples to reach {self.noise_target_l00:.3g}")
-        order, per_probe, errors = choose_order(flat, self.truncation_target, mask=valid)
+        report.update(truncation_target=self.truncation_target, noise_target=self.noise_target,
+                      resolution_target=self.resolution_target)
+        if "budget" in report:
+            report["modelled"].append(
+                f"error budget: truncation {self.truncation_target:.3g} (order {AUTO_MAX_ORDER} leaves "
+                f"{report['budget']['truncation_needed_first_pass']:.3g} on the first pass; truncation keeps "
+                f"{TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the tolerance), noise and resolution "
+                f"{self.noise_target:.3g} each")
+        targets = truncation_targets(settings.tolerance, self.noise_target, self.resolution_error)
+        order, per_probe, errors = choose_order(flat, targets[:, None], mask=valid)
         counts = np.bincount(per_probe[valid], minlength=errors.shape[-1])
         report["order"] = {
             "chosen": order,
+            "truncation_target_min": float(targets[valid].min()) if np.any(valid) else self.truncation_target,
             "per_probe_histogram": {str(l): int(n) for l, n in enumerate(counts) if n},
             "truncation_error_max": float(errors[valid, order].max()) if np.any(valid) else 0.0,
             "truncation_error_by_order_max": [float(e) for e in (errors[valid].max(axis=0) if np.any(valid)
@@ -394,7 +579,7 @@ class AutoPlan:
             grid_gradients = volume.gradients[..., :count, :].astype(np.float64)
             constant, taylor = neighbour_errors(coefficients.reshape(shape + (count, 3)), grid_gradients,
                                                 volume.world_from_grid, valid.reshape(shape))
-            keep, reason = gradient_decision(constant, taylor, self.truncation_target)
+            keep, reason = gradient_decision(constant, taylor, error_budget(settings.tolerance)[0])
             report["gradients"] = {"kept": keep, "reason": reason,
                                    "neighbour_error_constant_median": float(np.median(constant)) if constant.size else 0.0,
                                    "neighbour_error_taylor_median": float(np.median(taylor)) if taylor.size else 0.0}
@@ -405,7 +590,7 @@ class AutoPlan:
         axis, zonal, residual = zonal_fit(coefficients)
         # The zonal model may use what truncation left of the model budget (the two add in quadrature).
         combined = np.hypot(residual, errors[:, order])
-        zonal_ok = bool(np.all(combined[valid] <= self.truncation_target)) if np.any(valid) else False
+        zonal_ok = bool(np.all(combined[valid] <= targets[valid])) if np.any(valid) else False
         report["zonal"] = {"zonal": zonal_ok, "residual_max": float(residual[valid].max()) if np.any(valid) else 0.0}
         if zonal_ok:
             shared = bool(np.all(np.abs(axis[valid] @ axis[valid][0]) >= 1.0 - 1e-6))
@@ -427,6 +612,37 @@ class AutoPlan:
             lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
             metadata=dict(volume.metadata, auto=report),
         )
+
+    def _report_resolution(self, valid):
+        """The report's ``resolution`` section and its sentences, from ``captures``."""
+        requested, working = self.settings.capture_resolution, self.working_settings.capture_resolution
+        errors = self.resolution_error[valid]
+        again = [record for record in self.captures if record["again"]]
+        chosen = max((record["resolution"] for record in again), default=working)
+        section = {"requested": requested, "working": working, "chosen_max": chosen,
+                   "target": self.resolution_target, "probes_again": sum(record["again"] for record in again),
+                   "error_max_first": max((record["error_max"] for record in self.captures), default=0.0),
+                   "error_max": float(errors.max()) if errors.size else 0.0, "chunks": self.captures}
+        self.report["resolution"] = section
+        if working != requested:
+            self.report["modelled"].append(f"capture resolution {working} instead of {requested}: the resolution "
+                                           "check bins pixels 2 x 2, which needs an even resolution")
+        first = (f"the first pass at capture {working} left a discretisation error up to "
+                 f"{section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2, first order)")
+        if not again:
+            self.report["modelled"].append(f"capture resolution {working}: {first}, within the resolution target "
+                                           f"{self.resolution_target:.3g}")
+        else:
+            self.report["modelled"].append(
+                f"capture resolution {chosen} for {section['probes_again']} probes: {first}, above the resolution "
+                f"target {self.resolution_target:.3g}, and error ~ 1 / R asks for {chosen}; measured again there: "
+                f"{section['error_max']:.3g}; the samples were spread over the finer pixels (noise follows rays, not pixels)")
+        if any(record["capped"] for record in self.captures) and section["error_max"] > self.resolution_target:
+            cap = max(requested, min(MAX_RESOLUTION_FACTOR * requested, MAX_CAPTURE_RESOLUTION))
+            self.report["skipped"].append(
+                f"capture resolutions above {cap} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
+                f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "
+                f"the resolution target {self.resolution_target:.3g}, and the order takes less of the tolerance")
 
     def _window(self, coefficients, gradients, order):
         """The user's window on the chosen order; records what it cost the probe that lost the most peak."""

@@ -67,7 +67,7 @@ def test_a_dirac_alone_meets_its_closed_form_and_a_smooth_sky_has_no_tail():
 
 def test_choose_order_is_the_lowest_meeting_the_target_and_counts_valid_probes_only():
     probes = np.stack([sun_and_sky(16, sky=0.3), sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.0)])
-    target = quality.error_budget(0.02)[0]
+    target = quality.truncation_targets(0.02, 0.01, [0.0])[0]  # no resolution error: sqrt(t^2 - (t/2)^2) = 0.0173
     order, per_probe, errors = quality.choose_order(probes, target, mask=[True, True, False])
     assert errors[0, order] <= target < errors[0, order - 2]
     assert per_probe[1] < per_probe[0] == order == 4
@@ -88,10 +88,153 @@ def test_relative_error_is_parseval_of_the_irradiance_difference(rng):
 
 
 def test_error_budget_splits_the_tolerance_in_quadrature():
-    truncation, noise = quality.error_budget(0.02)
-    assert noise == pytest.approx(0.01) and math.hypot(truncation, noise) == pytest.approx(0.02)
+    truncation, noise, resolution = quality.error_budget(0.02)
+    assert noise == pytest.approx(0.01) and resolution == pytest.approx(0.01)
+    assert math.sqrt(truncation**2 + noise**2 + resolution**2) == pytest.approx(0.02)
     with pytest.raises(ValueError):
         quality.error_budget(0.0)
+    # Truncation takes what the noise target and the measured resolution error leave: all of the model's
+    # share without one, the fixed share at the resolution target, nothing once the tolerance is used up.
+    targets = quality.truncation_targets(0.02, noise, [0.0, resolution, 0.5 * resolution, 0.03])
+    np.testing.assert_allclose(targets, [math.sqrt(0.02**2 - 0.01**2), truncation, math.sqrt(0.02**2 - 0.01**2 - 0.005**2), 0.0])
+
+
+def test_shared_budget_gives_truncation_only_what_the_highest_order_needs():
+    """After the first pass: truncation keeps 1.5x what order 8 leaves, within [t/4, the fixed share];
+    noise and resolution split the rest equally, and the three still add up to t in quadrature."""
+    t = 0.05
+    fixed = quality.error_budget(t)
+    for needed, truncation in ((0.0, 0.25 * t), (0.01, 0.015), (0.03, fixed[0]), (1.0, fixed[0])):
+        shares = quality.shared_budget(t, needed)
+        assert shares[0] == pytest.approx(truncation) and shares[1] == shares[2]
+        assert math.sqrt(sum(share**2 for share in shares)) == pytest.approx(t)
+    np.testing.assert_allclose(quality.shared_budget(t, 1.0), fixed)  # the cap is the fixed split itself
+    assert quality.shared_budget(t, 0.01)[1] == pytest.approx(math.sqrt((t**2 - 0.015**2) / 2))  # 0.0337 > t / 2
+
+
+CAP_AXIS = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
+CAP_SKY = 0.05
+
+
+def cap_capture(resolution, half_angle, fine=768):
+    """A unit-radiance cap about CAP_AXIS over a sky of CAP_SKY as a tile would hold it: each pixel the
+    mean over its area, by the midpoint rule on (fine / R)^2 points of the equal-area map. (1, R*R, 3)."""
+    sub = fine // resolution
+    directions = capture.tile_directions(resolution * sub).reshape(resolution, sub, resolution, sub, 3)
+    inside = (directions @ CAP_AXIS >= math.cos(half_angle)).mean(axis=(1, 3)).reshape(-1)
+    return np.repeat((inside + CAP_SKY)[:, None], 3, axis=1)[None]
+
+
+def cap_truth(half_angle, lmax=quality.AUTO_REFERENCE_ORDER):
+    """The same light by sh's closed form, (1, K, 3)."""
+    return grey(sh.disc(CAP_AXIS, half_angle, lmax) + CAP_SKY * sh.disc(CAP_AXIS, math.pi, lmax))[None]
+
+
+def cap_error(resolution, half_angle):
+    """(true error of the capture's projection against the closed form, the estimate from its pixels)."""
+    image, basis = cap_capture(resolution, half_angle), capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER)
+    truth = cap_truth(half_angle)
+    true = quality.relative_irradiance_error(capture.project(image, basis) - truth, truth)[0]
+    return true, quality.resolution_errors(image, image, resolution, resolution, basis)[0][0]
+
+
+def test_binned_pixels_are_the_half_resolution_capture(rng):
+    """2 x 2 binning nests on both layouts: the four fine pixels' basis integrals sum to the coarse pixel's
+    (each by its own quadrature, within its 1e-5), so a binned capture projected through the fine basis is
+    the half-resolution capture projected through its own basis; binning keeps every block's mean."""
+    for fine, coarse, shape in ((capture.pixel_basis(16, 8), capture.pixel_basis(8, 8), (8, 8)),
+                                (capture.panorama_basis(32, 64, 8), capture.panorama_basis(16, 32, 8), (16, 32))):
+        summed = fine.reshape(shape[0], 2, shape[1], 2, -1).sum(axis=(1, 3)).reshape(coarse.shape)
+        np.testing.assert_allclose(summed, coarse, atol=1e-5)
+        low = rng.uniform(0.0, 2.0, (2, coarse.shape[0], 3))
+        high = np.repeat(np.repeat(low.reshape(2, shape[0], 1, shape[1], 1, 3), 2, axis=2), 2, axis=4).reshape(2, -1, 3)
+        np.testing.assert_array_equal(quality.binned(high, 2 * shape[0], 2 * shape[1]), high)
+        np.testing.assert_allclose(capture.project(high, fine), capture.project(low, coarse), atol=1e-3)
+        jittered = high + rng.normal(0.0, 0.1, high.shape)
+        blocks = (2, shape[0], 2, shape[1], 2, 3)
+        np.testing.assert_allclose(quality.binned(jittered, 2 * shape[0], 2 * shape[1]).reshape(blocks).mean(axis=(2, 4)),
+                                   jittered.reshape(blocks).mean(axis=(2, 4)))
+    with pytest.raises(ValueError, match="even"):
+        quality.binned(np.zeros((1, 7 * 16, 3)), 7, 16)
+
+
+@pytest.mark.parametrize("half_angle", [0.15, 0.4])
+def test_resolution_error_bounds_the_true_error_of_a_captured_cap(half_angle):
+    """A cap rendered exactly into tiles at several R, projected, against sh's closed-form disc: the
+    first-order estimate from the pixels alone is never below the true error, and at most 5x it (the true
+    convergence is faster than first order; measured ratios 2.0-4.7)."""
+    for resolution in (8, 12, 16, 24):
+        true, estimate = cap_error(resolution, half_angle)
+        assert true <= estimate <= 5.0 * true, (resolution, true, estimate)
+
+
+def test_the_resolution_chosen_from_the_estimate_meets_the_target():
+    """From R = 8, resolution_for's R' (first order) brings the cap's true error under the target."""
+    for half_angle, target in ((0.4, 0.02), (0.15, 0.01)):
+        true, estimate = cap_error(8, half_angle)
+        chosen, capped = quality.resolution_for(estimate, 8, target)
+        assert not capped and chosen % 2 == 0 and chosen > 8 and estimate * 8 / chosen <= target
+        assert cap_error(chosen, half_angle)[0] <= target < true
+    assert quality.resolution_for(0.01, 12, 0.02) == (12, False)
+    assert quality.resolution_for(0.2, 12, 0.025) == (48, True)  # 96 wanted, 4 x 12 = 48 allowed
+    assert quality.resolution_for(0.2, 12, 0.1) == (24, False)  # exactly 24, despite rounding
+    assert quality.resolution_for(0.5, 20, 0.025) == (48, True)  # 48 is the cap below 4 x 20
+    assert quality.resolution_for(0.5, 64, 0.025, requested=64) == (64, True)  # never below the request
+
+
+def test_resolution_error_takes_the_noise_out(rng):
+    """White noise in the copies adds to the binned difference in quadrature; the two copies' half
+    difference measures that and the estimate removes it: the mean square over trials stays near the
+    noise-free estimate (clipping at 0 lifts it a little), where leaving the noise in almost triples it.
+    Auto's bound (the estimate plus its noise) stays above the noise-free value."""
+    resolution, basis = 12, capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
+    image = cap_capture(resolution, 0.4)
+    _, clean = cap_error(resolution, 0.4)
+    noisy, naive, bounds = [], [], []
+    for _ in range(80):
+        a, b = (image + 0.2 * rng.standard_normal(image.shape[:2])[..., None] for _ in range(2))
+        noisy.append(quality.resolution_errors(a, b, resolution, resolution, basis)[0][0])
+        bounds.append(quality.resolution_bound(a, b, resolution, resolution, basis)[0])
+        mean = 0.5 * (a + b)
+        naive.append(quality.relative_irradiance_error(
+            capture.project(mean - quality.binned(mean, resolution, resolution), basis), capture.project(mean, basis))[0])
+    assert 0.8 * clean**2 <= np.mean(np.square(noisy)) <= 1.45 * clean**2
+    assert np.mean(np.square(naive)) > 2.2 * clean**2
+    # One estimate is noisy (it falls under the noise-free value about half the time); Auto's bound adds the
+    # noise back linearly and stays above it.
+    assert np.mean(np.array(noisy) < clean) > 0.25 and np.mean(np.array(bounds) >= clean) >= 0.95
+
+
+def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
+    target = 0.01
+    # Twice the target at 12 px and 16 per copy: (2 / 0.9)^2 x 16 = 80 per copy, 11520 rays, 20 per 24 px pixel.
+    assert quality.samples_at_resolution(0.02, 16, 12, 24, target, 1e9) == 20
+    assert quality.samples_at_resolution(0.005, 16, 12, 48, target, 1e9) == quality.MIN_SAMPLES_PER_COPY
+    assert quality.samples_at_resolution(1.0, 16, 12, 24, target, 16 * 16 * 144) == 64  # the ray ceiling
+
+
+def test_auto_plan_captures_only_the_coarse_probes_again():
+    """A render chunk of three probes at 12 px: a small cap (too coarse), a smooth sky (fine), and an invalid
+    probe with the same cap (does not count). Only the first goes again, at the resolution its estimate asks."""
+    settings = BakeSettings(resolution=(3, 1, 1), quality="AUTO", tolerance=0.02, samples=32, capture_resolution=12)
+    plan = quality.AutoPlan(settings)
+    cap, sky = cap_capture(12, 0.15)[0], np.full((144, 3), CAP_SKY)
+    copies = np.stack([cap, sky, cap])
+    basis = capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
+    solid_angles = np.full(144, capture.pixel_solid_angle(12))
+    again, resolution, samples = plan.choose_capture(
+        np.arange(3), (copies, copies, copies), 12, 12, basis, solid_angles, [True, True, False], 16)
+    expected = quality.resolution_bound(copies, copies, 12, 12, basis)
+    assert expected[0] > plan.resolution_target > expected[1] and expected[1] < 1e-12
+    assert again.tolist() == [True, False, False]
+    assert (resolution, False) == quality.resolution_for(expected[0], 12, plan.resolution_target)
+    assert samples == math.ceil(16 * 12**2 / resolution**2)  # noiseless copies: the first pass's rays, spread
+    np.testing.assert_allclose(plan.resolution_error, expected)
+    fine = cap_capture(resolution, 0.15)
+    plan.record_capture(np.array([0]), fine, fine, resolution, resolution,
+                        capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER))
+    assert plan.resolution_error[0] < plan.resolution_target
+    assert plan.captures[0]["error_max_after"] == plan.resolution_error[0]
 
 
 def test_irradiance_noise_gain_matches_monte_carlo_on_a_tile(rng):
@@ -200,7 +343,9 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
     kept = plan.decide(baked)
     report = plan.report
     assert kept.lmax == report["order"]["chosen"] == 8  # a point-like sun over a dim sky: 0.0145 at order 8
-    assert report["order"]["truncation_error_max"] <= plan.truncation_target
+    # Nothing was rendered, so no resolution error: truncation gets the whole model share, 0.0173.
+    assert report["order"]["truncation_error_max"] <= report["order"]["truncation_target_min"] == pytest.approx(
+        math.sqrt(0.02**2 - 0.01**2))
     assert kept.gradients is None and report["gradients"]["kept"] is False
     assert report["zonal"]["zonal"] and report["zonal"]["shared_axis"] == pytest.approx([0.0, 0.0, 1.0])
     # The sky lifts the sun's ringing lobe above zero, so min-ringing has nothing to remove and costs nothing.
@@ -253,23 +398,66 @@ def test_auto_bake_of_a_world_only_scene_renders_nothing(blender):
 
 @pytest.mark.render
 def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
-    import scenes
     from sh_probes_addon.blender.bake import bake_volume
 
-    scene = blender.context.scene
-    scenes.world(scene, (0.05, 0.05, 0.05), 1.0)
-    scenes.quad(scene, "floor", (0.0, 0.0, -1.5), (0.0, 0.0, 1.0), 6.0, scenes.material("grey"))
-    scenes.quad(scene, "card", (0.0, 0.0, 1.5), (0.0, 0.0, -1.0), 0.5, scenes.material("card", emission=(40.0,) * 3))
-    volume_object = scenes.volume(scene)
+    scene, volume_object = card_scene(blender)
     settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, samples=64, capture_resolution=8)
     result = bake_volume(scene, volume_object, settings)
     report = result.report["auto"]
     assert result.report["renders"] >= 2 and "geometry ('floor')" in report["distant_light"]
     assert report["samples"]["noise_max"] <= report["samples"]["noise_target_l00"]
-    assert report["samples"]["used_max"] > 64  # too noisy for 0.05: adaptive sampling added passes (measured 758)
+    # The card's edges are too coarse at 8 px (estimate 0.25 against 0.025, measured): Auto captures again at
+    # the cap, 4 x 8 = 32, where the measured estimate (0.031) is within the first-order prediction 0.25 / 4.
+    resolution = report["resolution"]
+    assert resolution["error_max_first"] > resolution["target"] and resolution["probes_again"] == 2
+    assert resolution["chosen_max"] == report["samples"]["at_resolution"] == 32
+    assert resolution["error_max"] <= resolution["error_max_first"] * 8 / 32
+    # Its rays are what the noise needs, spread over 16x the pixels (one pass at 8 px needed 758 per direction).
+    assert report["samples"]["used_max"] * 32**2 <= quality.MAX_SAMPLE_FACTOR * 64 * 8**2
     assert result.volume.lmax == report["order"]["chosen"] <= quality.AUTO_MAX_ORDER
-    assert report["order"]["truncation_error_max"] <= quality.error_budget(0.05)[0]
+    assert report["order"]["truncation_error_max"] <= math.sqrt(0.05**2 - report["noise_target"] ** 2)
     assert report["modelled"] and "gradients" in report
+
+
+def card_scene(blender):
+    """A dim room-sized floor under a small bright card: at 8 px the card's edges need a finer capture."""
+    import scenes
+
+    scene = blender.context.scene
+    scenes.world(scene, (0.05, 0.05, 0.05), 1.0)
+    scenes.quad(scene, "floor", (0.0, 0.0, -1.5), (0.0, 0.0, 1.0), 6.0, scenes.material("grey"))
+    scenes.quad(scene, "card", (0.0, 0.0, 1.5), (0.0, 0.0, -1.0), 0.5, scenes.material("card", emission=(40.0,) * 3))
+    return scene, scenes.volume(scene)
+
+
+@pytest.mark.render
+def test_auto_capture_again_restores_the_scene_when_it_fails_or_finishes(blender, monkeypatch):
+    """The finer capture renders inside the chunk's scene changes: a fault in it, or the end of the bake,
+    leaves the scene exactly as it was."""
+    from sh_probes_addon.blender import bake as bake_module
+    from sh_probes_addon.blender import scene_state
+
+    scene, volume_object = card_scene(blender)
+    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, samples=8, capture_resolution=8)
+    before = scene_state.snapshot(scene)
+    original = bake_module._Renderer._render
+    sizes = []
+
+    def failing_render(self, width, height, seed, samples):
+        sizes.append((width, height))
+        if self.layout.resolution > 8:
+            raise RuntimeError("injected failure in the finer capture")
+        return original(self, width, height, seed, samples)
+
+    monkeypatch.setattr(bake_module._Renderer, "_render", failing_render)
+    with pytest.raises(BakeError, match="injected failure"):
+        bake_module.bake_volume(scene, volume_object, settings)
+    assert sizes[-1][0] > 2 * 8 * capture.COPIES  # it was the finer capture that failed
+    assert scene_state.snapshot(scene) == before
+    monkeypatch.setattr(bake_module._Renderer, "_render", original)
+    result = bake_module.bake_volume(scene, volume_object, settings)
+    assert result.report["auto"]["resolution"]["chosen_max"] > 8
+    assert scene_state.snapshot(scene) == before
 
 
 def test_cli_quality_flags_reach_the_settings(blender):

@@ -89,6 +89,7 @@ class _Layout:
     """One probe's capture: ray directions (P, 3), solid angles (P,), projection basis (P, K)."""
 
     def __init__(self, path, resolution, lmax):
+        self.resolution = resolution
         if path == 'TILED':
             self.width = self.height = resolution
             self.directions = capture.tile_directions(resolution)
@@ -245,7 +246,7 @@ class _Renderer:
 
     def _tiles(self, positions, seed, samples):
         """Tiled capture of ``positions`` (n, 3): passes cut into (COPIES, n, P, C)."""
-        n, resolution = len(positions), self.settings.capture_resolution
+        n, resolution = len(positions), self.layout.resolution
         key = (positions.tobytes(), resolution)
         if self._compiled[0] != key:
             started = time.perf_counter()
@@ -635,11 +636,11 @@ class Bake:
                     relocated[movable] = freed
                     positions[relocated] = moved[freed]
                     survey = survey.take(relocated, second.subset(freed))
-            mean, copy_a, copy_b = renderer.radiance(positions, seed)
-            if self.auto is not None:  # adaptive sampling: independent passes (seeds seed + 1, ...) to the noise target
-                mean, copy_a, copy_b = self.auto.sample_to_target(
-                    lambda samples, number: renderer.radiance(positions, seed + number, samples),
-                    (mean, copy_a, copy_b), self.samples_per_copy, layout.solid_angles)
+            still_invalid = invalid & ~relocated
+            first = renderer.radiance(positions, seed)
+            groups = [(np.arange(len(flat)), layout, survey, first)]  # (probe numbers, layout, survey, captures)
+            if self.auto is not None:
+                groups = self._auto_captures(renderer, flat, positions, seed, survey, first, ~still_invalid)
             shifted = None
             if settings.gradient_mode == "FINITE_DIFFERENCE":
                 shifted = [renderer.radiance(positions + sign * self.fd_step * np.eye(3)[axis], seed)[0]
@@ -650,13 +651,16 @@ class Bake:
             shutil.rmtree(directory, ignore_errors=True)
 
         started = time.perf_counter()
-        coefficients = capture.project(mean, layout.basis)
-        noise = capture.noise_estimate(copy_a, copy_b, layout.solid_angles)
-        gradient = None
-        if settings.gradient_mode == "ANALYTIC":
-            gradient = analytic_gradient(layout.directions, layout.solid_angles, mean, survey.distances,
-                                         survey.normals, settings.lmax)
-        elif settings.gradient_mode == "FINITE_DIFFERENCE":
+        count = sh.coeff_count(settings.lmax)
+        coefficients, noise = np.empty((len(flat), count, 3)), np.empty(len(flat))
+        gradient = np.empty((len(flat), 3, count, 3)) if settings.gradient_mode == "ANALYTIC" else None
+        for numbers, group_layout, group_survey, (mean, copy_a, copy_b) in groups:
+            coefficients[numbers] = capture.project(mean, group_layout.basis)
+            noise[numbers] = capture.noise_estimate(copy_a, copy_b, group_layout.solid_angles)
+            if gradient is not None:
+                gradient[numbers] = analytic_gradient(group_layout.directions, group_layout.solid_angles, mean,
+                                                      group_survey.distances, group_survey.normals, settings.lmax)
+        if settings.gradient_mode == "FINITE_DIFFERENCE":
             projected = [capture.project(image, layout.basis) for image in shifted]
             plus = np.stack(projected[0::2], axis=1)
             minus = np.stack(projected[1::2], axis=1)
@@ -673,11 +677,45 @@ class Bake:
             self.gradients[flat] = gradient
         self.noise[flat] = noise
         self.backface_fraction[flat] = survey.backface_fraction
-        still_invalid = invalid & ~relocated
         self.probe_state[flat] = validity.probe_states(~still_invalid, relocated)
         self.invalid_found += int(np.count_nonzero(invalid))
         self.relocated += int(np.count_nonzero(relocated))
         self.timer.add("projection", started)
+
+    def _auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
+        """Auto's captures of a render chunk after its first pass ``first``: [(probe numbers, layout,
+        survey, (mean, copy_a, copy_b))]. Probes whose capture is too coarse (``AutoPlan.choose_capture``)
+        are captured again at the finer resolution, in renders sized for it by the memory budget, with
+        their own geometry pass; every group is then sampled to the noise target (independent passes,
+        seeds seed + 1, ...)."""
+        layout, auto, settings = self.layout, self.auto, self.settings
+        again, resolution, samples = auto.choose_capture(flat, first, layout.height, layout.width, layout.basis,
+                                                         layout.solid_angles, valid, self.samples_per_copy)
+        groups = []
+        kept = np.flatnonzero(~again)
+        if kept.size:
+            captured = auto.sample_to_target(
+                lambda count, number: renderer.radiance(positions[kept], seed + number, count),
+                tuple(part[kept] for part in first), self.samples_per_copy, layout.solid_angles, layout.resolution)
+            groups.append((kept, layout, survey.subset(~again), captured))
+        if not np.any(again):
+            return groups
+        fine = renderer.layout = _Layout(self.capture_path, resolution, settings.lmax)
+        per_render = capture.probes_per_render(resolution, settings.probes_per_render, settings.memory_budget_mb)
+        numbers = np.flatnonzero(again)
+        try:
+            for part, start in enumerate(range(0, len(numbers), per_render)):
+                chosen = numbers[start : start + per_render]
+                part_seed = capture.chunk_seed(seed, 1 + part)
+                fine_survey = renderer.survey(positions[chosen], part_seed)
+                captured = auto.sample_to_target(
+                    lambda count, number: renderer.radiance(positions[chosen], part_seed + number, count),
+                    renderer.radiance(positions[chosen], part_seed, samples), samples, fine.solid_angles, resolution)
+                auto.record_capture(flat[chosen], captured[1], captured[2], fine.height, fine.width, fine.basis)
+                groups.append((chosen, fine, fine_survey, captured))
+        finally:
+            renderer.layout = layout
+        return groups
 
     def _add_lamps(self, flat, positions, coefficients, gradient):
         """Direct light of the lamps at the probes, shadowed by the scene: baked lamps go into the
