@@ -22,7 +22,7 @@ CPU time per scene, Pareto front marked, default circled, presets starred) and, 
 of the presets Draft, Medium and High derived from the sweep (``PRESET_RULES``) and then baked and
 measured on every scene, plus the EEVEE comparison (benchmarks/eevee_compare.py) unless --no-eevee.
 
-``--auto TOL`` (with --quick: about 6 minutes of wall time on 2 shared cores) runs instead, per scene: Auto
+``--auto TOL`` (with --quick: about 3 minutes of wall time on 2 cores) runs instead, per scene: Auto
 at tolerance TOL and the sweep's settings (then EXTRA_CANDIDATES, cheapest first, until one meets it), all
 scored in Auto's own measure at the probes; Auto and the cheapest setting that meets TOL are baked twice
 more for a median CPU time; it prints the ratio and writes out/auto.csv (docs/quality.md, "Auto against
@@ -84,7 +84,11 @@ TIME = "bake_cpu_s"
 # "Auto against hand-picked settings"). Auto's tolerance bounds each probe's RMS irradiance error over all
 # normals relative to its mean irradiance, so that is scored at the probes themselves (valid ones clear of
 # every mesh), over the 12 icosahedron normals (a spherical 5-design: the mean and the RMS of an error up
-# to band 2 are exact), randomly turned per probe.
+# to band 2 are exact), randomly turned per probe, PROBE_TURNS times. One turn measures the higher bands'
+# error (truncation above order 2, a coarse capture) with scatter, and the largest over 44 probes reads
+# high: sphere_light truncated at order 4 has 0.037 at its worst probe over 2000 normals, 0.040-0.044 over
+# one turn and 0.038-0.041 over 4 turns (five seeds each).
+PROBE_TURNS = 4
 AUTO_TRUTH_SAMPLES = 1024  # per pixel, 4 pixels per query: the truth noise must sit well under the tolerance
 # Finite differences give the probes the same SH as analytic gradients at 2.6-6x the time: never the cheapest.
 AUTO_SKIPPED = (("gradient_mode", "FINITE_DIFFERENCE"),)
@@ -221,15 +225,17 @@ def icosahedron_normals():
     return vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
 
 
-def probe_normals(count, rng):
-    """(count, 12, 3): the icosahedron's normals turned by an independent uniform random rotation per probe."""
-    quaternions = rng.normal(size=(count, 4))
-    w, x, y, z = (quaternions / np.linalg.norm(quaternions, axis=1, keepdims=True)).T
+def probe_normals(count, rng, turns=None):
+    """(count, 12 turns, 3): the icosahedron's normals turned by ``turns`` (default PROBE_TURNS)
+    independent uniform random rotations per probe, each turn's 12 consecutive."""
+    turns = PROBE_TURNS if turns is None else turns
+    quaternions = rng.normal(size=(count, turns, 4))
+    w, x, y, z = np.moveaxis(quaternions / np.linalg.norm(quaternions, axis=-1, keepdims=True), -1, 0)
     rotations = np.stack([
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
         np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1)], axis=1)
-    return np.einsum("nab,kb->nka", rotations, icosahedron_normals())
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1)], axis=-2)
+    return np.einsum("ntab,kb->ntka", rotations, icosahedron_normals()).reshape(count, 12 * turns, 3)
 
 
 def probe_rms_errors(estimate, truth):
@@ -336,7 +342,7 @@ class SceneBench:
 
     def add_probe_truth(self, volume, samples, seed=11):
         """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
-        12 icosahedron normals each (``probe_normals``); ``score`` then adds err_probe_rms."""
+        12 icosahedron normals in PROBE_TURNS turns each (``probe_normals``); ``score`` then adds err_probe_rms."""
         from sh_probes_addon.blender.truth import plane_truth
         from sh_probes_addon.volume import PROBE_INVALID
 
@@ -494,7 +500,7 @@ def run_auto(names, tolerance, values, points, truth_samples):
         bench = SceneBench(name, points, truth_samples)
         warm_up, _, _ = bench.bake(bench.built.settings)  # untimed; Auto keeps its grid, so its probes are these
         bench.add_probe_truth(warm_up, AUTO_TRUTH_SAMPLES)
-        print(f"{name}: truth at {len(bench.probe_points)} probes x 12 normals, {AUTO_TRUTH_SAMPLES} spp x 4 px, "
+        print(f"{name}: truth at {len(bench.probe_points)} probes x {bench.probe_normal_sets.shape[1]} normals, {AUTO_TRUTH_SAMPLES} spp x 4 px, "
               f"{bench.probe_truth_seconds:.1f} s, its own noise {bench.probe_truth_noise:.4f} in Auto's measure",
               flush=True)
         auto = bench.score("auto", tolerance, dataclasses.replace(bench.built.settings, quality="AUTO",
@@ -502,14 +508,17 @@ def run_auto(names, tolerance, values, points, truth_samples):
         report = bench.last_report
         plan = report["auto"]
         auto.update(auto_order=plan["order"]["chosen"], auto_samples=plan.get("samples", {}).get("used_max", 0),
+                    auto_capture=plan.get("resolution", {}).get("chosen_max", bench.built.settings.capture_resolution),
                     auto_gradients=plan.get("gradients", {}).get("kept"), renders=report["renders"],
                     timings=report["timings"], probe_truth_noise=bench.probe_truth_noise)
         rows.append(auto)
         print(f"  auto {auto[TIME]:6.2f} s CPU  probe RMS {auto['err_probe_rms']:.4f} (bake {auto['err_probe_bake']:.4f}, "
               f"max {auto['err_probe_bake_max']:.4f})  median {auto['err_median']:.4f}  "
-              f"order {auto['auto_order']}, {auto['auto_samples']} samples per direction, gradients "
+              f"order {auto['auto_order']}, {auto['auto_samples']} samples per direction at capture "
+              f"{auto['auto_capture']}, gradients "
               f"{auto['auto_gradients']}, {auto['renders']} renders, wall timings {report['timings']}, noise "
-              f"{plan.get('samples')}, skipped {plan['skipped']}", flush=True)
+              f"{plan.get('samples')}, resolution { {k: v for k, v in plan.get('resolution', {}).items() if k != 'chunks'} }, "
+              f"skipped {plan['skipped']}", flush=True)
         mine = []
         for runs in (sweep(bench.built.settings, candidate_values), extra_candidates(bench.built.settings)):
             for knob, value, settings in runs:
@@ -553,7 +562,8 @@ def auto_table(summaries, tolerance):
         auto, cheapest, key = item["auto"], item["cheapest"], item["error_key"]
         body.append([
             item["scene"], item["criterion"], f"{auto['probe_truth_noise']:.4f}",
-            f"order {auto['auto_order']}, {auto['auto_samples']} spp", f"{auto[TIME]:.2f}", f"{auto[key]:.4f}",
+            f"order {auto['auto_order']}, {auto['auto_samples']} spp, capture {auto['auto_capture']}", f"{auto[TIME]:.2f}",
+            f"{auto[key]:.4f}",
             f"{auto['err_median']:.4f}", common.verdict(item["auto_meets"]),
             describe(cheapest["settings"]) if cheapest else "none", f"{cheapest[TIME]:.2f}" if cheapest else "-",
             f"{cheapest[key]:.4f}" if cheapest else "-", f"{cheapest['err_median']:.4f}" if cheapest else "-",
@@ -567,7 +577,7 @@ def auto_table(summaries, tolerance):
 
 
 AUTO_CSV_COLUMNS = CSV_COLUMNS[:-3] + ("err_probe_rms", "err_probe_bake", "err_probe_max", "err_probe_bake_max",
-                                       "auto_order", "auto_samples", "renders")
+                                       "auto_order", "auto_samples", "auto_capture", "renders")
 
 
 def main(argv=None):

@@ -159,15 +159,15 @@ def test_random_normals_are_unit_and_spread(rng):
 # --- Auto against hand-picked settings (--auto) ------------------------------------------------------
 
 
-def test_probe_normals_are_a_five_design(rng):
-    """Averages over the turned icosahedron equal the sphere's for every monomial up to degree 5
+def test_probe_normals_are_five_designs(rng):
+    """Averages over each turned icosahedron equal the sphere's for every monomial up to degree 5
     (sphere means: x^2 1/3, x^4 1/5, x^2 y^2 1/15, odd ones 0), and the rotations are proper."""
     base = tradeoff.icosahedron_normals()
     assert base.shape == (12, 3)
     np.testing.assert_allclose(np.linalg.norm(base, axis=1), 1.0)
-    sets = tradeoff.probe_normals(5, rng)
-    assert sets.shape == (5, 12, 3)
-    for normals in sets:
+    sets = tradeoff.probe_normals(5, rng, turns=3)
+    assert sets.shape == (5, 36, 3) and tradeoff.probe_normals(2, rng).shape == (2, 12 * tradeoff.PROBE_TURNS, 3)
+    for normals in sets.reshape(15, 12, 3):
         x, y, z = normals.T
         np.testing.assert_allclose([np.mean(x**2), np.mean(y**4), np.mean(x**2 * z**2)], [1 / 3, 1 / 5, 1 / 15],
                                    atol=1e-12)
@@ -175,7 +175,7 @@ def test_probe_normals_are_a_five_design(rng):
         # A rotation of the icosahedron: the same pairwise angles as the base set.
         np.testing.assert_allclose(np.sort((normals @ normals.T).ravel()), np.sort((base @ base.T).ravel()),
                                    atol=1e-12)
-    assert not np.allclose(sets[0], sets[1])  # each probe turned independently
+    assert not np.allclose(sets[0, :12], sets[1, :12]) and not np.allclose(sets[0, :12], sets[0, 12:24])
 
 
 def test_probe_rms_errors_is_autos_measure():
