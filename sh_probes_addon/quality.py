@@ -464,9 +464,9 @@ class AutoPlan:
         """After a render chunk's first pass (``samples`` per copy, layout H x W, ``basis``): the
         probes to capture again, the resolution and the samples per copy to capture them with.
 
-        ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. A probe goes again
-        when its ``resolution_bound`` exceeds the resolution target; all of them go at the finest
-        resolution any needs (``resolution_for``), with the rays their worst noise needs
+        ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. When any valid
+        probe's ``resolution_bound`` exceeds the resolution target, every valid probe goes again, at
+        the resolution the worst needs (``resolution_for``), with the rays their worst noise needs
         (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
         """
         mean, copy_a, copy_b = first
@@ -478,7 +478,11 @@ class AutoPlan:
             self.report["budget"] = {"truncation_needed_first_pass": needed}
         errors = resolution_bound(copy_a, copy_b, height, width, basis)
         self.resolution_error[flat] = errors
-        again = np.asarray(valid, dtype=bool) & (errors > self.resolution_target)
+        # Every valid probe goes once any needs to: near a sub-pixel emitter the estimate of a coarse
+        # capture is itself seed-dependent, and read 2-3x under the error on sphere_light's probes just
+        # below the target; the finer capture is measured again (record_capture) and that decides.
+        valid = np.asarray(valid, dtype=bool)
+        again = valid & bool(np.any(valid & (errors > self.resolution_target)))
         worst = float(errors[valid].max()) if np.any(valid) else 0.0
         record = {"probes": int(len(flat)), "again": int(np.count_nonzero(again)), "error_max": worst,
                   "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}

@@ -213,10 +213,11 @@ def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
     assert quality.samples_at_resolution(1.0, 16, 12, 24, target, 16 * 16 * 144) == 64  # the ray ceiling
 
 
-def test_auto_plan_captures_only_the_coarse_probes_again():
+def test_auto_plan_captures_every_valid_probe_again_once_one_is_too_coarse():
     """A render chunk of three probes at 12 px: a small cap (too coarse), a smooth sky (fine), and an invalid
-    probe with the same cap (does not count). Only the first goes again, at the resolution its estimate asks."""
-    settings = BakeSettings(resolution=(3, 1, 1), quality="AUTO", tolerance=0.02, samples=32, capture_resolution=12)
+    probe with the same cap (does not count). Both valid probes go again, at the resolution the cap's estimate
+    asks; a later chunk of smooth skies alone stays at 12 px."""
+    settings = BakeSettings(resolution=(5, 1, 1), quality="AUTO", tolerance=0.02, samples=32, capture_resolution=12)
     plan = quality.AutoPlan(settings)
     cap, sky = cap_capture(12, 0.15)[0], np.full((144, 3), CAP_SKY)
     copies = np.stack([cap, sky, cap])
@@ -226,15 +227,20 @@ def test_auto_plan_captures_only_the_coarse_probes_again():
         np.arange(3), (copies, copies, copies), 12, 12, basis, solid_angles, [True, True, False], 16)
     expected = quality.resolution_bound(copies, copies, 12, 12, basis)
     assert expected[0] > plan.resolution_target > expected[1] and expected[1] < 1e-12
-    assert again.tolist() == [True, False, False]
+    assert again.tolist() == [True, True, False]
     assert (resolution, False) == quality.resolution_for(expected[0], 12, plan.resolution_target)
     assert samples == math.ceil(16 * 12**2 / resolution**2)  # noiseless copies: the first pass's rays, spread
-    np.testing.assert_allclose(plan.resolution_error, expected)
-    fine = cap_capture(resolution, 0.15)
-    plan.record_capture(np.array([0]), fine, fine, resolution, resolution,
+    np.testing.assert_allclose(plan.resolution_error[:3], expected)
+    fine = np.stack([cap_capture(resolution, 0.15)[0], np.full((resolution**2, 3), CAP_SKY)])
+    plan.record_capture(np.array([0, 1]), fine, fine, resolution, resolution,
                         capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER))
-    assert plan.resolution_error[0] < plan.resolution_target
+    assert plan.resolution_error[0] < plan.resolution_target and plan.resolution_error[1] < 1e-12
     assert plan.captures[0]["error_max_after"] == plan.resolution_error[0]
+    skies = np.stack([sky, sky])
+    again, kept, _ = plan.choose_capture(np.arange(3, 5), (skies, skies, skies), 12, 12, basis, solid_angles,
+                                         [True, True], 16)
+    assert not again.any() and kept == 12 and plan.captures[1]["again"] == 0
+    np.testing.assert_allclose(plan.resolution_error[[2, 3, 4]], [expected[2], 0.0, 0.0], atol=1e-12)
 
 
 def test_irradiance_noise_gain_matches_monte_carlo_on_a_tile(rng):

@@ -192,8 +192,9 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         items=(
             ('FIXED', "Fixed", "Bake exactly the settings above"),
             ('AUTO', "Auto", (
-                "Lowest SH order, gradients only where they pay off, samples to a noise target, zonal or "
-                "render-free models where the scene allows (docs/quality.md)"
+                "Lowest SH order, gradients only where they pay off, samples to a noise target, a finer capture "
+                "where the first pass is too coarse, zonal or render-free models where the scene allows "
+                "(docs/quality.md)"
             )),
         ),
         default=_DEFAULTS.quality,
