@@ -45,6 +45,7 @@ __all__ = [
     "binned",
     "resolution_errors",
     "resolution_bound",
+    "resolution_cap",
     "resolution_for",
     "samples_at_resolution",
     "choose_order",
@@ -201,7 +202,7 @@ def resolution_errors(copy_a, copy_b, height, width, basis):
     mean, half_difference = 0.5 * (copy_a + copy_b), 0.5 * (copy_a - copy_b)
     coarse_change = project(mean - binned(mean, height, width), basis)
     noise_change = project(half_difference - binned(half_difference, height, width), basis)
-    reference = project(mean, basis)[:, :1]
+    reference = project(mean, basis[:, :1])
     signal = relative_irradiance_error(coarse_change, reference)
     noise = relative_irradiance_error(noise_change, reference)
     return np.sqrt(np.maximum(signal**2 - noise**2, 0.0)), noise
@@ -214,16 +215,21 @@ def resolution_bound(copy_a, copy_b, height, width, basis):
     return estimate + noise
 
 
+def resolution_cap(requested):
+    """The finest capture resolution Auto may choose for a ``requested`` one: MAX_RESOLUTION_FACTOR
+    times it or MAX_CAPTURE_RESOLUTION, whichever is less, never below the request."""
+    return max(int(requested), min(MAX_RESOLUTION_FACTOR * int(requested), MAX_CAPTURE_RESOLUTION))
+
+
 def resolution_for(error, resolution, target, requested=None):
     """(capture resolution, capped) meeting ``target`` from a discretisation ``error`` at ``resolution``.
 
     First order: the error at R' is error * R / R', so R' = R * error / target, rounded up to even
-    (binning, and the tile map's kink along pixel diagonals, need even R). The cap is
-    MAX_RESOLUTION_FACTOR times ``requested`` (default ``resolution``) or MAX_CAPTURE_RESOLUTION,
-    whichever is less, never below ``requested``; ``capped`` says the cap stopped short of the target.
+    (binning, and the tile map's kink along pixel diagonals, need even R), within ``resolution_cap``
+    of ``requested`` (default ``resolution``) rounded down to even; ``capped`` says the cap stopped
+    short of the target.
     """
-    requested = int(resolution if requested is None else requested)
-    cap = max(requested, min(MAX_RESOLUTION_FACTOR * requested, MAX_CAPTURE_RESOLUTION))
+    cap = resolution_cap(resolution if requested is None else requested)
     cap -= cap % 2
     if error <= target:
         return int(resolution), False
@@ -254,9 +260,9 @@ def irradiance_noise_gain(lmax):
 
 
 def samples_for_noise(noise, samples, target, max_samples):
-    """Samples (per copy or per direction alike) that bring a relative noise ``noise`` at ``samples`` under ``target``:
-    noise falls as 1/sqrt(samples), so samples (noise / (NOISE_AIM target))^2, rounded up, within
-    [samples, max_samples]; ``samples`` when the noise is within the target already."""
+    """Samples (per copy or per direction alike) that bring a relative noise ``noise`` at ``samples``
+    under ``target``: noise falls as 1/sqrt(samples), so samples (noise / (NOISE_AIM target))^2,
+    rounded up, within [samples, max_samples]; ``samples`` when the noise is within the target already."""
     if noise <= target:
         return int(samples)
     return int(min(max_samples, math.ceil(samples * (noise / (NOISE_AIM * target)) ** 2)))
@@ -489,8 +495,7 @@ class AutoPlan:
         self.captures.append(record)
         if not np.any(again):
             return again, resolution, int(samples)
-        chosen, capped = resolution_for(float(errors[again].max()), resolution, self.resolution_target,
-                                        self.settings.capture_resolution)
+        chosen, capped = resolution_for(worst, resolution, self.resolution_target, self.settings.capture_resolution)
         if chosen == resolution:  # the cap is the resolution already: more pixels are not allowed
             record["capped"] = True
             return np.zeros_like(again), resolution, int(samples)
@@ -642,7 +647,7 @@ class AutoPlan:
                 f"target {self.resolution_target:.3g}, and error ~ 1 / R asks for {chosen}; measured again there: "
                 f"{section['error_max']:.3g}; the samples were spread over the finer pixels (noise follows rays, not pixels)")
         if any(record["capped"] for record in self.captures) and section["error_max"] > self.resolution_target:
-            cap = max(requested, min(MAX_RESOLUTION_FACTOR * requested, MAX_CAPTURE_RESOLUTION))
+            cap = resolution_cap(requested)
             self.report["skipped"].append(
                 f"capture resolutions above {cap} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
                 f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "

@@ -684,10 +684,10 @@ class Bake:
 
     def _auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
         """Auto's captures of a render chunk after its first pass ``first``: [(probe numbers, layout,
-        survey, (mean, copy_a, copy_b))]. Probes whose capture is too coarse (``AutoPlan.choose_capture``)
-        are captured again at the finer resolution, in renders sized for it by the memory budget, with
-        their own geometry pass; every group is then sampled to the noise target (independent passes,
-        seeds seed + 1, ...)."""
+        survey, (mean, copy_a, copy_b))]. When any valid probe's capture is too coarse
+        (``AutoPlan.choose_capture``), every valid probe is captured again at the finer resolution, in
+        renders sized for it by the memory budget, with their own geometry pass; every group is then
+        sampled to the noise target (independent passes, seeds seed + 1, ...)."""
         layout, auto, settings = self.layout, self.auto, self.settings
         again, resolution, samples = auto.choose_capture(flat, first, layout.height, layout.width, layout.basis,
                                                          layout.solid_angles, valid, self.samples_per_copy)
