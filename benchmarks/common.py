@@ -15,7 +15,7 @@ if ROOT not in sys.path:
 
 def fresh_scene():
     """bpy's empty factory scene (the add-on is not registered); returns the scene."""
-    import bpy
+    import bpy  # here: tradeoff.py imports this module in bpy-free tests
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return bpy.context.scene

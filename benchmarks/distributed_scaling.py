@@ -28,6 +28,10 @@ import sys
 import tempfile
 import time
 
+import dask
+import psutil  # a dependency of distributed
+from distributed import Client, LocalCluster
+
 import common  # noqa: E402  (puts the repository on sys.path)
 from sh_probes_addon import chunks, distributed  # noqa: E402
 from sh_probes_addon.volume import ProbeVolume  # noqa: E402
@@ -73,9 +77,6 @@ def _children_cpu_seconds():
 
 
 def _worker_rss_mib(cluster):
-    import psutil  # a dependency of distributed
-    from distributed import Client
-
     with Client(cluster) as client:
         return client.run(lambda: psutil.Process().memory_info().rss / 2**20)
 
@@ -101,9 +102,6 @@ def main():
     parser.add_argument("--probes-per-render", type=int, default=4)
     parser.add_argument("--chunks", type=int, default=4, help="chunk count of the fixed-chunk rows")
     options = parser.parse_args()
-
-    import dask
-    from distributed import LocalCluster
 
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     directory = tempfile.mkdtemp(prefix="sh_probes_distributed_bench_")

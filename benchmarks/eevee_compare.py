@@ -33,6 +33,9 @@ import common  # noqa: I001  (puts the repository on sys.path)
 import bpy
 import mathutils
 
+from benchmarks import scenes
+from sh_probes_addon.blender import preview
+from sh_probes_addon.blender.bake import bake_volume
 from sh_probes_addon.blender.compat import eevee_engine
 from sh_probes_addon.blender.demo_scene import _diffuse
 from tradeoff import error_summary, relative_errors, silenced_stdout
@@ -155,9 +158,6 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=40, help="frame side in pixels (default 40)")
     parser.add_argument("--out", default="out", help="folder for eevee_frames.png (default: out)")
     args = parser.parse_args(argv)
-    from benchmarks import scenes
-    from sh_probes_addon.blender import preview
-    from sh_probes_addon.blender.bake import bake_volume
 
     scene = common.fresh_scene()
     built = scenes.build(args.scene, scene)

@@ -24,6 +24,8 @@ import OpenEXR
 import common  # noqa: I001  (puts the repository on sys.path)
 import bpy
 
+from sh_probes_addon.blender.compat import eevee_engine, node_tree
+from sh_probes_addon.blender.node_builder import NodeBuilder, socket
 from tradeoff import silenced_stdout
 
 WIDTH = 512
@@ -44,8 +46,6 @@ def _emission(material, image=None, interpolation="Closest", u_range=(0.0, 1.0),
               constant=None):
     """Emission of ``scale`` * (texel - ``offset``) with u running over ``u_range`` across the plane, or of
     ``constant``."""
-    from sh_probes_addon.blender.node_builder import NodeBuilder, socket
-
     material.node_tree.nodes.clear()
     nodes = NodeBuilder(material.node_tree)
     emission = nodes.node("ShaderNodeEmission")
@@ -75,8 +75,6 @@ def _render(scene, directory):
 
 
 def main():
-    from sh_probes_addon.blender.compat import eevee_engine, node_tree
-
     scene = common.fresh_scene()
     bpy.ops.mesh.primitive_plane_add(size=2.0)
     material = bpy.data.materials.new("Measured")

@@ -39,7 +39,13 @@ import common  # noqa: I001  (puts the repository on sys.path)
 import bpy
 import mathutils
 
+import sh_probes_addon
+from benchmarks import scenes
 from eevee_compare import render
+from sh_probes_addon.blender import preview, preview_graph, props
+from sh_probes_addon.blender.bake import bake_volume
+from sh_probes_addon.blender.camera_pixels import camera_pixels
+from sh_probes_addon.blender.compat import eevee_engine
 from tradeoff import relative_errors, silenced_stdout
 
 SAMPLE_COUNTS = (16, 1)  # samples per pixel in both engines: the issue's steps, then one centred sample
@@ -49,12 +55,7 @@ VARIANTS = ("none", "no-lamps", "lamps-only", "half-atlas", "hq-normals")
 def factory_scene():
     """Issue 13's scene: the factory startup file, a 10 m plane at z = -1, a fitted 4x4x4 volume, baked
     with the default settings. Returns (scene, volume object, previewed objects, ProbeVolume)."""
-    from sh_probes_addon.blender import props
-    from sh_probes_addon.blender.bake import bake_volume
-
     bpy.ops.wm.read_factory_settings()
-    import sh_probes_addon
-
     sh_probes_addon.register()
     scene = bpy.context.scene
     bpy.ops.mesh.primitive_plane_add(size=10.0, location=(0.0, 0.0, -1.0))
@@ -70,9 +71,6 @@ def factory_scene():
 
 def benchmark_scene(name):
     """A benchmark scene with a camera in one corner of its volume's box looking at the opposite one."""
-    from benchmarks import scenes
-    from sh_probes_addon.blender.bake import bake_volume
-
     scene = common.fresh_scene()
     built = scenes.build(name, scene)
     with silenced_stdout():
@@ -96,9 +94,6 @@ def main(argv=None):
     parser.add_argument("--frames", metavar="DIR", help="keep the frames and the scored mask here")
     parser.add_argument("--variant", choices=VARIANTS, default="none", help="what to change (see above)")
     args = parser.parse_args(argv)
-    from sh_probes_addon.blender import preview, preview_graph
-    from sh_probes_addon.blender.camera_pixels import camera_pixels
-    from sh_probes_addon.blender.compat import eevee_engine
 
     rows = []
     for name in args.scenes:

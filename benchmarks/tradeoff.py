@@ -40,6 +40,11 @@ import time
 import numpy as np
 
 import common  # first: puts the repository on sys.path
+from sh_probes_addon.capture import LUMINANCE
+from sh_probes_addon.volume import PROBE_INVALID
+
+# What needs bpy (benchmarks.scenes, blender/, eevee_compare) is imported where it is used: the tests
+# import this module's pure helpers without bpy.
 
 FLOOR_SHARE = 0.05  # relative errors divide by at least this share of the median truth magnitude
 NORMALS_PER_POINT = 32  # random normals per point in the search for negative irradiance
@@ -241,8 +246,6 @@ def probe_normals(count, rng, turns=None):
 def probe_rms_errors(estimate, truth):
     """Auto's error measure per probe from (n, k, 3) RGB irradiance at k normals each: the RMS over the
     normals of the luminance error, over the mean luminance of the truth. Returns (n,)."""
-    from sh_probes_addon.capture import LUMINANCE
-
     estimate = np.asarray(estimate, dtype=np.float64) @ LUMINANCE
     truth = np.asarray(truth, dtype=np.float64) @ LUMINANCE
     return np.sqrt(np.mean((estimate - truth) ** 2, axis=1)) / np.mean(truth, axis=1)
@@ -344,7 +347,6 @@ class SceneBench:
         """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
         12 icosahedron normals in PROBE_TURNS turns each (``probe_normals``); ``score`` then adds err_probe_rms."""
         from sh_probes_addon.blender.truth import plane_truth
-        from sh_probes_addon.volume import PROBE_INVALID
 
         from benchmarks import scenes
 

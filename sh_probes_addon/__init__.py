@@ -8,7 +8,7 @@ _registered_modules = []
 
 
 def register():
-    from .blender import registration
+    from .blender import registration  # here: importing the package needs no bpy
 
     registration.register()
     _registered_modules.append(registration)

@@ -2,13 +2,12 @@
 
 The wheel has no window, so ``bpy.ops.sh_probes.bake('INVOKE_DEFAULT')`` runs ``execute`` (Blender
 skips ``invoke`` without a window). The modal path is driven by calling the operator's own
-``invoke`` and ``modal`` on a plain copy of the class, with a recording window manager. A fake
-``blender.bake`` module that follows the contract tests the operator's logic; the real bake checks
+``invoke`` and ``modal`` on a plain copy of the class, with a recording window manager. A fake ``Bake``
+and ``bake_volume`` that follow the contract, patched into ``blender.bake``, test the operator's logic; the real bake checks
 that a modal bake cancelled after one chunk leaves the scene unchanged.
 """
 
 import os
-import sys
 import types
 
 import numpy as np
@@ -16,9 +15,6 @@ import pytest
 
 from sh_probes_addon.errors import BakeError, ProbeFileError
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
-
-BAKE_MODULE = "sh_probes_addon.blender.bake"
-
 
 def synthetic_volume(resolution, world_from_grid, seed=0, invalid=0, noise=0.02):
     """A ProbeVolume with gradients and random coefficients; the first ``invalid`` probes are invalid."""
@@ -275,10 +271,11 @@ def fake_bake_volume(scene, volume_object, settings=None, progress=None, **optio
 
 
 @pytest.fixture
-def fake_bake(monkeypatch):
-    module = types.ModuleType(BAKE_MODULE)
-    module.Bake, module.bake_volume = FakeBake, fake_bake_volume
-    monkeypatch.setitem(sys.modules, BAKE_MODULE, module)
+def fake_bake(addon, monkeypatch):
+    from sh_probes_addon.blender import bake
+
+    monkeypatch.setattr(bake, "Bake", FakeBake)
+    monkeypatch.setattr(bake, "bake_volume", fake_bake_volume)
     monkeypatch.setattr(FakeBake, "instances", [])
     return FakeBake
 

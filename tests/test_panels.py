@@ -234,13 +234,12 @@ class RecordingGPU:
             shader=types.SimpleNamespace(from_builtin=self._from_builtin),
             state=types.SimpleNamespace(depth_test_set=lambda mode: self.calls.append(("depth_test", mode))),
         )
-        self.batch_module = types.SimpleNamespace(batch_for_shader=self._batch_for_shader)
 
     def _from_builtin(self, name):
         self.calls.append(("shader", name))
         return self.shader
 
-    def _batch_for_shader(self, shader, kind, content):
+    def batch_for_shader(self, shader, kind, content):
         assert shader is self.shader and kind == 'POINTS' and set(content) == {"pos", "color"}
         batch = types.SimpleNamespace(content=content, draw=lambda used: self.calls.append(("draw", id(batch))))
         self.batches.append(batch)
@@ -248,14 +247,12 @@ class RecordingGPU:
 
 
 def test_probe_display_draws_each_baked_volume_and_caches_its_batch(addon, monkeypatch):
-    import sys
-
     from sh_probes_addon.blender import probe_display, props
 
     bpy = addon
     recording = RecordingGPU()
-    monkeypatch.setitem(sys.modules, "gpu", recording.module)
-    monkeypatch.setitem(sys.modules, "gpu_extras.batch", recording.batch_module)
+    monkeypatch.setattr(probe_display, "gpu", recording.module)
+    monkeypatch.setattr(probe_display, "batch_for_shader", recording.batch_for_shader)
     bpy.ops.sh_probes.add_volume(resolution=(2, 1, 1))
     baked = bpy.context.active_object
     state = np.array([0, 3], dtype=np.uint8).reshape(2, 1, 1)

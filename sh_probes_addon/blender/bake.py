@@ -32,10 +32,13 @@ from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
 from ..volume import ProbeVolume, local_from_grid
+from . import lamps as blender_lamps
 from . import osl_camera
 from .bake_report import bake_report
 from .capture_render import LIGHT_PATH_SETTINGS, CaptureRenderer, render_view_layer
+from .props import bake_settings_from_object
 from .scene_state import SceneChanges, snapshot
+from .world import distant_world
 
 __all__ = ["Bake", "BakeResult", "bake_volume", "volume_transform"]
 
@@ -143,8 +146,6 @@ class Bake:
         self.timer.add("lamps", started)
         self.on_the_fly = [lamp for lamp in self.lamps if lamp.mode == "ON_THE_FLY"]
         if self.auto is not None:
-            from .world import distant_world
-
             self.auto.distant, self.auto.report["distant_light"] = distant_world(
                 self.scene, self._depsgraph(), settings.lmax)
 
@@ -337,10 +338,6 @@ class Bake:
     # Internals -----------------------------------------------------------------------------------
 
     def _settings_from_object(self):
-        try:
-            from .props import bake_settings_from_object
-        except ImportError as error:  # pragma: no cover - the add-on ships props
-            raise BakeError("no bake settings given and the add-on's properties are unavailable") from error
         if self.volume_object is None or not hasattr(self.volume_object, "sh_probes"):
             raise BakeError("no bake settings given and the object has no SH probe settings (register the add-on)")
         return bake_settings_from_object(self.volume_object)
@@ -353,8 +350,6 @@ class Bake:
         return depsgraph
 
     def _collect_lamps(self):
-        from . import lamps as blender_lamps
-
         notes = []
         lamps = list(blender_lamps.collect_lamps(self._depsgraph(), self.settings.lamp_mode, notes))
         for note in notes:
@@ -609,8 +604,6 @@ class Bake:
     def _shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
         ``probe_ids`` (n,)."""
-        from . import lamps as blender_lamps
-
         if not self.lamps:
             return np.ones((0, len(positions)))
         depsgraph = self._depsgraph()

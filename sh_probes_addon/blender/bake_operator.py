@@ -16,7 +16,6 @@ In a saved file every finished render chunk is kept in a checkpoint folder besid
 when a checkpoint there matches the volume (``resumable_checkpoint``). A plain bake discards it.
 """
 
-import importlib
 import os
 
 import bpy
@@ -24,16 +23,11 @@ from bpy.props import BoolProperty
 
 from .. import capture, checkpoint
 from ..errors import SHProbesError
-from . import props
+from . import bake, props
 
 TICK_SECONDS = 0.01  # a chunk renders for much longer; the tick only hands control back to the UI
 
 _running_operator = None  # the modal bake in progress, for the undo/load handlers
-
-
-def bake_module():
-    """``blender.bake``, imported on first use: registration stays light, and tests can substitute it."""
-    return importlib.import_module(".bake", __package__)
 
 
 def poll_can_bake(cls, context):
@@ -81,7 +75,7 @@ def resumable_checkpoint(obj):
         settings = props.bake_settings_from_object(obj)
     except SHProbesError:
         return False
-    return manifest.get("world_from_grid") == bake_module().volume_transform(obj, settings.resolution).tolist()
+    return manifest.get("world_from_grid") == bake.volume_transform(obj, settings.resolution).tolist()
 
 
 def result_bake_time(result):
@@ -141,8 +135,8 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
             return {'CANCELLED'}
         self._begin(context)
         try:
-            result = bake_module().bake_volume(scene, obj, settings, progress=self._progress_callback(context),
-                                               **self._checkpoint_options(obj))
+            result = bake.bake_volume(scene, obj, settings, progress=self._progress_callback(context),
+                                      **self._checkpoint_options(obj))
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}
@@ -171,14 +165,14 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
         try:
             if settings is None:
                 settings = props.bake_settings_from_object(obj)
-            bake = bake_module().Bake(scene, obj, settings, progress=self._progress_callback(context),
-                                      **self._checkpoint_options(obj))
-            bake.start()
+            running = bake.Bake(scene, obj, settings, progress=self._progress_callback(context),
+                                **self._checkpoint_options(obj))
+            running.start()
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}
         global _running_operator
-        self._bake = bake
+        self._bake = running
         self._scene_name, self._object_name = scene.name, obj.name
         self._begin(context)
         self._timer = context.window_manager.event_timer_add(TICK_SECONDS, window=context.window)

@@ -76,7 +76,7 @@ def _lamp_modes(bake):
 def _peak_rss_mb():
     """This process's peak resident set size in MiB so far, or None where the OS does not say (Windows)."""
     try:
-        import resource
+        import resource  # Unix only: imported here so that the report works on Windows
     except ImportError:
         return None
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

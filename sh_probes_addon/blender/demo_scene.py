@@ -18,6 +18,7 @@ import bpy
 import mathutils
 
 from ..settings import BakeSettings
+from . import props
 from .compat import node_tree
 
 __all__ = ["Room", "ROOM_LOWER", "ROOM_UPPER", "WINDOW", "build_room"]
@@ -262,8 +263,6 @@ def _volume(collection, settings, name):
     obj.scale = [(b - a) / 2.0 for a, b in zip(ROOM_LOWER, ROOM_UPPER)]
     collection.objects.link(obj)
     if hasattr(obj, "sh_probes"):  # the add-on is registered: the volume carries its settings
-        from . import props
-
         obj.sh_probes.is_volume = True
         props.apply_settings_to_object(obj, settings)
     return obj

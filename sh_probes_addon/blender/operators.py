@@ -13,7 +13,9 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from mathutils import Matrix
 
 from ..errors import SHProbesError
+from ..export_three import export_three
 from ..settings import BakeSettings
+from ..volume import ProbeVolume, local_from_grid
 from . import props
 
 VOLUME_NAME = "SH Probe Volume"
@@ -190,8 +192,6 @@ class SH_PROBES_OT_export_three(bpy.types.Operator):
         return {'RUNNING_MODAL'}
 
     def execute(self, context):
-        from ..export_three import export_three
-
         directory = bpy.path.abspath(self.directory)
         obj = context.active_object
         try:
@@ -221,8 +221,6 @@ class SH_PROBES_OT_import_volume(bpy.types.Operator, ImportHelper):
         return poll_can_add_object(cls, context)
 
     def execute(self, context):
-        from ..volume import ProbeVolume, local_from_grid
-
         path = bpy.path.abspath(self.filepath)
         try:
             volume = ProbeVolume.load(path)

@@ -104,7 +104,7 @@ def compile_source(source, directory):
     """Compile OSL ``source`` with Cycles' compiler in ``directory``; return the bytecode text.
     Raises BakeError when this Blender has no OSL or the compiler refuses the source."""
     try:
-        import _cycles
+        import _cycles  # Blender's own module, absent from a build without Cycles: the error below says so
     except ImportError as error:
         raise BakeError("Cycles is not available in this Blender, so the capture camera cannot compile") from error
     if not hasattr(_cycles, "osl_compile"):

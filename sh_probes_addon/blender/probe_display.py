@@ -6,7 +6,9 @@ background mode, where the gpu module cannot draw). ``Scene.sh_probes.show_probe
 """
 
 import bpy
+import gpu
 import numpy as np
+from gpu_extras.batch import batch_for_shader
 
 from ..errors import SHProbesError
 from . import props
@@ -59,8 +61,6 @@ class ProbeDisplay:
         self._cache.clear()
 
     def draw(self):
-        import gpu
-
         context = bpy.context
         scene_settings = context.scene.sh_probes
         if not scene_settings.show_probes:
@@ -75,8 +75,6 @@ class ProbeDisplay:
         gpu.state.depth_test_set('NONE')
 
     def _batch(self, shader, obj, display_mode):
-        from gpu_extras.batch import batch_for_shader
-
         data = obj.sh_probes.baked_data
         cached = self._cache.get(obj.name)
         if cached is not None and cached[0] == data and cached[1] == display_mode:

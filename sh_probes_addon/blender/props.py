@@ -18,6 +18,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, In
 
 from ..errors import ProbeFileError
 from ..settings import BakeSettings
+from ..volume import PROBE_INVALID, ProbeVolume
 
 _DEFAULTS = BakeSettings()
 
@@ -284,8 +285,6 @@ def store_volume(obj, volume, bake_time=None):
 
     ``bake_time`` in seconds; None takes ``volume.metadata['timings']['total']`` when present.
     """
-    from ..volume import PROBE_INVALID
-
     props = obj.sh_probes
     props.baked_data = base64.b64encode(volume.to_bytes()).decode("ascii")
     if bake_time is None:
@@ -302,8 +301,6 @@ def has_stored_volume(obj):
 
 def stored_volume(obj):
     """The object's baked ProbeVolume, or None when it has none; raises ProbeFileError for damaged data."""
-    from ..volume import ProbeVolume
-
     data = obj.sh_probes.baked_data
     if not data:
         return None

@@ -10,6 +10,8 @@ import sys
 
 import bpy
 
+from ..cli import main as cli_main
+
 MODULES = ("props", "operators", "bake_operator", "preview", "world", "panels", "probe_display")
 CLI_COMMAND = "sh_probes"
 
@@ -42,9 +44,7 @@ def ensure_oslquery_importable():
 
 
 def _cli_handler(argv):
-    from ..cli import main
-
-    return main(argv)
+    return cli_main(argv)
 
 
 def register():

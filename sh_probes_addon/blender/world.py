@@ -23,7 +23,8 @@ from .. import environment
 from ..errors import SHProbesError
 from ..sh import CUBEMAP_FACES
 from ..settings import BakeSettings
-from . import lamps as lamp_glue
+from . import lamps as blender_lamps
+from . import operators, props
 
 WORLD_PROBE_NAME = "World Probe"
 
@@ -277,17 +278,17 @@ def world_volume(source, lmax, world=None, path="", location=(0.0, 0.0, 0.0), si
 
 # Object types that can occlude, reflect or scatter light: any of them in the render means a probe's
 # light is not distant only. Lamps' own geometry types plus hair curves, point clouds and volumes.
-_SCENE_GEOMETRY_TYPES = frozenset(lamp_glue.GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
+_SCENE_GEOMETRY_TYPES = frozenset(blender_lamps.GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
 
 
 def distant_world(scene, depsgraph, lmax):
     """(coefficients (K, 3), reason) when the render holds no geometry, so probes see only the world and
     unshadowed lamps and need no render; (None, reason) otherwise. ``reason`` is a sentence for the report."""
-    collections = lamp_glue.render_collections(scene)
-    with lamp_glue.render_evaluation(depsgraph):  # what renders, viewport-hidden objects included
+    collections = blender_lamps.render_collections(scene)
+    with blender_lamps.render_evaluation(depsgraph):  # what renders, viewport-hidden objects included
         for instance in depsgraph.object_instances:
             obj = instance.object
-            if obj.type in _SCENE_GEOMETRY_TYPES and lamp_glue.instance_renders(depsgraph, instance, collections):
+            if obj.type in _SCENE_GEOMETRY_TYPES and blender_lamps.instance_renders(depsgraph, instance, collections):
                 return None, f"the render holds geometry ('{obj.name}'), which occludes and reflects light"
     try:
         light = read_world(scene.world)
@@ -332,8 +333,6 @@ class SH_PROBES_OT_project_world(bpy.types.Operator):
         return True
 
     def execute(self, context):
-        from . import operators, props
-
         location = tuple(self.location if self.properties.is_property_set("location") else context.scene.cursor.location)
         try:
             volume = world_volume(self.source, self.lmax, context.scene.world, bpy.path.abspath(self.filepath), location)

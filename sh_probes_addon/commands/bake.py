@@ -18,8 +18,17 @@ import shutil
 import signal
 import sys
 
-from .. import distributed
+import numpy as np
+
+from .. import capture, distributed
+from .. import register as register_addon
+from .. import unregister as unregister_addon
+from ..checkpoint import checkpoint_folder
 from ..errors import BakeCancelled, SHProbesError
+from ..settings import BakeSettings
+from ..volume import write_atomic
+
+# bpy and blender/ are imported inside run and its helpers: --help and --dask run without bpy.
 
 HELP = "Bake SH probes of a .blend file with Cycles and write the volume as an EXR file."
 
@@ -117,8 +126,6 @@ def add_arguments(parser):
 
 def _name_setting_defaults(parser):
     """A settings flag left out keeps the volume's value, so its help names the value of a new volume."""
-    from ..settings import BakeSettings
-
     defaults = BakeSettings().to_dict()
     fields = dict(SETTING_FLAGS, resolution=("resolution", None))
     for action in parser._actions:
@@ -171,12 +178,7 @@ def run(args):
         _check_writable(args.report, "report")
 
     import bpy
-    import numpy as np
 
-    import sh_probes_addon
-    from .. import capture
-    from ..checkpoint import checkpoint_folder
-    from ..settings import BakeSettings
     from ..blender.bake import bake_volume
 
     blend = _blend_path(bpy, args.blend)
@@ -190,14 +192,14 @@ def run(args):
         except RuntimeError as error:
             raise SHProbesError(f"{blend}: cannot open: {_first_line(error)}") from None
     if not registered:
-        sh_probes_addon.register()  # the file's volume settings live in the add-on's properties
+        register_addon()  # the file's volume settings live in the add-on's properties
     cancel = _Cancel(bpy)
     previous_handler = signal.signal(signal.SIGTERM, cancel.handle)
     volume_object = None
     try:
         scene = _scene(bpy, args.scene)
         volume_object = _volume_object(bpy, scene, args, blend)
-        settings = _settings(volume_object, args, chunk, BakeSettings)
+        settings = _settings(volume_object, args, chunk)
         too_costly = capture.cost_warning(settings)
         if too_costly and not args.force:
             raise SHProbesError(f"{too_costly}; lower the resolution or samples, or add --force")
@@ -230,7 +232,7 @@ def run(args):
         if args.bounds is not None and volume_object is not None and not volume_object.users_collection:
             bpy.data.objects.remove(volume_object)  # the temporary box, unless --save kept it
         if not registered:
-            sh_probes_addon.unregister()
+            unregister_addon()
     report = result.report
     print(f"sh_probes: wrote {args.out}: {report['probes']['baked']} probes in {report['timings']['total']:.1f} s, "
           f"mean noise {report['noise']['mean']:.3g}, {report['invalid_probes']} invalid", file=sys.stderr)
@@ -245,8 +247,6 @@ def run(args):
 def _write_outputs(bpy, args, blend, scene, volume_object, settings, result, cancel):
     """The volume, the report and (--save) the .blend; a cancel or failure on the way removes the
     output files this run wrote, so a cancelled bake leaves nothing behind."""
-    from ..volume import write_atomic
-
     written = []
     try:
         result.volume.save(args.out)
@@ -375,11 +375,11 @@ def _volume_object(bpy, scene, args, blend):
     return volumes[0]
 
 
-def _settings(volume_object, args, chunk, settings_class):
+def _settings(volume_object, args, chunk):
     """The volume's own settings (defaults for a --bounds box) with the command line's overrides."""
     from ..blender.props import bake_settings_from_object
 
-    settings = settings_class() if args.bounds is not None else bake_settings_from_object(volume_object)
+    settings = BakeSettings() if args.bounds is not None else bake_settings_from_object(volume_object)
     values = settings.to_dict()
     for flag, (field, choices) in SETTING_FLAGS.items():
         value = getattr(args, flag)
@@ -391,4 +391,4 @@ def _settings(volume_object, args, chunk, settings_class):
         values["chunk"] = chunk
     if args.indirect_only:
         values["include_lamps"] = False
-    return settings_class.from_dict(values)
+    return BakeSettings.from_dict(values)

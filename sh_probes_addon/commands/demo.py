@@ -27,6 +27,11 @@ import sys
 import time
 
 import numpy as np
+import OpenEXR
+
+from ..errors import SHProbesError
+
+# bpy and blender/ are imported inside run: --help runs without bpy.
 
 HELP = "Bake the built-in demo room, preview it, render reference vs preview to OUT/demo_preview.png."
 
@@ -67,7 +72,6 @@ def run(args):
     from ..blender.camera_pixels import camera_pixels
     from ..blender.compat import eevee_engine
     from ..blender.bake import bake_volume
-    from ..errors import SHProbesError
 
     options = dict(QUICK if args.quick else FULL)
     for key, value in (("resolution", args.resolution), ("samples", args.samples),
@@ -206,8 +210,6 @@ def _render_settings(scene, width, height):
 
 def _render(bpy, scene, directory, label, samples, seed, started):
     """Render the scene camera's view with ``samples`` at ``seed``: linear RGBA (H, W, 4), rows top to bottom."""
-    import OpenEXR
-
     scene.cycles.samples = samples
     scene.cycles.seed = seed
     path = os.path.join(directory, "demo_render.exr")

@@ -1,5 +1,8 @@
 """``export-three VOL.exr --out DIR``: the volume as a three.js light-probe grid (bpy-free; docs/three.md)."""
 
+from ..export_three import export_three
+from ..volume import ProbeVolume
+
 HELP = ("write DIR/probes.json and probes.bin for three.js's LightProbeGrid (clients/three/sh-probes-three.js): "
         "bands 0-2 in three.js's Y-up frame, on-the-fly lamps baked in")
 
@@ -14,9 +17,6 @@ def add_arguments(parser):
 
 
 def run(args):
-    from ..export_three import export_three
-    from ..volume import ProbeVolume
-
     report = export_three(ProbeVolume.load(args.volume), args.out, args.resolution, name=args.volume)
     truncation, error = report["truncation_error"], report["irradiance_error_at_probes"]
     print(f"sh_probes: wrote {args.out}/probes.json ({'x'.join(map(str, report['source_resolution']))} probes "

@@ -2,6 +2,10 @@
 
 import os
 
+from ..chunks import merge
+from ..errors import BakeError
+from ..volume import PROBE_DILATED, PROBE_INVALID, ProbeVolume
+
 HELP = "merge the chunk parts of a split bake (bake --chunk I/N) into one volume"
 
 
@@ -11,10 +15,6 @@ def add_arguments(parser):
 
 
 def run(args):
-    from ..chunks import merge
-    from ..errors import BakeError
-    from ..volume import ProbeVolume, PROBE_DILATED, PROBE_INVALID
-
     out = os.path.abspath(args.out)
     if any(os.path.abspath(part) == out for part in args.parts):
         raise BakeError(f"--out {args.out} is one of the parts; write the merged volume elsewhere")

@@ -1,13 +1,16 @@
 """``project-world (SCENE.blend | --image ENV | --cubemap DIR) --out VOL.exr [--order L]``: distant light into a
 one-probe volume, projected with exact texel solid angles and no render (docs/quality.md)."""
 
+from ..errors import SHProbesError
+from ..settings import BakeSettings
+
+# bpy and blender/ are imported inside run: --help runs without bpy.
+
 HELP = ("project a world environment (a .blend's world, an equirect image or a cube-map folder) straight into SH, "
         "without rendering, as a one-probe volume")
 
 
 def add_arguments(parser):
-    from ..settings import BakeSettings
-
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("blend", nargs="?", metavar="SCENE.blend",
                         help="a .blend file whose scene world is projected (Background colour and strength, "
@@ -29,7 +32,6 @@ def run(args):
     import bpy
 
     from ..blender.world import world_volume
-    from ..errors import SHProbesError
 
     if not 0 <= args.order <= 32:
         raise SHProbesError(f"--order must be between 0 and 32, got {args.order}")

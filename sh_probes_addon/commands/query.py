@@ -5,6 +5,7 @@ import io
 import numpy as np
 
 from ..errors import SHProbesError
+from ..volume import ProbeVolume, write_atomic
 
 HELP = "Irradiance E of a baked volume at points and normals (.npy files); a white diffuse surface shows E / pi."
 
@@ -21,8 +22,6 @@ def add_arguments(parser):
 
 
 def run(args):
-    from ..volume import ProbeVolume, write_atomic
-
     probe_volume = ProbeVolume.load(args.volume)
     points = _load_vectors(args.points)
     normals = _load_vectors(args.normals)
