@@ -24,6 +24,7 @@ from bpy.props import BoolProperty
 from .. import capture, checkpoint
 from ..errors import SHProbesError
 from . import bake, props
+from .operators import poll_active_volume
 
 TICK_SECONDS = 0.01  # a chunk renders for much longer; the tick only hands control back to the UI
 
@@ -31,14 +32,10 @@ _running_operator = None  # the modal bake in progress, for the undo/load handle
 
 
 def poll_can_bake(cls, context):
-    if context.mode != 'OBJECT':
-        cls.poll_message_set("Switch to Object Mode to bake")
+    if not poll_active_volume(cls, context):
         return False
     if context.scene.sh_probes.bake_running:
         cls.poll_message_set("A bake is already running")
-        return False
-    if not props.is_volume_object(context.active_object):
-        cls.poll_message_set("Make an SH probe volume active (add one with Add Volume)")
         return False
     return True
 

@@ -40,18 +40,22 @@ def poll_can_add_object(cls, context):
     return True
 
 
-def poll_active_volume(cls, context, need_bake=False):
-    """True when the active object is a probe volume (with a stored bake if ``need_bake``)."""
+def poll_volume(cls, context, obj, need_bake=False):
+    """True in Object Mode when ``obj`` is a probe volume (with a stored bake if ``need_bake``)."""
     if not poll_object_mode(cls, context):
         return False
-    obj = context.active_object
     if not props.is_volume_object(obj):
         cls.poll_message_set("Make an SH probe volume active (add one with Add Volume)")
         return False
     if need_bake and not props.has_stored_volume(obj):
-        cls.poll_message_set("The active volume has no bake yet")
+        cls.poll_message_set(f"The volume {obj.name!r} has no bake yet")
         return False
     return True
+
+
+def poll_active_volume(cls, context, need_bake=False):
+    """``poll_volume`` of the active object."""
+    return poll_volume(cls, context, context.active_object, need_bake)
 
 
 def selection_world_bounds(context):

@@ -13,7 +13,7 @@ from ..preview_atlas import PREVIEW_LMAX
 from . import props
 from .compat import node_tree
 from .node_builder import NodeBuilder, socket
-from .operators import poll_object_mode
+from .operators import poll_object_mode, poll_volume
 from .preview_graph import build_preview, preview_name
 
 __all__ = ["preview_material", "apply_preview", "remove_preview", "has_preview", "classes"]
@@ -155,14 +155,7 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not poll_object_mode(cls, context):
-            return False
-        volume_object = _volume_object(context, "")
-        if volume_object is None:
-            cls.poll_message_set("Make an SH probe volume active (the scene has none, or several)")
-            return False
-        if not props.has_stored_volume(volume_object):
-            cls.poll_message_set(f"The volume {volume_object.name!r} has no bake yet")
+        if not poll_volume(cls, context, _volume_object(context, ""), need_bake=True):
             return False
         if not _preview_targets(context):
             cls.poll_message_set("Select the objects to preview (meshes, curves, surfaces, metaballs or text)")

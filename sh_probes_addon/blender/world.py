@@ -324,13 +324,7 @@ class SH_PROBES_OT_project_world(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != 'OBJECT':
-            cls.poll_message_set("Switch to Object Mode")
-            return False
-        if context.collection is None or context.collection.library is not None:
-            cls.poll_message_set("The active collection cannot take new objects")
-            return False
-        return True
+        return operators.poll_can_add_object(cls, context)
 
     def execute(self, context):
         location = tuple(self.location if self.properties.is_property_set("location") else context.scene.cursor.location)
