@@ -37,7 +37,7 @@ from benchmarks import scenes
 from sh_probes_addon.blender import preview
 from sh_probes_addon.blender.bake import bake_volume
 from sh_probes_addon.blender.compat import eevee_engine
-from sh_probes_addon.blender.demo_scene import _diffuse
+from sh_probes_addon.blender.scene_building import diffuse_material
 from tradeoff import error_summary, relative_errors, silenced_stdout
 
 MASK_SHARE = 0.85  # pixels whose ray passes within this share of the sphere's angular radius are scored
@@ -47,7 +47,7 @@ FRAME_FILL = 0.8  # the sphere's angular radius over the half field of view
 def white_material(obj):
     """Give ``obj`` a single white diffuse material (albedo 1), the comparison's test surface."""
     obj.data.materials.clear()
-    obj.data.materials.append(_diffuse("Comparison White", (1.0, 1.0, 1.0)))
+    obj.data.materials.append(diffuse_material("Comparison White", (1.0, 1.0, 1.0)))
 
 
 def test_sphere(obj):

@@ -7,7 +7,7 @@ probes is what the SH gradients must carry; a point lamp would be evaluated exac
 import bpy
 
 from sh_probes_addon.blender.compat import node_tree
-from sh_probes_addon.blender.demo_scene import _diffuse, _emission, _slab, _sphere
+from sh_probes_addon.blender.scene_building import diffuse_material, emission_material, slab, sphere
 from sh_probes_addon.settings import BakeSettings
 
 from . import BenchScene, add_volume
@@ -25,12 +25,12 @@ def build(scene):
     background.inputs["Color"].default_value = (0.05, 0.06, 0.08, 1.0)
     scene.world = world
 
-    _slab(collection, "Ground", (-5.0, -5.0, -0.1), (5.0, 5.0, 0.0), _diffuse("Sphere Light Ground", (0.5, 0.5, 0.5)))
-    _slab(collection, "Block", (0.5, -0.35, 0.0), (1.1, 0.35, 0.7), _diffuse("Sphere Light Block", (0.8, 0.8, 0.8)))
-    _sphere(collection, "Sphere Light", SPHERE_CENTRE, SPHERE_RADIUS,
-            _emission("Sphere Light Emission", (1.0, 0.85, 0.7), SPHERE_RADIANCE))
+    slab(collection, "Ground", (-5.0, -5.0, -0.1), (5.0, 5.0, 0.0), diffuse_material("Sphere Light Ground", (0.5, 0.5, 0.5)))
+    slab(collection, "Block", (0.5, -0.35, 0.0), (1.1, 0.35, 0.7), diffuse_material("Sphere Light Block", (0.8, 0.8, 0.8)))
+    sphere(collection, "Sphere Light", SPHERE_CENTRE, SPHERE_RADIUS,
+            emission_material("Sphere Light Emission", (1.0, 0.85, 0.7), SPHERE_RADIANCE))
 
-    test_object = _sphere(collection, "Test sphere", (-0.6, 0.45, 0.5), 0.25, _diffuse("Test White", (1.0, 1.0, 1.0)))
+    test_object = sphere(collection, "Test sphere", (-0.6, 0.45, 0.5), 0.25, diffuse_material("Test White", (1.0, 1.0, 1.0)))
     volume = add_volume(collection, (0.3, 0.0, 0.8), (1.2, 1.0, 0.75), "Sphere Light Probes")
     settings = BakeSettings(resolution=(4, 4, 3), lmax=2, samples=32, capture_resolution=12)
     return BenchScene("sphere_light", volume, settings, test_object)

@@ -7,21 +7,23 @@ preview (a sphere on the table, a box and a cylinder on the floor) and a camera 
 It sets the scene's Cycles light paths to few bounces (enough for an all-diffuse room) and returns
 ``Room(volume, preview_objects, settings)``. The volume is an Empty of display type CUBE spanning
 [-1, 1]^3 in its local frame, scaled to the room's interior; its probes sit at cell centres.
-Used by ``make demo`` (commands/demo.py), the benchmarks and the tests.
+Used by ``make demo`` (commands/demo.py), the benchmarks and the tests; its building blocks
+(materials, boxes, spheres) are ``scene_building``'s, its sky and sun (``demo_sky``, ``demo_sun``) light
+the outdoor benchmark scene too.
 """
 
 import math
 from typing import NamedTuple
 
-import bmesh
 import bpy
 import mathutils
 
 from ..settings import BakeSettings
 from . import props
 from .compat import node_tree
+from .scene_building import cylinder, diffuse_material, emission_material, mesh_object, slab, sphere
 
-__all__ = ["Room", "ROOM_LOWER", "ROOM_UPPER", "WINDOW", "build_room"]
+__all__ = ["Room", "ROOM_LOWER", "ROOM_UPPER", "WINDOW", "build_room", "demo_sky", "demo_sun"]
 
 # The room's interior, in metres: x across (window in the +X wall), y in depth, z up.
 ROOM_LOWER = (-2.0, -1.6, 0.0)
@@ -53,42 +55,42 @@ def build_room(scene, resolution=(6, 5, 4), samples=32, capture_resolution=12, l
                             capture_resolution=capture_resolution, gradient_mode=gradient_mode)
     collection = bpy.data.collections.new(name)
     scene.collection.children.link(collection)
-    _sky(scene)
+    demo_sky(scene)
     _light_paths(scene.cycles)
 
-    white = _diffuse("Demo White", WHITE)
-    floor = _diffuse("Demo Floor", (0.55, 0.42, 0.3))
-    wood = _diffuse("Demo Wood", (0.6, 0.25, 0.12))
-    green = _diffuse("Demo Green", (0.2, 0.5, 0.25))
-    blue = _diffuse("Demo Blue", (0.2, 0.3, 0.7))
+    white = diffuse_material("Demo White", WHITE)
+    floor = diffuse_material("Demo Floor", (0.55, 0.42, 0.3))
+    wood = diffuse_material("Demo Wood", (0.6, 0.25, 0.12))
+    green = diffuse_material("Demo Green", (0.2, 0.5, 0.25))
+    blue = diffuse_material("Demo Blue", (0.2, 0.3, 0.7))
     (x0, y0, z0), (x1, y1, z1) = ROOM_LOWER, ROOM_UPPER
     t = WALL
-    _slab(collection, "Floor", (x0 - t, y0 - t, z0 - t), (x1 + t, y1 + t, z0), floor)
-    _slab(collection, "Ceiling", (x0 - t, y0 - t, z1), (x1 + t, y1 + t, z1 + t), white)
-    _slab(collection, "Wall -X", (x0 - t, y0, z0), (x0, y1, z1), white)
-    _slab(collection, "Wall -Y", (x0, y0 - t, z0), (x1, y0, z1), blue)
-    _slab(collection, "Wall +Y", (x0, y1, z0), (x1, y1 + t, z1), white)
+    slab(collection, "Floor", (x0 - t, y0 - t, z0 - t), (x1 + t, y1 + t, z0), floor)
+    slab(collection, "Ceiling", (x0 - t, y0 - t, z1), (x1 + t, y1 + t, z1 + t), white)
+    slab(collection, "Wall -X", (x0 - t, y0, z0), (x0, y1, z1), white)
+    slab(collection, "Wall -Y", (x0, y0 - t, z0), (x1, y0, z1), blue)
+    slab(collection, "Wall +Y", (x0, y1, z0), (x1, y1 + t, z1), white)
     (wy0, wy1), (wz0, wz1) = WINDOW
     # The +X wall in four pieces around the window's opening.
-    _slab(collection, "Wall +X below", (x1, y0, z0), (x1 + t, y1, wz0), white)
-    _slab(collection, "Wall +X above", (x1, y0, wz1), (x1 + t, y1, z1), white)
-    _slab(collection, "Wall +X left", (x1, y0, wz0), (x1 + t, wy0, wz1), white)
-    _slab(collection, "Wall +X right", (x1, wy1, wz0), (x1 + t, y1, wz1), white)
+    slab(collection, "Wall +X below", (x1, y0, z0), (x1 + t, y1, wz0), white)
+    slab(collection, "Wall +X above", (x1, y0, wz1), (x1 + t, y1, z1), white)
+    slab(collection, "Wall +X left", (x1, y0, wz0), (x1 + t, wy0, wz1), white)
+    slab(collection, "Wall +X right", (x1, wy1, wz0), (x1 + t, y1, wz1), white)
 
     # Furniture: a table (top and four legs) and a shelf against the +Y wall.
-    _slab(collection, "Table top", (-1.2, -0.5, 0.72), (0.0, 0.3, 0.78), wood)
+    slab(collection, "Table top", (-1.2, -0.5, 0.72), (0.0, 0.3, 0.78), wood)
     for number, (lx, ly) in enumerate(((-1.15, -0.45), (-0.05, -0.45), (-1.15, 0.25), (-0.05, 0.25))):
-        _slab(collection, f"Table leg {number}", (lx - 0.04, ly - 0.04, 0.0), (lx + 0.04, ly + 0.04, 0.72), wood)
-    _slab(collection, "Shelf", (-1.9, 1.15, 0.0), (-0.7, 1.6, 1.6), green)
+        slab(collection, f"Table leg {number}", (lx - 0.04, ly - 0.04, 0.0), (lx + 0.04, ly + 0.04, 0.72), wood)
+    slab(collection, "Shelf", (-1.9, 1.15, 0.0), (-0.7, 1.6, 1.6), green)
 
     preview_objects = [
-        _sphere(collection, "Preview sphere", (-0.6, -0.1, 1.03), 0.25, white),
-        _slab(collection, "Preview box", (0.9, 0.7, 0.0), (1.4, 1.2, 0.5), white),
-        _cylinder(collection, "Preview cylinder", (0.9, -0.8, 0.0), 0.22, 0.9, white),
+        sphere(collection, "Preview sphere", (-0.6, -0.1, 1.03), 0.25, white),
+        slab(collection, "Preview box", (0.9, 0.7, 0.0), (1.4, 1.2, 0.5), white),
+        cylinder(collection, "Preview cylinder", (0.9, -0.8, 0.0), 0.22, 0.9, white),
     ]
 
     _panel(collection, "Ceiling panel", (-0.6, -0.1, z1 - 0.01), (0.9, 0.45), strength=6.0)
-    _sun(collection)
+    demo_sun(collection)
     _point_lamp(collection, (-1.3, 0.9, 1.9), power=60.0)
     _camera(scene, collection)
     volume = _volume(collection, settings, name + " Probes")
@@ -99,7 +101,7 @@ def build_room(scene, resolution=(6, 5, 4), samples=32, capture_resolution=12, l
 # --- Helpers -----------------------------------------------------------------------------------------
 
 
-def _sky(scene):
+def demo_sky(scene):
     """A sky world: a blue zenith fading to a pale horizon, and a dim ground below it."""
     world = bpy.data.worlds.new("Demo Sky")
     tree = node_tree(world)
@@ -134,79 +136,9 @@ def _light_paths(cycles):
     cycles.caustics_reflective = cycles.caustics_refractive = False
 
 
-def _material(name, color, shader_type, **inputs):
-    """A material of one ``shader_type`` node, its Color ``color`` and its other ``inputs`` set by name."""
-    material = bpy.data.materials.new(name)
-    material.diffuse_color = tuple(color) + (1.0,)
-    tree = node_tree(material)
-    tree.nodes.clear()
-    shader = tree.nodes.new(shader_type)
-    shader.inputs["Color"].default_value = tuple(color) + (1.0,)
-    for key, value in inputs.items():
-        shader.inputs[key].default_value = value
-    output = tree.nodes.new("ShaderNodeOutputMaterial")
-    tree.links.new(shader.outputs[0], output.inputs["Surface"])
-    return material
-
-
-def _diffuse(name, color):
-    return _material(name, color, "ShaderNodeBsdfDiffuse")
-
-
-def _mesh_object(collection, name, build, location, material):
-    """A mesh object from ``build(bm)`` (a bmesh filler), linked into ``collection``."""
-    mesh = bpy.data.meshes.new(name)
-    bm = bmesh.new()
-    build(bm)
-    bm.to_mesh(mesh)
-    bm.free()
-    mesh.materials.append(material)
-    obj = bpy.data.objects.new(name, mesh)
-    obj.location = location
-    collection.objects.link(obj)
-    return obj
-
-
-def _slab(collection, name, lower, upper, material):
-    """A closed axis-aligned box from corner ``lower`` to ``upper``, outward normals."""
-    centre = [(a + b) / 2.0 for a, b in zip(lower, upper)]
-    size = mathutils.Vector([b - a for a, b in zip(lower, upper)])
-
-    def build(bm):
-        bmesh.ops.create_cube(bm, size=1.0, matrix=mathutils.Matrix.Diagonal(size.to_4d()))
-
-    return _mesh_object(collection, name, build, centre, material)
-
-
-def _sphere(collection, name, centre, radius, material):
-    def build(bm):
-        bmesh.ops.create_uvsphere(bm, u_segments=32, v_segments=16, radius=radius)
-        for face in bm.faces:
-            face.smooth = True
-
-    return _mesh_object(collection, name, build, centre, material)
-
-
-def _cylinder(collection, name, base, radius, height, material):
-    def build(bm):
-        bmesh.ops.create_cone(bm, cap_ends=True, segments=32, radius1=radius, radius2=radius, depth=height,
-                              matrix=mathutils.Matrix.Translation((0.0, 0.0, height / 2.0)))
-        for face in bm.faces:
-            face.smooth = abs(face.normal.z) < 0.5  # smooth side, flat caps
-        for edge in bm.edges:  # sharp rims: else Cycles (5.0) smooths the side's normals into the caps, EEVEE not
-            edge.smooth = len({face.smooth for face in edge.link_faces}) == 1
-
-    return _mesh_object(collection, name, build, base, material)
-
-
-def _emission(name, color, strength):
-    """A pure emission material of radiance ``color`` * ``strength``."""
-    return _material(name, color, "ShaderNodeEmission", Strength=strength)
-
-
 def _panel(collection, name, centre, size, strength):
     """An emissive rectangle facing down (-Z), seen by camera rays (the bake captures it as radiance)."""
-    material = _emission(name, (1.0, 0.9, 0.75), strength)
+    material = emission_material(name, (1.0, 0.9, 0.75), strength)
     half_x, half_y = size[0] / 2.0, size[1] / 2.0
 
     def build(bm):
@@ -214,10 +146,10 @@ def _panel(collection, name, centre, size, strength):
                                              (half_x, half_y, 0.0), (half_x, -half_y, 0.0))]
         bm.faces.new(corners)  # this winding gives the normal -Z
 
-    return _mesh_object(collection, name, build, centre, material)
+    return mesh_object(collection, name, build, centre, material)
 
 
-def _sun(collection):
+def demo_sun(collection):
     light = bpy.data.lights.new("Demo Sun", 'SUN')
     light.energy = 3.0
     light.color = (1.0, 0.93, 0.8)

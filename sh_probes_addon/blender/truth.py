@@ -30,7 +30,7 @@ import numpy as np
 
 from .. import capture
 from ..errors import BakeError
-from . import demo_scene, osl_camera
+from . import osl_camera, scene_building
 from .capture_io import render_capture
 from .capture_render import render_view_layer, use_capture_film
 from .scene_state import SceneChanges
@@ -213,7 +213,7 @@ def _checked(points, normals):
 
 def _white_material(changes):
     """Albedo 1 Lambertian (a Diffuse BSDF at its default roughness 0)."""
-    return changes.adopt("materials", demo_scene._diffuse("sh_probes truth white", (1.0, 1.0, 1.0)))
+    return changes.adopt("materials", scene_building.diffuse_material("sh_probes truth white", (1.0, 1.0, 1.0)))
 
 
 def _add_planes(scene, changes, points, normals, size, material):

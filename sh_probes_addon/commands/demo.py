@@ -68,7 +68,7 @@ def _defaults(*keys):
 def run(args):
     import bpy
 
-    from ..blender import demo_scene, preview
+    from ..blender import demo_scene, preview, scene_building
     from ..blender.camera_pixels import camera_pixels
     from ..blender.compat import eevee_engine
     from ..blender.bake import bake_volume
@@ -100,7 +100,7 @@ def run(args):
     pixels = camera_pixels(bpy.context.evaluated_depsgraph_get(), scene, room.preview_objects)
     _progress(started, f"ray-cast {pixels.hit.size} pixel centres")
     # White diffuse: what the preview material shows to every non-camera ray.
-    reference_material = demo_scene._diffuse("Demo reference white", (1.0, 1.0, 1.0))
+    reference_material = scene_building.diffuse_material("Demo reference white", (1.0, 1.0, 1.0))
     for obj in room.preview_objects:
         obj.material_slots[0].material = reference_material
     half = options["reference_samples"] // 2
