@@ -1,5 +1,5 @@
 """Bake accuracy on the demo room (sh_probes_addon.blender.demo_scene: window and sky, sun, point lamp,
-emissive ceiling panel, furniture) against Cycles ground truth (``blender.truth.plane_truth``).
+emissive ceiling panel, furniture) against Cycles ground truth (``sh_probes_truth.plane.plane_truth``).
 
 40 random points, uniform in the probe volume and at least ``MARGIN`` from every mesh's bounding box and
 every lamp, each with a uniform random normal. For each bake the irradiance the volume returns
@@ -30,7 +30,7 @@ from benchmarks import scenes  # noqa: E402
 from benchmarks.scenes import free_points, random_normals  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 from sh_probes_addon.settings import BakeSettings  # noqa: E402
 
 POINTS = 40

@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from benchmarks import scenes  # noqa: E402
 from sh_probes_addon.blender import preview  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 
 POINTS = 40
 MARGIN = 0.15  # metres from any mesh's bounding box and from the lamp

@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 from benchmarks import scenes  # noqa: E402
 from sh_probes_addon import surface_error  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 from sh_probes_addon.volume import local_from_grid  # noqa: E402
 
 POINTS = 120

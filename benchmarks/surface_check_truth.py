@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from benchmarks import scenes  # noqa: E402
 from sh_probes_addon import surface_error  # noqa: E402
 from sh_probes_addon.blender import bake as bake_module  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 
 NORMALS = 4
 

@@ -316,7 +316,7 @@ class SceneBench:
         ``seed``); their truth is rendered with ``truth_samples``, unless ``truth`` (from an earlier
         SceneBench of this scene and seed, whose file has since been reset) is given."""
         from benchmarks import scenes
-        from sh_probes_addon.blender.truth import plane_truth
+        from sh_probes_truth.plane import plane_truth
 
         self.scene = common.fresh_scene()
         self.built = scenes.build(name, self.scene)
@@ -346,7 +346,7 @@ class SceneBench:
     def add_probe_truth(self, volume, samples, seed=11):
         """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
         12 icosahedron normals in PROBE_TURNS turns each (``probe_normals``); ``score`` then adds err_probe_rms."""
-        from sh_probes_addon.blender.truth import plane_truth
+        from sh_probes_truth.plane import plane_truth
 
         from benchmarks import scenes
 

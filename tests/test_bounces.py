@@ -143,9 +143,10 @@ def test_a_probe_at_a_point_holds_the_plane_truth_of_the_demo_room(addon):
     of the small bright ceiling panel alone costs 2 % here (measured median 2.0 %, order 4 0.4 %, order 6
     0.45 %). With the scene's own bounces in the capture every point read 5 % to 18 % too bright."""
     import scenes
-    from sh_probes_addon.blender import demo_scene, truth
+    from sh_probes_addon.blender import demo_scene
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.settings import BakeSettings
+    from sh_probes_truth.plane import plane_truth
 
     scene = addon.context.scene
     demo_scene.build_room(scene, resolution=(1, 1, 1))
@@ -155,7 +156,7 @@ def test_a_probe_at_a_point_holds_the_plane_truth_of_the_demo_room(addon):
     for number, (point, normal) in enumerate(zip(ROOM_POINTS, ROOM_NORMALS)):
         probe = scenes.volume(scene, location=tuple(point), scale=(0.05, 0.05, 0.05), name=f"probe {number}")
         estimate[number] = bake_volume(scene, probe, settings).volume.irradiance(point[None], normal[None])[0]
-    reference, error = truth.plane_truth(scene, ROOM_POINTS, ROOM_NORMALS, samples=4096, pixels=4, with_error=True)
+    reference, error = plane_truth(scene, ROOM_POINTS, ROOM_NORMALS, samples=4096, pixels=4, with_error=True)
     relative = np.linalg.norm(estimate - reference, axis=1) / np.linalg.norm(reference, axis=1)
     assert np.all(np.linalg.norm(error, axis=1) < 0.01 * np.linalg.norm(reference, axis=1))  # the truth's noise
     assert np.median(relative) < 0.01, relative

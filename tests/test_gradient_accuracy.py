@@ -29,9 +29,10 @@ def _relative_error(estimate, truth):
 def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
     bpy = addon
     from sh_probes_addon import chunks, validity
-    from sh_probes_addon.blender import demo_scene, truth
+    from sh_probes_addon.blender import demo_scene
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.volume import ProbeVolume
+    from sh_probes_truth.plane import plane_truth
 
     scene = bpy.context.scene
     room = demo_scene.build_room(scene, resolution=(6, 5, 4), samples=8, capture_resolution=8)
@@ -46,7 +47,7 @@ def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
                       probe_state=merged.probe_state, lamps=merged.lamps, lamp_visibility=merged.lamp_visibility)
 
     points, normals = _surface_points()
-    reference = truth.plane_truth(scene, points, normals, samples=256)
+    reference = plane_truth(scene, points, normals, samples=256)
     errors = {name: _relative_error(volume.irradiance(points, normals, use_gradients=use), reference)
               for name, volume, use in (("none", merged, False), ("raw", raw, True), ("limited", merged, True))}
     median = {name: float(np.median(error)) for name, error in errors.items()}

@@ -107,6 +107,19 @@ def downloaded_wheels(manifest):
     return sorted(name for name in os.listdir(directory) if name.endswith(".whl"))
 
 
+def test_the_shipped_source_holds_no_test_or_benchmark_reference(tmp_path):
+    """The plane truth (``sh_probes_truth``) is a reference for tests and benchmarks: the extension's source
+    neither holds it nor imports it, nor anything else from outside the add-on."""
+    build_dir = package.assemble(str(tmp_path / "source"))
+    shipped = sorted(os.path.relpath(path, build_dir)
+                     for path in glob.glob(os.path.join(build_dir, "**", "*.py"), recursive=True))
+    assert "blender/bake.py" in shipped and not any("truth" in name for name in shipped)
+    outside = re.compile(r"^\s*(from|import)\s+(sh_probes_truth|tests|benchmarks|scripts)\b", re.MULTILINE)
+    for name in shipped:
+        with open(os.path.join(build_dir, name), encoding="utf-8") as file:
+            assert not outside.search(file.read()), name
+
+
 def test_downloaded_wheels_match_the_list(manifest):
     assert downloaded_wheels(manifest) == sorted(package.manifest_wheel_names(manifest))
 

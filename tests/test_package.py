@@ -115,6 +115,7 @@ def test_one_zip_per_platform_with_only_its_wheels(zips):
         assert sorted(generated["wheels"]) == sorted(f"./wheels/{wheel}" for wheel in wheels)
         assert "blender_manifest.toml" in names and "__init__.py" in names and "blender/bake.py" in names
         assert not any("__pycache__" in name or name.startswith("tests/") for name in names)
+        assert not any("truth" in name for name in names)  # sh_probes_truth is for tests and benchmarks
 
 
 @pytest.mark.render

@@ -35,7 +35,7 @@ def _sun(bpy, scene, strength, rotation=(0.0, 0.0, 0.0)):
 def test_sun_gives_strength_times_cosine_and_nothing_in_shadow(blender):
     import scenes
     from sh_probes_addon.blender.scene_state import snapshot
-    from sh_probes_addon.blender.truth import plane_truth
+    from sh_probes_truth.plane import plane_truth
 
     scene = _scene(blender)
     scenes.world(scene)
@@ -64,7 +64,7 @@ def test_sun_gives_strength_times_cosine_and_nothing_in_shadow(blender):
 def test_normals_at_one_point_do_not_shade_each_other(blender):
     """Six axis normals at one point (six coincident planes, split over renders) under a sun from +Z."""
     import scenes
-    from sh_probes_addon.blender.truth import plane_truth, separated_layers
+    from sh_probes_truth.plane import plane_truth, separated_layers
 
     scene = _scene(blender)
     scenes.world(scene)
@@ -80,7 +80,7 @@ def test_normals_at_one_point_do_not_shade_each_other(blender):
 
 def test_constant_world_gives_pi_l_for_any_normal(blender, rng):
     import scenes
-    from sh_probes_addon.blender.truth import plane_truth
+    from sh_probes_truth.plane import plane_truth
 
     scene = _scene(blender)
     radiance = np.array([0.5, 0.25, 2.0])
@@ -100,7 +100,7 @@ def test_truth_renders_with_the_scenes_own_bounces(blender, bounces):
     sun (an infinite wall of albedo a under a sun S has radiance a S / pi, so E = a S), with none it
     receives nothing (the sun is behind it)."""
     import scenes
-    from sh_probes_addon.blender.truth import PLANE_SIZE, plane_truth
+    from sh_probes_truth.plane import PLANE_SIZE, plane_truth
 
     scene = _scene(blender)
     scene.cycles.max_bounces = scene.cycles.diffuse_bounces = bounces
@@ -120,7 +120,7 @@ def test_truth_renders_with_the_scenes_own_bounces(blender, bounces):
 def test_bad_input_raises_and_leaves_the_scene_alone(blender):
     import scenes
     from sh_probes_addon.blender.scene_state import snapshot
-    from sh_probes_addon.blender.truth import plane_truth
+    from sh_probes_truth.plane import plane_truth
     from sh_probes_addon.errors import BakeError
 
     scene = _scene(blender)

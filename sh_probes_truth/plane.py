@@ -28,12 +28,12 @@ import tempfile
 import bpy
 import numpy as np
 
-from .. import capture
-from ..errors import BakeError
-from . import osl_camera, scene_building
-from .capture_io import render_capture
-from .capture_render import render_view_layer, use_capture_film
-from .scene_state import SceneChanges
+from sh_probes_addon import capture
+from sh_probes_addon.blender import osl_camera, scene_building
+from sh_probes_addon.blender.capture_io import render_capture
+from sh_probes_addon.blender.capture_render import render_view_layer, use_capture_film
+from sh_probes_addon.blender.scene_state import SceneChanges
+from sh_probes_addon.errors import BakeError
 
 __all__ = ["plane_truth", "PLANE_SIZE"]
 
