@@ -50,7 +50,7 @@ def build_parser():
         sub = subparsers.add_parser(name, help=module.HELP, description=module.HELP,
                                     formatter_class=DefaultsHelpFormatter)
         module.add_arguments(sub)
-        sub.set_defaults(_run=module.run)
+        sub.set_defaults(run_command=module.run)
     return parser
 
 
@@ -61,7 +61,7 @@ def main(argv=None):
     except SystemExit as stop:  # --help, or a bad argument argparse has already reported in one line
         return stop.code if isinstance(stop.code, int) else 2
     try:
-        return int(args._run(args) or 0)
+        return int(args.run_command(args) or 0)
     except SHProbesError as error:
         print(f"sh_probes: error: {error}", file=sys.stderr)
         return 1

@@ -35,7 +35,7 @@ _OUTPUT_TAIL_LINES = 5
 # Bake options the client keeps for itself: the chunk bakes get their own --out and --chunk, the
 # client writes the report, and no chunk may modify the .blend.
 _CLIENT_ONLY = {"out", "chunk", "report", "save", "dask", "dask_chunks", "dask_retries", "dask_parts",
-                "dask_chunk_command", "_bake_parser", "_run"}
+                "dask_chunk_command", "bake_parser", "run_command"}
 
 
 def _import_distributed():
@@ -61,12 +61,12 @@ def add_arguments(parser):
     group.add_argument("--dask-chunk-command", metavar="CMD",
                        help="how a worker starts a bake, e.g. 'blender -b -c sh_probes' "
                             "(default: the worker's own python -m sh_probes_addon)")
-    parser.set_defaults(_bake_parser=parser)
+    parser.set_defaults(bake_parser=parser)
 
 
 def run_from_args(args, progress=None):
     """The bake command's --dask branch: ``if args.dask: return distributed.run_from_args(args)``."""
-    parser = args._bake_parser
+    parser = args.bake_parser
     if getattr(args, "chunk", None) != parser.get_default("chunk"):
         raise BakeError("--chunk and --dask do not combine: --dask splits the bake itself (see --dask-chunks)")
     if args.dask_chunks < 0 or args.dask_retries < 0:

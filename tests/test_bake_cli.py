@@ -105,7 +105,7 @@ def test_every_setting_has_a_flag():
             "--dilation-radius", "3", "--seed", "11", "--memory-budget", "64", "--probes-per-render", "7",
             "--quality", "auto", "--tolerance", "0.05"]
     args = cli.build_parser().parse_args(argv)
-    settings = bake._settings(None, args, bake.parse_chunk("1/4"))
+    settings = bake.settings_from_args(None, args, bake.parse_chunk("1/4"))
     assert settings == BakeSettings(
         resolution=(3, 2, 1), lmax=3, samples=9, capture_resolution=6, gradient_mode="FINITE_DIFFERENCE",
         fd_step=0.2, include_lamps=False, lamp_mode="ON_THE_FLY", shadow_rays=5, window="MIN_RINGING",
@@ -239,12 +239,12 @@ def test_registered_cli_handler_bakes_the_open_file(scene_file, tmp_path, addon,
     before = _digest(scene_file)
     addon.ops.wm.open_mainfile(filepath=str(scene_file), load_ui=False)
     out = tmp_path / "v.exr"
-    assert registration._cli_handler(["bake", "--out", str(out), *FAST]) == 0
+    assert registration.cli_handler(["bake", "--out", str(out), *FAST]) == 0
     assert ProbeVolume.load(out).resolution == (2, 1, 1)
     assert addon.data.filepath == str(scene_file) and _digest(scene_file) == before
-    assert registration._cli_handler(["bake", "--out", str(tmp_path / "w.exr"), "--samples", "0"]) == 1
+    assert registration.cli_handler(["bake", "--out", str(tmp_path / "w.exr"), "--samples", "0"]) == 1
     assert capsys.readouterr().err.strip().splitlines()[-1] == "sh_probes: error: samples must be >= 1, got 0"
-    assert registration._cli_handler(["bake", "--out", str(tmp_path / "w.exr"), "--samples", "x"]) == 2
+    assert registration.cli_handler(["bake", "--out", str(tmp_path / "w.exr"), "--samples", "x"]) == 2
     assert "invalid int value: 'x'" in capsys.readouterr().err  # argparse's error, not Blender exiting
 
 
@@ -255,7 +255,7 @@ def test_save_keeps_a_bounds_box_as_a_volume_of_the_scene(scene_copy, tmp_path, 
     before = _digest(scene_copy)
     argv = ["bake", str(scene_copy), "--out", str(tmp_path / "v.exr"), "--bounds", "-1", "-2", "-1", "3", "2", "1",
             "--resolution", "1", "2", "1", "--save", *FAST]
-    assert registration._cli_handler(argv) == 0
+    assert registration.cli_handler(argv) == 0
     assert _digest(f"{scene_copy}1") == before
     addon.ops.wm.open_mainfile(filepath=str(scene_copy), load_ui=False)
     box = addon.data.objects["sh_probes CLI volume"]
@@ -270,7 +270,7 @@ def test_sigterm_inside_blenders_own_python_is_raised_at_the_next_progress_repor
     (seen on 5.3: the bake went on and wrote its output), so there it waits for our own code."""
     from sh_probes_addon.commands import bake as command
 
-    cancel = command._Cancel(blender)
+    cancel = command.SigtermCancel(blender)
     callback = os.path.join(blender.utils.system_resource('SCRIPTS'), "addons_core", "cycles", "callback.py")
     exec(compile("cancel.handle(signal.SIGTERM, sys._getframe())", callback, "exec"),
          {"cancel": cancel, "signal": signal, "sys": sys})  # returns: no exception inside Blender's code
@@ -279,4 +279,4 @@ def test_sigterm_inside_blenders_own_python_is_raised_at_the_next_progress_repor
         cancel.progress(0.5, "rendered chunk 3/64")
     assert "rendered chunk 3/64" not in capsys.readouterr().err
     with pytest.raises(KeyboardInterrupt):  # anywhere outside Blender's own scripts: at once
-        command._Cancel(blender).handle(signal.SIGTERM, sys._getframe())
+        command.SigtermCancel(blender).handle(signal.SIGTERM, sys._getframe())

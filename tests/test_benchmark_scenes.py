@@ -135,7 +135,7 @@ def test_scene_builds_a_valid_benchmark(blender, name, rng):
     # Held-out points: inside the box, clear of every mesh's bounding box by the margin.
     points = scenes.free_points(scene, built.volume, 200, rng, margin=0.05)
     assert points.shape == (200, 3) and np.all(np.abs(local(points)) <= 0.98 + 1e-9)
-    lower, upper = scenes._mesh_boxes(scene)
+    lower, upper = scenes.mesh_boxes(scene)
     assert len(lower) >= 3
     inside = np.all((points[:, None] > lower - 0.05) & (points[:, None] < upper + 0.05), axis=2)
     assert not inside.any()

@@ -79,10 +79,10 @@ def test_the_bake_command_forwards_its_own_options():
         "--capture", "tiled", "--indirect-only", "--seed", "5", "--report", "r.json", "--dask", "tcp://127.0.0.1:1",
         "--dask-chunks", "2",
     ])
-    blend, argv = distributed.forwarded_bake_args(args._bake_parser, args)
+    blend, argv = distributed.forwarded_bake_args(args.bake_parser, args)
     assert blend == "s.blend" and not {"--out", "--report", "--dask", "--dask-chunks"} & {a.split("=")[0] for a in argv}
-    chunk_args = vars(args._bake_parser.parse_args([blend, *argv, "--out", "part.exr"]))
-    client_only = {"out", "report", "dask", "dask_chunks", "_run"}
+    chunk_args = vars(args.bake_parser.parse_args([blend, *argv, "--out", "part.exr"]))
+    client_only = {"out", "report", "dask", "dask_chunks", "run_command"}
     assert {k: v for k, v in chunk_args.items() if k not in client_only} == \
         {k: v for k, v in vars(args).items() if k not in client_only | {"command"}}
     assert chunk_args["probes_per_render"] == 3 and chunk_args["resolution"] == [4, 4, 2]

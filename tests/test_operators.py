@@ -566,7 +566,7 @@ def test_undo_during_modal_bake_cancels_it(addon, fake_bake):
     operator, context = plain_operator(bpy), modal_context(bpy)
     operator.invoke(context, event('LEFTMOUSE'))
     for handler in bpy.app.handlers.undo_pre:
-        if handler is bake_operator._abort_running_bake:
+        if handler is bake_operator.abort_running_bake:
             handler(bpy.context.scene)
     assert fake_bake.instances[0].calls == ["start", "cancel"]
     assert operator.modal(context, event('TIMER')) == {'CANCELLED'}

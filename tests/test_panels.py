@@ -167,11 +167,11 @@ def test_inactive_settings_are_greyed_out(addon, volume_object):
 
     settings = volume_object.sh_probes
     settings.gradient_mode, settings.include_lamps, settings.window = 'ANALYTIC', False, 'NONE'
-    assert not panels._setting_is_active(settings, "fd_step")
-    assert not panels._setting_is_active(settings, "shadow_rays")
-    assert not panels._setting_is_active(settings, "window_width")
+    assert not panels.setting_is_active(settings, "fd_step")
+    assert not panels.setting_is_active(settings, "shadow_rays")
+    assert not panels.setting_is_active(settings, "window_width")
     settings.gradient_mode, settings.include_lamps, settings.window = 'FINITE_DIFFERENCE', True, 'LANCZOS'
-    assert all(panels._setting_is_active(settings, name) for name in ("fd_step", "shadow_rays", "window_width"))
+    assert all(panels.setting_is_active(settings, name) for name in ("fd_step", "shadow_rays", "window_width"))
 
 
 def test_object_panel_on_a_plain_empty_offers_the_checkbox_only(addon):
@@ -220,7 +220,7 @@ def test_validity_colours_follow_probe_state(addon, volume_object):
 def test_no_draw_handler_in_background_mode(addon):
     from sh_probes_addon.blender import probe_display
 
-    assert addon.app.background and probe_display.probe_display._handle is None
+    assert addon.app.background and probe_display.probe_display.handle is None
 
 
 class RecordingGPU:

@@ -12,8 +12,8 @@ def registered_state(bpy):
     prefixes = ("SH_PROBES_OT_", "VIEW3D_PT_sh_probes", "OBJECT_PT_sh_probes")
     names = [name for name in dir(bpy.types) if name.startswith(prefixes)]
     handlers = {
-        "load_post": list(bpy.app.handlers.load_post).count(props._reset_bake_flags),
-        "undo_pre": list(bpy.app.handlers.undo_pre).count(bake_operator._abort_running_bake),
+        "load_post": list(bpy.app.handlers.load_post).count(props.reset_bake_flags),
+        "undo_pre": list(bpy.app.handlers.undo_pre).count(bake_operator.abort_running_bake),
     }
     return {
         "classes": sorted(names),

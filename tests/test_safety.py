@@ -111,7 +111,7 @@ def template_pattern():
     from sh_probes_addon.blender import osl_camera
 
     pattern = ""
-    for literal, field, _, _ in string.Formatter().parse(osl_camera._TEMPLATE):
+    for literal, field, _, _ in string.Formatter().parse(osl_camera.CAMERA_TEMPLATE):
         pattern += re.escape(literal)
         if field is not None:
             pattern += f"{NUMBER}(?:, {NUMBER})*" if field == "origins" else r"\d+"

@@ -51,7 +51,7 @@ def add_volume(collection, centre, half_extents, name):
     return obj
 
 
-def _mesh_boxes(scene):
+def mesh_boxes(scene):
     """World-space axis-aligned bounds (lower (M, 3), upper (M, 3)) of every mesh object in ``scene``."""
     lower, upper = [], []
     for obj in scene.objects:
@@ -65,7 +65,7 @@ def _mesh_boxes(scene):
 
 def clear_of_meshes(scene, points, margin=0.05):
     """(N,) bool: which world ``points`` (N, 3) lie at least ``margin`` metres outside every mesh's bounding box."""
-    lower, upper = _mesh_boxes(scene)
+    lower, upper = mesh_boxes(scene)
     points = np.asarray(points, dtype=np.float64)
     inside = np.all((points[:, None, :] > lower - margin) & (points[:, None, :] < upper + margin), axis=2)
     return ~np.any(inside, axis=1)

@@ -276,7 +276,7 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
 
 
 @bpy.app.handlers.persistent
-def _abort_running_bake(*_args):
+def abort_running_bake(*_args):
     if _running_operator is not None:
         _running_operator.abort("Bake cancelled: undo, redo or file load during the bake")
 
@@ -288,11 +288,11 @@ classes = (SH_PROBES_OT_bake,)
 
 def register_extras():
     for name in _ABORT_HANDLERS:
-        getattr(bpy.app.handlers, name).append(_abort_running_bake)
+        getattr(bpy.app.handlers, name).append(abort_running_bake)
 
 
 def unregister_extras():
     for name in _ABORT_HANDLERS:
         handlers = getattr(bpy.app.handlers, name)
-        if _abort_running_bake in handlers:
-            handlers.remove(_abort_running_bake)
+        if abort_running_bake in handlers:
+            handlers.remove(abort_running_bake)

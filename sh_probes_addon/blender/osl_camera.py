@@ -22,7 +22,7 @@ CAPTURE_PATHS = ("TILED", "PANORAMA")
 # Compute back ends whose Cycles kernels run OSL camera shaders.
 OSL_CAMERA_BACKENDS = ("OPTIX",)
 
-_TEMPLATE = """\
+CAMERA_TEMPLATE = """\
 // sh_probes capture camera, generated from a fixed template: numeric constants only.
 // Tile t of a {width} x {height} image (tiles of {resolution} px, {columns} per row, row-major from
 // the top left) is copy t / {probes} of probe t % {probes}; see sh_probes_addon/capture.py.
@@ -81,7 +81,7 @@ def capture_source(positions, resolution, copies=capture.COPIES):
     tiles = probes * int(copies)
     columns, rows = capture.tile_grid(tiles)
     width, height = capture.image_size(tiles, resolution)
-    return _TEMPLATE.format(
+    return CAMERA_TEMPLATE.format(
         width=width,
         height=height,
         resolution=resolution,

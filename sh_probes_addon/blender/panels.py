@@ -24,7 +24,7 @@ SETTINGS_SECTIONS = (
 
 PREVIEW_OPERATORS = (("sh_probes.apply_preview", "Apply Preview"), ("sh_probes.remove_preview", "Remove Preview"))
 
-def _setting_is_active(settings, name):
+def setting_is_active(settings, name):
     """Whether a setting matters with the others as they are (inactive ones are drawn greyed out)."""
     if name == "fd_step":
         return settings.gradient_mode == 'FINITE_DIFFERENCE'
@@ -50,7 +50,7 @@ def draw_settings(layout, settings):
         column = layout.column(heading=heading)
         for name in names:
             row = column.row()
-            row.active = _setting_is_active(settings, name)
+            row.active = setting_is_active(settings, name)
             row.prop(settings, name)
 
 

@@ -47,17 +47,17 @@ class ProbeDisplay:
 
     def __init__(self):
         self._cache = {}  # object name -> (baked_data, display_mode, batch or None)
-        self._handle = None
+        self.handle = None
 
     def add_handler(self):
         if bpy.app.background:  # no GPU context to draw with
             return
-        self._handle = bpy.types.SpaceView3D.draw_handler_add(self.draw, (), 'WINDOW', 'POST_VIEW')
+        self.handle = bpy.types.SpaceView3D.draw_handler_add(self.draw, (), 'WINDOW', 'POST_VIEW')
 
     def remove_handler(self):
-        if self._handle is not None:
-            bpy.types.SpaceView3D.draw_handler_remove(self._handle, 'WINDOW')
-            self._handle = None
+        if self.handle is not None:
+            bpy.types.SpaceView3D.draw_handler_remove(self.handle, 'WINDOW')
+            self.handle = None
         self._cache.clear()
 
     def draw(self):

@@ -321,7 +321,7 @@ def clear_volume(obj):
 
 
 @bpy.app.handlers.persistent
-def _reset_bake_flags(_filepath=None):
+def reset_bake_flags(_filepath=None):
     """A file saved while a bake ran (or after a crash mid-bake) must not block baking forever."""
     for scene in bpy.data.scenes:
         scene.sh_probes.bake_running = False
@@ -335,11 +335,11 @@ classes = (SHProbesObjectSettings, SHProbesSceneSettings)
 def register_extras():
     bpy.types.Object.sh_probes = PointerProperty(type=SHProbesObjectSettings)
     bpy.types.Scene.sh_probes = PointerProperty(type=SHProbesSceneSettings)
-    bpy.app.handlers.load_post.append(_reset_bake_flags)
+    bpy.app.handlers.load_post.append(reset_bake_flags)
 
 
 def unregister_extras():
-    if _reset_bake_flags in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.remove(_reset_bake_flags)
+    if reset_bake_flags in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(reset_bake_flags)
     del bpy.types.Scene.sh_probes
     del bpy.types.Object.sh_probes

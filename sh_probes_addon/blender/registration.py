@@ -43,7 +43,7 @@ def ensure_oslquery_importable():
     return path
 
 
-def _cli_handler(argv):
+def cli_handler(argv):
     return cli_main(argv)
 
 
@@ -55,7 +55,7 @@ def register():
             bpy.utils.register_class(cls)
         if hasattr(module, "register_extras"):
             module.register_extras()
-    _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, _cli_handler)
+    _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, cli_handler)
 
 
 def unregister():

@@ -193,13 +193,13 @@ def run(args):
             raise SHProbesError(f"{blend}: cannot open: {_first_line(error)}") from None
     if not registered:
         register_addon()  # the file's volume settings live in the add-on's properties
-    cancel = _Cancel(bpy)
+    cancel = SigtermCancel(bpy)
     previous_handler = signal.signal(signal.SIGTERM, cancel.handle)
     volume_object = None
     try:
         scene = _scene(bpy, args.scene)
         volume_object = _volume_object(bpy, scene, args, blend)
-        settings = _settings(volume_object, args, chunk)
+        settings = settings_from_args(volume_object, args, chunk)
         too_costly = capture.cost_warning(settings)
         if too_costly and not args.force:
             raise SHProbesError(f"{too_costly}; lower the resolution or samples, or add --force")
@@ -295,7 +295,7 @@ def _first_line(error):
     return lines[0] if lines else type(error).__name__
 
 
-class _Cancel:
+class SigtermCancel:
     """SIGTERM as KeyboardInterrupt, which the bake turns into a restored scene and BakeCancelled.
 
     Raised at once in our own code. Raised inside Python that Blender itself called (Cycles' render
@@ -375,7 +375,7 @@ def _volume_object(bpy, scene, args, blend):
     return volumes[0]
 
 
-def _settings(volume_object, args, chunk):
+def settings_from_args(volume_object, args, chunk):
     """The volume's own settings (defaults for a --bounds box) with the command line's overrides."""
     from ..blender.props import bake_settings_from_object
 
