@@ -1,8 +1,8 @@
 """Auto's check probes against Cycles: how right is the truth Auto's surface-error estimate compares with?
 
 Bakes one benchmark scene with ``--quality auto``, keeps the check probes of its last grid (wrapping
-``Bake._bake_checks``), and renders plane truth (``truth.plane_truth``) at them, ``NORMALS`` random normals
-each. Prints the median relative irradiance error of the check probes' own irradiance
+``bake_auto.AutoRounds.bake_checks``), and renders plane truth (``sh_probes_truth.plane.plane_truth``) at
+them, ``NORMALS`` random normals each. Prints the median relative irradiance error of the check probes' own irradiance
 (``surface_error.check_irradiance``) against that truth, of the volume against it, of the volume against
 the check probes (what the estimate measures, without its noise correction), the truth's own noise, and
 the estimate Auto reported.
@@ -38,13 +38,13 @@ def main(argv=None):
 
     bench = scenes.build(args.scene, common.fresh_scene())
     kept = {}
-    capture_checks = bake_module.Bake._bake_checks
+    capture_checks = bake_module.Bake.bake_checks
 
     def recording(bake):
         kept["checks"], kept["lamps"] = capture_checks(bake), list(bake.on_the_fly)
         return kept["checks"]
 
-    bake_module.Bake._bake_checks = recording
+    bake_module.Bake.bake_checks = recording
     settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=args.tolerance)
     result = bake_module.bake_volume(bpy.context.scene, bench.volume, settings)
     checks = kept["checks"]

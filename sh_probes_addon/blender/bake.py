@@ -9,13 +9,15 @@ numerics (projection, gradients, baked lamps, windowing: ``probe_batch``) run pe
 stays bounded by one chunk; ``finish`` assembles the ProbeVolume, runs the neighbour steps (dilation)
 of a single-machine bake and writes the report (``bake_report``). docs/capture.md describes the passes.
 
+Under Auto quality the steps also run Auto's rounds (``bake_auto.AutoRounds``, a base of ``Bake``): finer
+captures, check probes, finer grids.
+
 Given a checkpoint folder, every finished chunk's share of the arrays goes to disk (``checkpoint``)
 before its progress line, and ``resume`` takes matching chunks back instead of rendering them; the
 peak memory is estimated (``memory``) before the first render. docs/reliability.md has both.
 """
 
 import contextlib
-import dataclasses
 import hashlib
 import json
 import os
@@ -27,13 +29,14 @@ import uuid
 import bpy
 import numpy as np
 
-from .. import capture, chunks, memory, probe_batch, quality, sh, surface_error, validity
+from .. import capture, chunks, memory, probe_batch, quality, sh, validity
 from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
 from ..volume import ProbeVolume, local_from_grid
 from . import lamps as blender_lamps
 from . import osl_camera
+from .bake_auto import AutoRounds
 from .bake_report import bake_report
 from .capture_render import LIGHT_PATH_SETTINGS, CaptureRenderer, render_view_layer
 from .props import bake_settings_from_object
@@ -71,7 +74,7 @@ class _Timer:
 
 
 
-class Bake:
+class Bake(AutoRounds):
     """One bake of ``volume_object`` in ``scene``; see the module docstring and the contracts.
 
     ``settings`` None reads them from the volume (``props.bake_settings_from_object``).
@@ -127,7 +130,7 @@ class Bake:
             raise BakeError("the probe volume must be an Empty (add one with Add > SH Probe Volume)")
         self.view_layer = render_view_layer(self.scene)
         self.capture_path = osl_camera.choose_capture_path(self.scene, self.requested_path)
-        self._lay_out()
+        self.lay_out()
         self.samples_per_copy = -(-settings.samples // capture.COPIES)
         if self.samples_per_copy < 2:
             self.warn(f"with fewer than {2 * capture.COPIES} samples Cycles puts the one sample of every pixel at "
@@ -150,8 +153,8 @@ class Bake:
                 self.scene, self._depsgraph(), settings.lmax)
 
         self.grid_rounds = []  # Auto: each finished grid's resolution and surface-error estimate
-        self._allocate()
-        self.memory = self._estimate_memory()
+        self.allocate()
+        self.memory = self.estimate_memory()
         refusal = self.memory.budget_refusal(settings.memory_budget_mb)
         if self.enforce_memory_budget and refusal:
             raise BakeError(refusal)
@@ -162,10 +165,10 @@ class Bake:
         self.done = len(self.resumed)
         self._phase = "running"
         resumed = f", {len(self.resumed)} resumed from the checkpoint" if self.resumed else ""
-        self._report_progress(f"baking {int(np.prod(settings.resolution))} probes in {len(self.todo)} render "
+        self.report_progress(f"baking {int(np.prod(settings.resolution))} probes in {len(self.todo)} render "
                               f"chunk(s){resumed}; {self.memory.describe()}")
 
-    def _lay_out(self):
+    def lay_out(self):
         """The grid of ``settings.resolution`` in the volume object's box, its capture layout and render chunks."""
         settings, obj = self.settings, self.volume_object
         self.world_from_grid = volume_transform(obj, settings.resolution)
@@ -182,7 +185,7 @@ class Bake:
         index, count = settings.chunk
         self.todo = chunks.chunk_render_chunks(settings.resolution, self.probes_per_render, index, count)
 
-    def _allocate(self):
+    def allocate(self):
         """Empty per-probe arrays for the grid and no chunk done."""
         settings = self.settings
         total = int(np.prod(settings.resolution))
@@ -214,9 +217,9 @@ class Bake:
                     self._write_checkpoint(chunk, before)
                 self.pending.pop(0)
                 self.done += 1
-                self._report_progress(f"rendered chunk {self.done}/{len(self.todo)}")
+                self.report_progress(f"rendered chunk {self.done}/{len(self.todo)}")
             if self.done == len(self.todo):
-                if self.auto is not None and self._refine():  # a finer grid's chunks come next
+                if self.auto is not None and self.refine_grid():  # a finer grid's chunks come next
                     return False
                 self._phase = "stepped"
         except BaseException:
@@ -233,16 +236,16 @@ class Bake:
             self.step()
         if self._phase != "stepped":
             raise BakeError("finish() needs a bake whose chunks have all been rendered")
-        volume = self.kept if self.kept is not None else self._assemble()
+        volume = self.kept if self.kept is not None else self.assemble()
         report = bake_report(self, volume)
         if self.settings.chunk[1] == 1:  # a part keeps no run-dependent data, so a re-run chunk writes the same bytes
             volume.metadata["timings"] = report["timings"]
         self._phase = "finished"
         self.fraction = 1.0
-        self._report_progress(f"bake finished in {report['timings']['total']:.1f} s")
+        self.report_progress(f"bake finished in {report['timings']['total']:.1f} s")
         return BakeResult(volume, report, self.checkpoint)
 
-    def _assemble(self):
+    def assemble(self):
         """The ProbeVolume of the chunks baked so far (dilated for a whole bake, part metadata for a chunk)."""
         settings = self.settings
         resolution = tuple(settings.resolution)
@@ -274,44 +277,6 @@ class Bake:
             self.timer.add("validity", started)
         return volume
 
-    def _refine(self):
-        """Auto after a grid's last chunk: its check probes, the volume it keeps (``kept``) and the surface
-        error there; when that misses the tolerance and ``quality.refined_grid`` allows a finer grid, a
-        new AutoPlan for that grid and its chunks laid out (True), else False. The checkpoint keeps the
-        first grid's chunks only (``step``), so a resume takes those up and refines again from them."""
-        auto = self.auto
-        checks = self._bake_checks()
-        volume = self._assemble()
-        self.kept = auto.decide(volume, checks)
-        surface = auto.report["surface"]
-        requested = auto.settings if not self.grid_rounds else self.grid_rounds[0]["settings"]
-        self.grid_rounds.append({"settings": auto.settings, "resolution": list(auto.settings.resolution),
-                                 "surface_median": surface["median"] if surface else None})
-        refined = None
-        if surface is not None and len(self.grid_rounds) <= quality.GRID_ROUNDS_MAX:
-            valid = volume.probe_state != validity.INVALID
-            refined = quality.refined_grid(
-                auto.settings.resolution, surface, auto.settings.tolerance,
-                quality.axis_disagreement(volume.coefficients.astype(np.float64), None if volume.gradients is None
-                                          else volume.gradients.astype(np.float64), volume.world_from_grid, valid),
-                quality.GRID_PROBES_FACTOR * int(np.prod(requested.resolution)))
-        if refined is None:
-            auto.report_grid([{key: value for key, value in entry.items() if key != "settings"}
-                              for entry in self.grid_rounds], requested.resolution)
-            self.kept = self.kept.replace(metadata=dict(self.kept.metadata, auto=auto.report))
-            return False
-        resolution, capped = refined
-        self.grid_rounds[-1]["capped_next"] = capped
-        self.auto = quality.AutoPlan(dataclasses.replace(requested, resolution=resolution))
-        self.auto.distant, self.auto.report["distant_light"] = auto.distant, auto.report["distant_light"]
-        self.settings = self.auto.working_settings
-        self._lay_out()
-        self._allocate()
-        self.memory = self._estimate_memory()  # the finer grid's arrays; the report gives the last grid's estimate
-        self._report_progress(f"surface error {surface['median']:.3g} above the tolerance: baking a "
-                              f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
-        return True
-
     def cancel(self):
         """Abandon the bake. Each step restores the scene before it returns, so nothing is left to undo;
         the checkpoint is kept for a resume. Never raises."""
@@ -335,7 +300,8 @@ class Bake:
                 seen.setdefault(original.as_pointer(), original)
         return list(seen.values())
 
-    # Internals -----------------------------------------------------------------------------------
+    # Internals (lay_out, allocate, assemble, estimate_memory, report_progress, prepared_renderer and
+    # shadowed are public: AutoRounds in bake_auto uses them) ---------------------------------------
 
     def _settings_from_object(self):
         if self.volume_object is None or not hasattr(self.volume_object, "sh_probes"):
@@ -356,7 +322,7 @@ class Bake:
             self.warn(note)
         return lamps
 
-    def _estimate_memory(self):
+    def estimate_memory(self):
         settings = self.settings
         return memory.estimate_bake_memory(
             memory.resident_mb(), _triangle_count(self._depsgraph()), _world_map_pixels(self.scene),
@@ -368,7 +334,8 @@ class Bake:
 
     def _open_checkpoint(self):
         manifest = bake_manifest(
-            scene_content_hash(self.scene, self._depsgraph()), self.world_from_grid, self.settings.to_dict(), bpy.app.version_string,
+            scene_content_hash(self.scene, self._depsgraph()), self.world_from_grid, self.settings.to_dict(),
+            bpy.app.version_string,
             self.capture_path, self.probes_per_render, len(self.render_chunks), self.light_paths,
             [lamp.to_dict() for lamp in self.lamps])
         self.checkpoint = Checkpoint.open(self.checkpoint_folder, manifest, self.resume, self.discard_mismatch)
@@ -400,7 +367,8 @@ class Bake:
         return arrays
 
     def _chunk_shapes(self, chunk):
-        return {name: (value.shape, value.dtype) for name, value in self._chunk_arrays(self.render_chunks[chunk]).items()}
+        arrays = self._chunk_arrays(self.render_chunks[chunk])
+        return {name: (value.shape, value.dtype) for name, value in arrays.items()}
 
     def _write_checkpoint(self, chunk, before):
         invalid, relocated, non_finite, warnings, auto = before
@@ -427,14 +395,14 @@ class Bake:
             self.auto.resolution_error[flat] = arrays["resolution_error"]
             self.auto.restore_progress_state(notes["auto"])
 
-    def _report_progress(self, message):
+    def report_progress(self, message):
         if self._phase == "running" or self._phase == "stepped":
             self.fraction = 0.98 * self.done / max(1, len(self.todo))
         if self.progress is not None:
             self.progress(self.fraction, message)
 
     @contextlib.contextmanager
-    def _renderer(self, prefix):
+    def prepared_renderer(self, prefix):
         """A prepared CaptureRenderer for one step's renders; the scene is restored and its images removed
         when the block ends, however it ends."""
         changes = SceneChanges()
@@ -463,7 +431,7 @@ class Bake:
             if gradient is not None:
                 self.gradients[flat] = gradient
             return
-        with self._renderer("sh_probes_bake_") as renderer:
+        with self.prepared_renderer("sh_probes_bake_") as renderer:
             survey = renderer.survey(positions, seed)
             invalid = validity.invalid_mask(survey.backface_fraction, settings.validity_threshold)
             relocated = np.zeros(len(flat), dtype=bool)
@@ -482,7 +450,7 @@ class Bake:
             first = renderer.radiance(positions, seed)
             groups = [(np.arange(len(flat)), layout, survey, first)]  # (probe numbers, layout, survey, captures)
             if self.auto is not None:
-                groups = self._auto_captures(renderer, flat, positions, seed, survey, first, ~still_invalid)
+                groups = self.auto_captures(renderer, flat, positions, seed, survey, first, ~still_invalid)
             shifted = None
             if settings.gradient_mode == "FINITE_DIFFERENCE":
                 shifted = [renderer.radiance(positions + sign * self.fd_step * np.eye(3)[axis], seed)[0]
@@ -511,97 +479,15 @@ class Bake:
         self.relocated += int(np.count_nonzero(relocated))
         self.timer.add("projection", started)
 
-    def _auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
-        """Auto's captures of a render chunk after its first pass ``first``: [(probe numbers, layout,
-        survey, (mean, copy_a, copy_b))]. When any valid probe's capture is too coarse
-        (``AutoPlan.choose_capture``), every valid probe is captured again at the finer resolution, in
-        renders sized for it by the memory budget, with their own geometry pass; every group is then
-        sampled to the noise target (independent passes, seeds seed + 1, ...)."""
-        layout, auto, settings = self.layout, self.auto, self.settings
-        again, resolution, samples = auto.choose_capture(flat, first, layout.height, layout.width, layout.basis,
-                                                         layout.solid_angles, valid, self.samples_per_copy)
-        groups = []
-        kept = np.flatnonzero(~again)
-        if kept.size:
-            captured = auto.sample_to_target(
-                lambda count, number: renderer.radiance(positions[kept], seed + number, count),
-                tuple(part[kept] for part in first), self.samples_per_copy, layout.solid_angles, layout.resolution)
-            groups.append((kept, layout, survey.subset(~again), captured))
-        if not np.any(again):
-            return groups
-        fine = renderer.layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
-        per_render = capture.probes_per_render(resolution, settings.probes_per_render, settings.memory_budget_mb)
-        numbers = np.flatnonzero(again)
-        try:
-            for part, start in enumerate(range(0, len(numbers), per_render)):
-                chosen = numbers[start : start + per_render]
-                part_seed = capture.chunk_seed(seed, 1 + part)
-                fine_survey = renderer.survey(positions[chosen], part_seed)
-                captured = auto.sample_to_target(
-                    lambda count, number: renderer.radiance(positions[chosen], part_seed + number, count),
-                    renderer.radiance(positions[chosen], part_seed, samples), samples, fine.solid_angles, resolution)
-                auto.record_capture(flat[chosen], captured[1], captured[2], fine.height, fine.width, fine.basis)
-                groups.append((chosen, fine, fine_survey, captured))
-        finally:
-            renderer.layout = layout
-        return groups
-
-    def _bake_checks(self):
-        """Auto's check probes (surface_error.CheckProbes): up to CHECK_PROBES random points of the box at
-        least the surface margin from geometry (the geometry pass's nearest hit), captured at the finest
-        capture resolution the bake chose and sampled to its noise target, baked lamps added as at any
-        probe; the on-the-fly lamps' visibility there comes from shadow rays. An empty set when none fits."""
-        settings, auto = self.settings, self.auto
-        total = int(np.prod(settings.resolution))
-        rng = np.random.default_rng(capture.chunk_seed(settings.seed, len(self.render_chunks)))
-        candidates = surface_error.check_positions(
-            self.world_from_grid, settings.resolution, surface_error.CHECK_CANDIDATES * surface_error.CHECK_PROBES, rng)
-        seed = capture.chunk_seed(settings.seed, len(self.render_chunks) + 1)
-        if auto.distant is not None:  # nothing to render, nothing to keep clear of
-            positions = candidates[:surface_error.CHECK_PROBES]
-            coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included
-            return surface_error.CheckProbes(positions, coefficients, np.ones((len(self.on_the_fly), len(positions))),
-                                             np.zeros(len(positions)))
-        resolution = max([record["resolution"] for record in auto.captures if record["again"]],
-                         default=settings.capture_resolution)
-        layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
-        margin = surface_error.surface_margin(self.world_from_grid, settings.resolution)
-        with self._renderer("sh_probes_check_") as renderer:
-            renderer.layout = layout
-            survey = renderer.survey(candidates, seed)
-            clear = (survey.distances.min(axis=1) >= margin) & ~validity.invalid_mask(
-                survey.backface_fraction, settings.validity_threshold)
-            chosen = np.flatnonzero(clear)[:surface_error.CHECK_PROBES]
-            positions = candidates[chosen]
-            if not len(chosen):
-                return surface_error.CheckProbes(positions, np.zeros((0, sh.coeff_count(settings.lmax), 3)),
-                                                 np.zeros((len(self.on_the_fly), 0)), np.zeros(0))
-            first = renderer.radiance(positions, seed, self.samples_per_copy)
-            captured, _, _ = quality.sample_to_target(
-                lambda count, number: renderer.radiance(positions, seed + number, count), first,
-                self.samples_per_copy, layout.solid_angles, auto.noise_target_l00,
-                max(self.samples_per_copy, auto.max_rays() // resolution**2))
-        started = time.perf_counter()
-        coefficients, noise, _ = probe_batch.project_captures(
-            [(np.arange(len(chosen)), layout, survey.subset(chosen), captured)], len(chosen), settings.lmax, False)
-        self.timer.add("projection", started)
-        started = time.perf_counter()
-        visibility = self._shadowed(total + np.arange(len(positions)), positions)
-        coefficients, _ = probe_batch.add_baked_lamps(coefficients, None, self.lamps, visibility, positions,
-                                                      settings.lmax)
-        on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
-        self.timer.add("lamps", started)
-        return surface_error.CheckProbes(positions, coefficients, visibility[on_the_fly], noise)
-
     def _lamp_visibility(self, flat, positions):
         """Every lamp's visibility (len(lamps), n) at the probes ``flat`` at ``positions``, shadowed by the
         scene; the on-the-fly lamps' rows are kept for the volume."""
-        visibility = self._shadowed(flat, positions)
+        visibility = self.shadowed(flat, positions)
         on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
         self.lamp_visibility[:, flat] = visibility[on_the_fly]
         return visibility
 
-    def _shadowed(self, probe_ids, positions):
+    def shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
         ``probe_ids`` (n,)."""
         if not self.lamps:
@@ -654,7 +540,8 @@ def _triangle_count(depsgraph):
 
 # Snapshot entries that are the user's view of the file, not what a render sees: selection, active and
 # viewport-hidden objects, user counts, the 3D cursor, tool settings and the add-on's own bake state.
-_VIEW_STATE = {"view_layers": ("active_object", "selected", "hidden"), "scene": ("cursor", "tool_settings", "sh_probes")}
+_VIEW_STATE = {"view_layers": ("active_object", "selected", "hidden"),
+               "scene": ("cursor", "tool_settings", "sh_probes")}
 
 
 def scene_content_hash(scene, depsgraph):

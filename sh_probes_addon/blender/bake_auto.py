@@ -1,0 +1,146 @@
+"""Auto's rounds of a bake (``quality.AutoPlan``, docs/quality.md): what ``blender.bake.Bake`` does more
+when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and works on its state:
+
+- ``auto_captures``: after a render chunk's first pass, captures again at a finer resolution where the
+  first is too coarse, and samples every group to the noise target;
+- ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto measures the error at
+  surfaces once a grid is done;
+- ``refine_grid``: the volume Auto keeps and, while the surface error misses the tolerance, a finer grid
+  laid out for the next steps.
+
+They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
+``report_progress``, ``prepared_renderer``, ``shadowed``).
+"""
+
+import dataclasses
+import time
+
+import numpy as np
+
+from .. import capture, probe_batch, quality, sh, surface_error, validity
+
+__all__ = ["AutoRounds"]
+
+
+class AutoRounds:
+    """Auto's steps of a ``Bake`` (its base class); see the module docstring."""
+
+    def refine_grid(self):
+        """Auto after a grid's last chunk: its check probes, the volume it keeps (``kept``) and the surface
+        error there; when that misses the tolerance and ``quality.refined_grid`` allows a finer grid, a
+        new AutoPlan for that grid and its chunks laid out (True), else False. The checkpoint keeps the
+        first grid's chunks only (``step``), so a resume takes those up and refines again from them."""
+        auto = self.auto
+        checks = self.bake_checks()
+        volume = self.assemble()
+        self.kept = auto.decide(volume, checks)
+        surface = auto.report["surface"]
+        requested = auto.settings if not self.grid_rounds else self.grid_rounds[0]["settings"]
+        self.grid_rounds.append({"settings": auto.settings, "resolution": list(auto.settings.resolution),
+                                 "surface_median": surface["median"] if surface else None})
+        refined = None
+        if surface is not None and len(self.grid_rounds) <= quality.GRID_ROUNDS_MAX:
+            valid = volume.probe_state != validity.INVALID
+            refined = quality.refined_grid(
+                auto.settings.resolution, surface, auto.settings.tolerance,
+                quality.axis_disagreement(volume.coefficients.astype(np.float64), None if volume.gradients is None
+                                          else volume.gradients.astype(np.float64), volume.world_from_grid, valid),
+                quality.GRID_PROBES_FACTOR * int(np.prod(requested.resolution)))
+        if refined is None:
+            auto.report_grid([{key: value for key, value in entry.items() if key != "settings"}
+                              for entry in self.grid_rounds], requested.resolution)
+            self.kept = self.kept.replace(metadata=dict(self.kept.metadata, auto=auto.report))
+            return False
+        resolution, capped = refined
+        self.grid_rounds[-1]["capped_next"] = capped
+        self.auto = quality.AutoPlan(dataclasses.replace(requested, resolution=resolution))
+        self.auto.distant, self.auto.report["distant_light"] = auto.distant, auto.report["distant_light"]
+        self.settings = self.auto.working_settings
+        self.lay_out()
+        self.allocate()
+        self.memory = self.estimate_memory()  # the finer grid's arrays; the report gives the last grid's estimate
+        self.report_progress(f"surface error {surface['median']:.3g} above the tolerance: baking a "
+                              f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
+        return True
+
+    def auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
+        """Auto's captures of a render chunk after its first pass ``first``: [(probe numbers, layout,
+        survey, (mean, copy_a, copy_b))]. When any valid probe's capture is too coarse
+        (``AutoPlan.choose_capture``), every valid probe is captured again at the finer resolution, in
+        renders sized for it by the memory budget, with their own geometry pass; every group is then
+        sampled to the noise target (independent passes, seeds seed + 1, ...)."""
+        layout, auto, settings = self.layout, self.auto, self.settings
+        again, resolution, samples = auto.choose_capture(flat, first, layout.height, layout.width, layout.basis,
+                                                         layout.solid_angles, valid, self.samples_per_copy)
+        groups = []
+        kept = np.flatnonzero(~again)
+        if kept.size:
+            captured = auto.sample_to_target(
+                lambda count, number: renderer.radiance(positions[kept], seed + number, count),
+                tuple(part[kept] for part in first), self.samples_per_copy, layout.solid_angles, layout.resolution)
+            groups.append((kept, layout, survey.subset(~again), captured))
+        if not np.any(again):
+            return groups
+        fine = renderer.layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
+        per_render = capture.probes_per_render(resolution, settings.probes_per_render, settings.memory_budget_mb)
+        numbers = np.flatnonzero(again)
+        try:
+            for part, start in enumerate(range(0, len(numbers), per_render)):
+                chosen = numbers[start : start + per_render]
+                part_seed = capture.chunk_seed(seed, 1 + part)
+                fine_survey = renderer.survey(positions[chosen], part_seed)
+                captured = auto.sample_to_target(
+                    lambda count, number: renderer.radiance(positions[chosen], part_seed + number, count),
+                    renderer.radiance(positions[chosen], part_seed, samples), samples, fine.solid_angles, resolution)
+                auto.record_capture(flat[chosen], captured[1], captured[2], fine.height, fine.width, fine.basis)
+                groups.append((chosen, fine, fine_survey, captured))
+        finally:
+            renderer.layout = layout
+        return groups
+
+    def bake_checks(self):
+        """Auto's check probes (surface_error.CheckProbes): up to CHECK_PROBES random points of the box at
+        least the surface margin from geometry (the geometry pass's nearest hit), captured at the finest
+        capture resolution the bake chose and sampled to its noise target, baked lamps added as at any
+        probe; the on-the-fly lamps' visibility there comes from shadow rays. An empty set when none fits."""
+        settings, auto = self.settings, self.auto
+        total = int(np.prod(settings.resolution))
+        rng = np.random.default_rng(capture.chunk_seed(settings.seed, len(self.render_chunks)))
+        candidates = surface_error.check_positions(
+            self.world_from_grid, settings.resolution, surface_error.CHECK_CANDIDATES * surface_error.CHECK_PROBES, rng)
+        seed = capture.chunk_seed(settings.seed, len(self.render_chunks) + 1)
+        if auto.distant is not None:  # nothing to render, nothing to keep clear of
+            positions = candidates[:surface_error.CHECK_PROBES]
+            coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included
+            return surface_error.CheckProbes(positions, coefficients, np.ones((len(self.on_the_fly), len(positions))),
+                                             np.zeros(len(positions)))
+        resolution = max([record["resolution"] for record in auto.captures if record["again"]],
+                         default=settings.capture_resolution)
+        layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
+        margin = surface_error.surface_margin(self.world_from_grid, settings.resolution)
+        with self.prepared_renderer("sh_probes_check_") as renderer:
+            renderer.layout = layout
+            survey = renderer.survey(candidates, seed)
+            clear = (survey.distances.min(axis=1) >= margin) & ~validity.invalid_mask(
+                survey.backface_fraction, settings.validity_threshold)
+            chosen = np.flatnonzero(clear)[:surface_error.CHECK_PROBES]
+            positions = candidates[chosen]
+            if not len(chosen):
+                return surface_error.CheckProbes(positions, np.zeros((0, sh.coeff_count(settings.lmax), 3)),
+                                                 np.zeros((len(self.on_the_fly), 0)), np.zeros(0))
+            first = renderer.radiance(positions, seed, self.samples_per_copy)
+            captured, _, _ = quality.sample_to_target(
+                lambda count, number: renderer.radiance(positions, seed + number, count), first,
+                self.samples_per_copy, layout.solid_angles, auto.noise_target_l00,
+                max(self.samples_per_copy, auto.max_rays() // resolution**2))
+        started = time.perf_counter()
+        coefficients, noise, _ = probe_batch.project_captures(
+            [(np.arange(len(chosen)), layout, survey.subset(chosen), captured)], len(chosen), settings.lmax, False)
+        self.timer.add("projection", started)
+        started = time.perf_counter()
+        visibility = self.shadowed(total + np.arange(len(positions)), positions)
+        coefficients, _ = probe_batch.add_baked_lamps(coefficients, None, self.lamps, visibility, positions,
+                                                      settings.lmax)
+        on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
+        self.timer.add("lamps", started)
+        return surface_error.CheckProbes(positions, coefficients, visibility[on_the_fly], noise)
