@@ -18,11 +18,11 @@ PYTHON_CACHE ?= $(HOME)/.cache/sh_probes/python-$(PYTHON_VERSION)
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: venv demo test test-core bench package browser three-demo clean
+.PHONY: venv demo lint test test-core bench package browser three-demo clean
 
 venv: $(VENV)/.installed
 
-$(VENV)/.installed: $(REQUIREMENTS) requirements-distributed.txt scripts/check_system_libs.sh scripts/bootstrap_python.sh
+$(VENV)/.installed: $(REQUIREMENTS) requirements-distributed.txt requirements-lint.txt scripts/check_system_libs.sh scripts/bootstrap_python.sh
 	@scripts/check_system_libs.sh
 	@if [ ! -x $(PY) ]; then \
 	  python="$(PYTHON)"; \
@@ -38,7 +38,10 @@ $(VENV)/.installed: $(REQUIREMENTS) requirements-distributed.txt scripts/check_s
 demo: venv
 	$(PY) -m sh_probes_addon demo --out out
 
-test: venv
+lint: venv
+	$(PY) -m ruff check --no-cache .
+
+test: lint
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 test-core: venv

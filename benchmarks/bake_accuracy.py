@@ -126,7 +126,8 @@ def defaults_table(args, truth_samples):
         rows.append((name, "x".join(map(str, grid)), f"{100 * np.median(errors):.2f} %",
                      f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s"))
     defaults = BakeSettings()
-    print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, capture {defaults.capture_resolution}, "
+    print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, "
+          f"capture {defaults.capture_resolution}, "
           f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}), {POINTS} random points per scene "
           f"(seed {args.seed}), truth {truth_samples} samples x 16 pixels.\n")
     print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "bake wall"), rows))

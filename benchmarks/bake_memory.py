@@ -84,14 +84,16 @@ def main():
             blend = os.path.join(directory, f"{name}.blend")
             volume = save_scene(name, blend)
             for size in args.sizes:
-                estimate, peak, seconds = bake(blend, volume, SIZES[size], directory, args.capture_resolution, args.order)
+                estimate, peak, seconds = bake(blend, volume, SIZES[size], directory, args.capture_resolution,
+                                               args.order)
                 start = estimate["parts_mb"]["process at start"]
                 ratio = estimate["peak_mb"] / peak
                 growth = (estimate["peak_mb"] - start) / max(1e-9, peak - start)
                 ratios.append(ratio)
                 growth_ratios.append(growth)
                 rows.append((name, size, f"{start:.0f}", f"{estimate['peak_mb']:.0f}", f"{peak:.0f}", f"{ratio:.3f}",
-                             f"{peak - start:.0f}", f"{growth:.2f}", f"{seconds:.0f}", common.verdict(abs(ratio - 1) <= TARGET)))
+                             f"{peak - start:.0f}", f"{growth:.2f}", f"{seconds:.0f}",
+                             common.verdict(abs(ratio - 1) <= TARGET)))
                 print(" | ".join(map(str, rows[-1])), flush=True)
     print(f"\ncapture {args.capture_resolution} px, order {args.order}, {' '.join(FAST)}")
     print(common.markdown_table(

@@ -218,12 +218,14 @@ def main(argv=None):
     ]
     print(common.markdown_table(("measure", "wall", "CPU", "work", "loop / bake (wall)", "loop / bake (CPU)",
                                  "target", "met (wall)"), rows))
+    columns, rows_of_tiles = capture.tile_grid(capture.COPIES * probes)
     print(f"\nRays per probe: one-pass bake {report['rendered_rays'] / probes:,.0f} (its image pads "
-          f"{capture.tile_grid(capture.COPIES * probes)[0] * capture.tile_grid(capture.COPIES * probes)[1] - capture.COPIES * probes} "
+          f"{columns * rows_of_tiles - capture.COPIES * probes} "
           f"unused tiles, and the relocation survey re-renders moved probes), persistent-data loop "
           f"{looped['rendered_rays'] / probes:,.0f}, home-made loop {homemade_rays / subset_size:,.0f} "
           "(radiance only: no geometry pass, no copies).")
-    print(f"Median |L00 loop / L00 bake - 1| over the probes: {100 * agreement:.1f} % (two captures of the same light).")
+    print(f"Median |L00 loop / L00 bake - 1| over the probes: {100 * agreement:.1f} % "
+          "(two captures of the same light).")
     timings = sorted(breakdowns, key=lambda timing: timing["total"])[len(breakdowns) // 2]
     print("One-pass bake breakdown (the median repeat, wall s and share of its total; Cycles' own scene sync "
           "counts as sync): " + ", ".join(f"{key} {value:.3f} ({100 * value / timings['total']:.1f} %)"

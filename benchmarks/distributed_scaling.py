@@ -66,7 +66,8 @@ bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-1])
 
 
 def _cli(*argv):
-    result = subprocess.run([sys.executable, "-m", "sh_probes_addon", *argv], cwd=common.ROOT, capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "sh_probes_addon", *argv], cwd=common.ROOT, capture_output=True,
+                            text=True)
     if result.returncode != 0:
         sys.exit(f"{' '.join(argv[:2])} failed:\n{result.stderr[-2000:]}")
 

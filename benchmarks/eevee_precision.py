@@ -98,16 +98,19 @@ def main():
     rows = []
     try:
         for half in (False, True):
-            _emission(material, _image(f"one {half}", [[1.0 + 2.0**-12, 0.0, 0.0, 1.0]], half), scale=2.0**12, offset=1.0)
+            _emission(material, _image(f"one {half}", [[1.0 + 2.0**-12, 0.0, 0.0, 1.0]], half), scale=2.0**12,
+                      offset=1.0)
             rows.append([f"atlas texel 1 + 2^-12, use_half_precision {'on' if half else 'off'}",
                          f"(texel - 1) * 2^12 = {np.median(_render(scene, directory)):.3f}"])
         _emission(material, constant=1.0 + 2.0**-12)
-        rows.append(["film: emission 1 + 2^-12", f"(rendered - 1) * 2^12 = {(np.median(_render(scene, directory)) - 1.0) * 2.0**12:.3f}"])
+        film = (np.median(_render(scene, directory)) - 1.0) * 2.0**12
+        rows.append(["film: emission 1 + 2^-12", f"(rendered - 1) * 2^12 = {film:.3f}"])
         # u from the first texel's centre (0.25) to the second's (0.75): exact bilinear filtering gives the ramp.
         _emission(material, _image("pair", [[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0]]), "Linear", (0.25, 0.75))
         linear = _render(scene, directory) - ramp
         rows.append(["'Linear' across one texel (2 x 1 image [0, 1])",
-                     f"largest deviation {np.abs(linear).max():.4f}, at the middle {np.abs(linear[WIDTH // 2 - 8:WIDTH // 2 + 8]).max():.4f}"])
+                     f"largest deviation {np.abs(linear).max():.4f}, "
+                     f"at the middle {np.abs(linear[WIDTH // 2 - 8:WIDTH // 2 + 8]).max():.4f}"])
         pixels = np.zeros((WIDTH, 4))
         pixels[:, 0], pixels[:, 3] = ramp, 1.0
         _emission(material, _image("ramp", pixels), "Closest", (0.0, 1.0))

@@ -144,8 +144,8 @@ def main(argv=None):
         print(f"{name}: done", flush=True)
     print(f"\nEEVEE vs Cycles, the same preview node group, variant {args.variant}, "
           f"Blender {bpy.app.version_string}")
-    print(common.markdown_table(["scene", "grid", "on-the-fly lamps", "samples", "scored pixels", "median", "p90", "p99", "max",
-                                 "render s (Cycles / EEVEE)"], rows))
+    print(common.markdown_table(["scene", "grid", "on-the-fly lamps", "samples", "scored pixels", "median", "p90",
+                                 "p99", "max", "render s (Cycles / EEVEE)"], rows))
 
 
 if __name__ == "__main__":

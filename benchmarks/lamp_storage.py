@@ -103,7 +103,8 @@ def errors_by_mode(scene, built, settings, truth_samples, rng):
         volume = bake_volume(scene, built.volume, dataclasses.replace(settings, lamp_mode=mode)).volume
         estimate = volume.irradiance(points, normals)
         magnitude = np.linalg.norm(truth, axis=1)
-        found[mode] = np.linalg.norm(estimate - truth, axis=1) / np.maximum(magnitude, FLOOR_SHARE * np.median(magnitude))
+        found[mode] = np.linalg.norm(estimate - truth, axis=1) / np.maximum(magnitude,
+                                                                           FLOOR_SHARE * np.median(magnitude))
     return found
 
 

@@ -502,7 +502,8 @@ def run_auto(names, tolerance, values, points, truth_samples):
         bench = SceneBench(name, points, truth_samples)
         warm_up, _, _ = bench.bake(bench.built.settings)  # untimed; Auto keeps its grid, so its probes are these
         bench.add_probe_truth(warm_up, AUTO_TRUTH_SAMPLES)
-        print(f"{name}: truth at {len(bench.probe_points)} probes x {bench.probe_normal_sets.shape[1]} normals, {AUTO_TRUTH_SAMPLES} spp x 4 px, "
+        print(f"{name}: truth at {len(bench.probe_points)} probes x {bench.probe_normal_sets.shape[1]} normals, "
+              f"{AUTO_TRUTH_SAMPLES} spp x 4 px, "
               f"{bench.probe_truth_seconds:.1f} s, its own noise {bench.probe_truth_noise:.4f} in Auto's measure",
               flush=True)
         auto = bench.score("auto", tolerance, dataclasses.replace(bench.built.settings, quality="AUTO",
@@ -514,12 +515,14 @@ def run_auto(names, tolerance, values, points, truth_samples):
                     auto_gradients=plan.get("gradients", {}).get("kept"), renders=report["renders"],
                     timings=report["timings"], probe_truth_noise=bench.probe_truth_noise)
         rows.append(auto)
-        print(f"  auto {auto[TIME]:6.2f} s CPU  probe RMS {auto['err_probe_rms']:.4f} (bake {auto['err_probe_bake']:.4f}, "
+        print(f"  auto {auto[TIME]:6.2f} s CPU  probe RMS {auto['err_probe_rms']:.4f} "
+              f"(bake {auto['err_probe_bake']:.4f}, "
               f"max {auto['err_probe_bake_max']:.4f})  median {auto['err_median']:.4f}  "
               f"order {auto['auto_order']}, {auto['auto_samples']} samples per direction at capture "
               f"{auto['auto_capture']}, gradients "
               f"{auto['auto_gradients']}, {auto['renders']} renders, wall timings {report['timings']}, noise "
-              f"{plan.get('samples')}, resolution { {k: v for k, v in plan.get('resolution', {}).items() if k != 'chunks'} }, "
+              f"{plan.get('samples')}, "
+              f"resolution { {k: v for k, v in plan.get('resolution', {}).items() if k != 'chunks'} }, "
               f"skipped {plan['skipped']}", flush=True)
         mine = []
         for runs in (sweep(bench.built.settings, candidate_values), extra_candidates(bench.built.settings)):
@@ -564,7 +567,8 @@ def auto_table(summaries, tolerance):
         auto, cheapest, key = item["auto"], item["cheapest"], item["error_key"]
         body.append([
             item["scene"], item["criterion"], f"{auto['probe_truth_noise']:.4f}",
-            f"order {auto['auto_order']}, {auto['auto_samples']} spp, capture {auto['auto_capture']}", f"{auto[TIME]:.2f}",
+            f"order {auto['auto_order']}, {auto['auto_samples']} spp, capture {auto['auto_capture']}",
+            f"{auto[TIME]:.2f}",
             f"{auto[key]:.4f}",
             f"{auto['err_median']:.4f}", common.verdict(item["auto_meets"]),
             describe(cheapest["settings"]) if cheapest else "none", f"{cheapest[TIME]:.2f}" if cheapest else "-",

@@ -4,8 +4,9 @@ and the page's screenshot from headless Chromium.
     .venv/bin/python scripts/three_demo.py [--volume out/demo_volume.exr] [--screenshot docs/three_demo.png]
 
 Builds the room of ``blender/demo_scene.py``, bakes it with ``make demo``'s settings into out/demo_volume.exr
-(or loads ``--volume``, e.g. the EXR ``make demo`` wrote), writes clients/three/demo/room.glb (meshes with their colours, the demo
-camera; no lamps: in three.js the grid is the only light) and runs ``export-three`` into clients/three/demo/.
+(or loads ``--volume``, e.g. the EXR ``make demo`` wrote), writes clients/three/demo/room.glb (meshes with their
+colours, the demo camera; no lamps: in three.js the grid is the only light) and runs ``export-three`` into
+clients/three/demo/.
 With ``--screenshot`` it then serves clients/three on 127.0.0.1 and saves what example.html shows.
 """
 

@@ -22,8 +22,8 @@ CLIENT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 FLAGS = ("--headless=new", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox",
          "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
          "--disable-default-apps", "--mute-audio")
-TYPES = {".html": "text/html", ".js": "text/javascript", ".json": "application/json", ".bin": "application/octet-stream",
-         ".glb": "model/gltf-binary", ".png": "image/png"}
+TYPES = {".html": "text/html", ".js": "text/javascript", ".json": "application/json",
+         ".bin": "application/octet-stream", ".glb": "model/gltf-binary", ".png": "image/png"}
 
 
 def chromium():
@@ -135,5 +135,5 @@ def run_page(base, results, path, timeout=180.0, window=(64, 64), flags=()):
                 if process.poll() is not None:
                     with open(process.log, "rb") as log:
                         raise RuntimeError(f"chromium exited with {process.returncode}: "
-                                           f"{log.read().decode(errors='replace')[-2000:]}")
+                                           f"{log.read().decode(errors='replace')[-2000:]}") from None
         raise RuntimeError(f"{path} did not report within {timeout:.0f} s")

@@ -178,7 +178,8 @@ def test_analytic_gradient_matches_finite_differences(blender):
     scene = blender.context.scene
     scenes.world(scene)
     scenes.box(scene, "glow", (1.5, 0.8, 0.9), 0.5, scenes.material("glow", emission=(1.0, 0.5, 0.25)))
-    scenes.quad(scene, "floor", (0.0, 0.0, -1.5), (0.0, 0.0, 1.0), 3.0, scenes.material("floor", emission=(0.2, 0.4, 0.8)))
+    scenes.quad(scene, "floor", (0.0, 0.0, -1.5), (0.0, 0.0, 1.0), 3.0,
+                scenes.material("floor", emission=(0.2, 0.4, 0.8)))
     volume = scenes.volume(scene, scale=(0.3, 0.3, 0.3))
     settings = dict(resolution=(2, 1, 1), samples=64, capture_resolution=32, fd_step=0.3)
     analytic = _bake(scene, volume, gradient_mode="ANALYTIC", **settings).volume.gradients
@@ -196,6 +197,7 @@ def test_probe_positions_follow_a_rotated_scaled_empty(blender):
     """A small emitter at a known point: each probe's band-1 vector must point at it from where the
     Empty's own matrix (rotation and non-uniform scale) puts the probe."""
     import mathutils
+
     import scenes
 
     scene = blender.context.scene

@@ -16,7 +16,6 @@ if BENCHMARKS not in sys.path:
 
 import tradeoff  # noqa: E402
 
-
 # --- Pure helpers ------------------------------------------------------------------------------------
 
 
@@ -54,7 +53,7 @@ def test_sweep_varies_one_knob_at_a_time():
     assert [(knob, value) for knob, value, _ in runs] == [
         ("default", "default"), ("lmax", 1), ("lmax", 3), ("grid", 0.5), ("grid", 2.0), ("window", "HANNING")]
     base = default.to_dict()
-    for knob, value, settings in runs[1:]:
+    for knob, _, settings in runs[1:]:
         changed = {key for key, item in settings.to_dict().items() if item != base[key]}
         assert changed == {"resolution" if knob == "grid" else knob}
     assert runs[3][2].resolution == (2, 2, 1) and runs[4][2].resolution == (8, 8, 4)

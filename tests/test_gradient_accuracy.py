@@ -1,5 +1,6 @@
-"""Baked gradients against a Cycles plane truth in the demo room: the neighbour step (gradients.neighbour_limited_gradients)
-keeps the gradients of probes next to geometry from extrapolating across it (docs/gradients.md)."""
+"""Baked gradients against a Cycles plane truth in the demo room: the neighbour step
+(gradients.neighbour_limited_gradients) keeps the gradients of probes next to geometry from extrapolating
+across it (docs/gradients.md)."""
 
 import dataclasses
 

@@ -1,9 +1,10 @@
 """Lamps in Blender: extraction (``collect_lamps``), shadow rays (``lamp_visibility``) and units against Cycles.
 
 Calibration: the irradiance a white diffuse plane at p facing n renders (pixel * pi) versus
-``Lamp.exact_irradiance`` for the lamp ``collect_lamps`` extracts from the same scene. Each render test renders a few small planes in one orthographic image (camera looking down -Z, direct light only,
-box filter of one pixel) and compares the mean of a 4 x 4 pixel block per plane with the mean of the exact
-irradiance at those pixels' points on the plane. Planes tilt up to 60 degrees: a Lambertian plane's pixel
+``Lamp.exact_irradiance`` for the lamp ``collect_lamps`` extracts from the same scene. Each render test
+renders a few small planes in one orthographic image (camera looking down -Z, direct light only, box filter
+of one pixel) and compares the mean of a 4 x 4 pixel block per plane with the mean of the exact irradiance
+at those pixels' points on the plane. Planes tilt up to 60 degrees: a Lambertian plane's pixel
 value does not depend on the view direction.
 """
 
@@ -145,9 +146,9 @@ TILTS = [(0, 0, 1), (0.5, 0, 1), (-0.8, 0.3, 1), (0, 1.2, 1), (1.7, 0, 1)]
 
 @pytest.mark.render
 def test_sun_strength_is_irradiance_and_a_roof_shadows_it(blender, tmp_path):
-    from sh_probes_addon.blender.lamps import lamp_visibility
-
     from mathutils import Euler, Vector
+
+    from sh_probes_addon.blender.lamps import lamp_visibility
 
     rotation = (math.radians(35), 0, math.radians(20))
     add_light(blender, "SUN", rotation=rotation, energy=2.5, color=(1.0, 0.8, 0.5), angle=math.radians(0.5))

@@ -93,7 +93,8 @@ def test_every_requirements_file_pins_the_bundled_openexr():
 
 
 def test_wheel_name_parses_into_pip_download_arguments():
-    assert package.parse_wheel_name("openexr-3.5.3-cp313-cp313-win_amd64.whl") == ("openexr==3.5.3", "3.13", "win_amd64")
+    parsed = package.parse_wheel_name("openexr-3.5.3-cp313-cp313-win_amd64.whl")
+    assert parsed == ("openexr==3.5.3", "3.13", "win_amd64")
     assert package.parse_wheel_name("openexr-3.5.3-cp311-cp311-manylinux_2_28_x86_64.whl").python_version == "3.11"
 
 

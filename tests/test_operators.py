@@ -3,11 +3,10 @@
 The wheel has no window, so ``bpy.ops.sh_probes.bake('INVOKE_DEFAULT')`` runs ``execute`` (Blender
 skips ``invoke`` without a window). The modal path is driven by calling the operator's own
 ``invoke`` and ``modal`` on a plain copy of the class, with a recording window manager. A fake ``Bake``
-and ``bake_volume`` that follow the contract, patched into ``blender.bake``, test the operator's logic; the real bake checks
-that a modal bake cancelled after one chunk leaves the scene unchanged.
+and ``bake_volume`` that follow the contract, patched into ``blender.bake``, test the operator's logic;
+the real bake checks that a modal bake cancelled after one chunk leaves the scene unchanged.
 """
 
-import os
 import types
 
 import numpy as np
@@ -15,6 +14,7 @@ import pytest
 
 from sh_probes_addon.errors import BakeError, ProbeFileError
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
+
 
 def synthetic_volume(resolution, world_from_grid, seed=0, invalid=0, noise=0.02):
     """A ProbeVolume with gradients and random coefficients; the first ``invalid`` probes are invalid."""
@@ -473,7 +473,8 @@ def plain_operator(bpy):
     """The bake operator's methods on a plain class, so invoke/modal can be called without a window."""
     from sh_probes_addon.blender.bake_operator import SH_PROBES_OT_bake
 
-    namespace = {name: value for name, value in vars(SH_PROBES_OT_bake).items() if name not in ("__dict__", "__weakref__")}
+    namespace = {name: value for name, value in vars(SH_PROBES_OT_bake).items()
+                 if name not in ("__dict__", "__weakref__")}
 
     def report(self, level, message):
         self.reports.append((next(iter(level)), message))

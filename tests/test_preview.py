@@ -164,7 +164,7 @@ def _relative_error(image, mask, truth):
 @pytest.mark.render
 @pytest.mark.parametrize("lmax", [2, 1])
 def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
-    from sh_probes_addon.blender import preview, preview_graph
+    from sh_probes_addon.blender import preview
 
     scene, objects = _scene(blender)
     volume = synthetic_volume(lmax)
@@ -178,7 +178,8 @@ def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
         truth = volume.irradiance(points, normals, use_gradients=use_gradients) / math.pi
         assert truth.min() > 0.05
         errors[use_gradients] = _relative_error(image, mask, truth)
-        _print_summary(f"Cycles vs irradiance, order {lmax}, gradients {use_gradients}", _pixel_difference(image[mask], truth))
+        _print_summary(f"Cycles vs irradiance, order {lmax}, gradients {use_gradients}",
+                       _pixel_difference(image[mask], truth))
         assert errors[use_gradients].max() < 1e-2, (use_gradients, errors[use_gradients].max())
     # The gradients change the picture, so the comparison above can tell them apart.
     with_gradients = volume.irradiance(points, normals, use_gradients=True)
@@ -244,7 +245,6 @@ def _shadow_scene(bpy):
     tilted plane crosses cell boundaries along all three axes, and the box's shadow falls between probes.
     Seen from above by an orthographic camera. Returns (scene, previewed objects, volume)."""
     import scenes
-
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.settings import BakeSettings
 
@@ -260,7 +260,8 @@ def _shadow_scene(bpy):
     lamp.location = (0.12, 0.1, 1.2)
     scene.collection.objects.link(lamp)
     volume_object = scenes.volume(scene, (0.0, 0.0, 0.75), (1.5, 1.5, 0.75))
-    volume = bake_volume(scene, volume_object, BakeSettings(resolution=(4, 4, 3), samples=4, capture_resolution=4)).volume
+    settings = BakeSettings(resolution=(4, 4, 3), samples=4, capture_resolution=4)
+    volume = bake_volume(scene, volume_object, settings).volume
     assert [lamp.mode for lamp in volume.lamps] == ["ON_THE_FLY"]
     visibility = volume.lamp_visibility[0]
     assert visibility.min() < 0.5 < visibility.max()  # the box shadows some probes from the lamp
@@ -285,7 +286,8 @@ def test_eevee_preview_matches_cycles_across_cells_and_near_a_lamp_shadow(blende
     _print_summary("Cycles vs irradiance, baked scene", _pixel_difference(cycles[mask], truth))
     assert np.max(_pixel_difference(cycles[mask], truth)) < 1e-3  # Cycles evaluates the node group exactly
     shadowed = volume.irradiance(points, normals, include_lamps=False) / math.pi
-    assert np.ptp(truth.max(axis=1) / np.maximum(shadowed.max(axis=1), 1e-3)) > 0.5  # the lamp lights some pixels, not others
+    # The lamp lights some pixels, not others.
+    assert np.ptp(truth.max(axis=1) / np.maximum(shadowed.max(axis=1), 1e-3)) > 0.5
     eevee = _render(blender, scene, tmp_path / "eevee.exr", _eevee(blender))
     difference = _pixel_difference(eevee[mask], cycles[mask])
     _print_summary("EEVEE vs Cycles, baked scene", difference)
@@ -350,7 +352,7 @@ def test_group_is_rebuilt_in_place_and_materials_come_back(blender):
 
 def test_operators_apply_and_remove_the_preview_of_the_active_volume(addon):
     bpy = addon
-    from sh_probes_addon.blender import preview, preview_graph, props
+    from sh_probes_addon.blender import preview_graph, props
 
     bpy.ops.mesh.primitive_cube_add()
     cube = bpy.context.object

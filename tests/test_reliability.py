@@ -256,7 +256,6 @@ def run_cli(args):
 
 
 def test_cli_bake_writes_only_its_output(saved_scene, tmp_path, scratch, renders):
-    from sh_probes_addon.blender import scene_state
     from sh_probes_addon.volume import ProbeVolume
 
     blend, original = saved_scene
@@ -293,7 +292,6 @@ def test_cli_refuses_an_unwritable_output_before_rendering(saved_scene, tmp_path
 @pytest.mark.parametrize("existing", [False, True], ids=["new file", "over an old file"])
 def test_cli_on_a_full_disk_fails_cleanly_and_keeps_the_old_file(saved_scene, tmp_path, scratch, renders,
                                                                   monkeypatch, existing):
-    from sh_probes_addon.blender import scene_state
     from sh_probes_addon.errors import SHProbesError
 
     blend, original = saved_scene
@@ -343,7 +341,7 @@ def test_cli_on_a_full_disk_from_the_start_fails_before_rendering(saved_scene, t
 
 def test_cli_sigterm_mid_bake_cancels_restores_and_writes_nothing(saved_scene, tmp_path, scratch, renders,
                                                                    monkeypatch):
-    from sh_probes_addon.blender import capture_render, scene_state
+    from sh_probes_addon.blender import capture_render
     from sh_probes_addon.errors import BakeCancelled
 
     blend, original = saved_scene

@@ -14,7 +14,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -269,12 +268,11 @@ def test_the_operator_resumes_a_killed_background_bake(scene_file, addon, tmp_pa
 def test_the_panel_offers_resume_only_for_a_matching_volume(addon, tmp_path, monkeypatch):
     """Resume Bake is drawn when the volume's checkpoint folder has this Blender's manifest for the volume's
     transform; moving the volume hides it."""
+    import scenes
     from sh_probes_addon import checkpoint
     from sh_probes_addon.blender import bake_operator, panels
     from sh_probes_addon.blender.bake import volume_transform
     from sh_probes_addon.blender.props import bake_settings_from_object
-
-    import scenes
 
     bpy = addon
     blend = tmp_path / "s.blend"

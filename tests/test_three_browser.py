@@ -14,11 +14,10 @@ import os
 import numpy as np
 import pytest
 
+from headless_chromium import CLIENT, chromium, run_page, serve, three_installed  # noqa: E402
 from sh_probes_addon import cli
 from sh_probes_addon.export_three import THREE_FROM_BLENDER
 from sh_probes_addon.volume import ProbeVolume
-
-from headless_chromium import CLIENT, chromium, run_page, serve, three_installed  # noqa: E402
 
 TOLERANCE = 0.02
 
@@ -39,7 +38,8 @@ async function main() {{
   const scene = new THREE.Scene();
   scene.add( grid );
   // A 1 mm white Lambert quad, seen face on through a 0.4 mm orthographic window: every pixel is its centre.
-  const quad = new THREE.Mesh( new THREE.PlaneGeometry( 1e-3, 1e-3 ), new THREE.MeshLambertMaterial( {{ color: 0xffffff }} ) );
+  const quad = new THREE.Mesh( new THREE.PlaneGeometry( 1e-3, 1e-3 ),
+                              new THREE.MeshLambertMaterial( {{ color: 0xffffff }} ) );
   scene.add( quad );
   const camera = new THREE.OrthographicCamera( -2e-4, 2e-4, 2e-4, -2e-4, 1e-3, 1 );
   const results = [];

@@ -120,8 +120,8 @@ def test_truth_renders_with_the_scenes_own_bounces(blender, bounces):
 def test_bad_input_raises_and_leaves_the_scene_alone(blender):
     import scenes
     from sh_probes_addon.blender.scene_state import snapshot
-    from sh_probes_truth.plane import plane_truth
     from sh_probes_addon.errors import BakeError
+    from sh_probes_truth.plane import plane_truth
 
     scene = _scene(blender)
     scenes.world(scene, (1.0, 1.0, 1.0))

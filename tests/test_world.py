@@ -39,8 +39,8 @@ def test_constant_furnace_is_exact():
     image = np.full((32, 64, 3), 0.7)
     coefficients = environment.project_environment(4, image=image)
     np.testing.assert_allclose(coefficients[0], 0.7 * SQRT_4PI, rtol=1e-13)
-    np.testing.assert_allclose(environment.constant_environment((0.7, 0.7, 0.7), 4), np.pad(coefficients[:1], ((0, 24), (0, 0))),
-                               atol=2e-3)
+    np.testing.assert_allclose(environment.constant_environment((0.7, 0.7, 0.7), 4),
+                               np.pad(coefficients[:1], ((0, 24), (0, 0))), atol=2e-3)
     faces = np.full((6, 8, 8, 3), 0.7)
     cube = environment.project_environment(4, faces=faces)
     np.testing.assert_allclose(cube[0], 0.7 * SQRT_4PI, rtol=1e-13)
@@ -306,7 +306,8 @@ def test_cli_projects_an_image_a_cubemap_and_a_blend(blender, tmp_path):
     assert cli.main(["project-world", "--cubemap", str(cube), "--out", str(tmp_path / "d.exr")]) == 1
     assert not (tmp_path / "d.exr").exists()
 
-    environment_file = blender.data.images.load(str(tmp_path / "env.exr"))  # a generated image would not survive the save
+    # A generated image would not survive the save.
+    environment_file = blender.data.images.load(str(tmp_path / "env.exr"))
     blender.context.scene.world = environment_world(blender, environment_file, rotation=ROTATION, strength=0.5)
     blend = tmp_path / "scene.blend"
     blender.ops.wm.save_as_mainfile(filepath=str(blend))
@@ -342,7 +343,8 @@ def test_operator_adds_a_one_probe_volume(addon):
     volume = props.stored_volume(obj)
     assert volume.resolution == (1, 1, 1) and volume.lmax == 1
     np.testing.assert_allclose(volume.probe_positions().reshape(3), (1.0, -2.0, 0.5), atol=1e-6)
-    np.testing.assert_allclose(volume.irradiance([[5.0, 5.0, 5.0]], [[0.0, 1.0, 0.0]]), [[math.pi * 0.25] * 3], rtol=1e-6)
+    np.testing.assert_allclose(volume.irradiance([[5.0, 5.0, 5.0]], [[0.0, 1.0, 0.0]]), [[math.pi * 0.25] * 3],
+                               rtol=1e-6)
 
 
 def panorama_coefficients(blender, path, lmax=2):

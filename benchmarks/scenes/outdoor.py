@@ -34,7 +34,8 @@ def build(scene):
     sun.rotation_euler = mathutils.Vector((0.0, 0.0, 1.0)).rotation_difference(
         mathutils.Vector(SUN_DIRECTION)).to_euler()
 
-    test_object = sphere(collection, "Test sphere", (-0.6, -0.8, 0.9), 0.35, diffuse_material("Test White", (1.0, 1.0, 1.0)))
+    test_object = sphere(collection, "Test sphere", (-0.6, -0.8, 0.9), 0.35,
+                         diffuse_material("Test White", (1.0, 1.0, 1.0)))
     volume = add_volume(collection, (0.0, 0.0, 1.25), (2.5, 2.5, 1.2), "Outdoor Probes")
     settings = BakeSettings(resolution=(4, 4, 3), lmax=2, samples=32, capture_resolution=12)
     return BenchScene("outdoor", volume, settings, test_object)

@@ -25,12 +25,15 @@ def build(scene):
     background.inputs["Color"].default_value = (0.05, 0.06, 0.08, 1.0)
     scene.world = world
 
-    slab(collection, "Ground", (-5.0, -5.0, -0.1), (5.0, 5.0, 0.0), diffuse_material("Sphere Light Ground", (0.5, 0.5, 0.5)))
-    slab(collection, "Block", (0.5, -0.35, 0.0), (1.1, 0.35, 0.7), diffuse_material("Sphere Light Block", (0.8, 0.8, 0.8)))
+    slab(collection, "Ground", (-5.0, -5.0, -0.1), (5.0, 5.0, 0.0),
+         diffuse_material("Sphere Light Ground", (0.5, 0.5, 0.5)))
+    slab(collection, "Block", (0.5, -0.35, 0.0), (1.1, 0.35, 0.7),
+         diffuse_material("Sphere Light Block", (0.8, 0.8, 0.8)))
     sphere(collection, "Sphere Light", SPHERE_CENTRE, SPHERE_RADIUS,
             emission_material("Sphere Light Emission", (1.0, 0.85, 0.7), SPHERE_RADIANCE))
 
-    test_object = sphere(collection, "Test sphere", (-0.6, 0.45, 0.5), 0.25, diffuse_material("Test White", (1.0, 1.0, 1.0)))
+    test_object = sphere(collection, "Test sphere", (-0.6, 0.45, 0.5), 0.25,
+                         diffuse_material("Test White", (1.0, 1.0, 1.0)))
     volume = add_volume(collection, (0.3, 0.0, 0.8), (1.2, 1.0, 0.75), "Sphere Light Probes")
     settings = BakeSettings(resolution=(4, 4, 3), lmax=2, samples=32, capture_resolution=12)
     return BenchScene("sphere_light", volume, settings, test_object)

@@ -62,7 +62,6 @@ class BakeResult:
             self.checkpoint.remove()
 
 
-
 class _Timer:
     def __init__(self):
         self.seconds = {"sync": 0.0, "render": 0.0, "lamps": 0.0, "projection": 0.0, "validity": 0.0}
@@ -71,7 +70,6 @@ class _Timer:
         now = time.perf_counter()
         self.seconds[key] += now - since
         return now
-
 
 
 class Bake(AutoRounds):
@@ -300,8 +298,7 @@ class Bake(AutoRounds):
                 seen.setdefault(original.as_pointer(), original)
         return list(seen.values())
 
-    # Internals (lay_out, allocate, assemble, estimate_memory, report_progress, prepared_renderer and
-    # shadowed are public: AutoRounds in bake_auto uses them) ---------------------------------------
+    # Internals (the public ones among them are AutoRounds' helpers too) ----------------------------
 
     def _settings_from_object(self):
         if self.volume_object is None or not hasattr(self.volume_object, "sh_probes"):

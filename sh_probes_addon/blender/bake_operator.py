@@ -272,7 +272,8 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
         props.store_volume(obj, result.volume, bake_time=result_bake_time(result))
         result.remove_checkpoint()
         stats = obj.sh_probes
-        self.report({'INFO'}, f"Baked {stats.probe_count} probes in {stats.bake_time:.1f} s ({stats.invalid_probes} invalid)")
+        self.report({'INFO'}, f"Baked {stats.probe_count} probes in {stats.bake_time:.1f} s "
+                              f"({stats.invalid_probes} invalid)")
 
 
 @bpy.app.handlers.persistent

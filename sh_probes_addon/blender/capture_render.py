@@ -4,8 +4,8 @@ passes, and ``CaptureRenderer``, which renders one bake step's captures.
 Every scene change goes through a ``scene_state.SceneChanges`` that the caller restores. The
 radiance pass renders with the light paths that ``capture.radiance_light_paths`` derives from the
 scene's (one bounce fewer: a probe holds what a diffuse surface at its position receives); the
-geometry pass renders the survey material and world with no bounces. ``CaptureRenderer.render`` is the one place a bake renders: tests wrap it
-to count renders and inject faults. docs/capture.md describes the passes.
+geometry pass renders the survey material and world with no bounces. ``CaptureRenderer.render`` is the
+one place a bake renders: tests wrap it to count renders and inject faults. docs/capture.md describes the passes.
 """
 
 import os

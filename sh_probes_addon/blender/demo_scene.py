@@ -111,7 +111,8 @@ def demo_sky(scene):
     height = nodes.new("ShaderNodeSeparateXYZ")
     ramp = nodes.new("ShaderNodeValToRGB")
     ramp.color_ramp.interpolation = 'LINEAR'
-    ground, horizon, zenith = ramp.color_ramp.elements[0], ramp.color_ramp.elements[1], ramp.color_ramp.elements.new(1.0)
+    elements = ramp.color_ramp.elements
+    ground, horizon, zenith = elements[0], elements[1], elements.new(1.0)
     ground.position, ground.color = 0.45, (0.25, 0.22, 0.2, 1.0)
     horizon.position, horizon.color = 0.5, (0.9, 0.95, 1.0, 1.0)
     zenith.color = (0.3, 0.5, 1.0, 1.0)

@@ -22,7 +22,7 @@ import contextlib
 import math
 import zlib
 
-import bpy
+import bpy  # noqa: F401  (first: the wheel provides mathutils once bpy is imported)
 import numpy as np
 from mathutils.bvhtree import BVHTree
 

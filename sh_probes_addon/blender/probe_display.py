@@ -86,7 +86,8 @@ class ProbeDisplay:
             volume = None  # a damaged bake shows no probes; exporting or baking reports the error
         if volume is not None:
             positions = volume.probe_positions().reshape(-1, 3).astype(np.float32)
-            batch = batch_for_shader(shader, 'POINTS', {"pos": positions, "color": display_colours(volume, display_mode)})
+            batch = batch_for_shader(shader, 'POINTS',
+                                     {"pos": positions, "color": display_colours(volume, display_mode)})
         self._cache[obj.name] = (data, display_mode, batch)
         return batch
 

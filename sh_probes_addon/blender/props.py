@@ -14,7 +14,15 @@ import dataclasses
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, IntVectorProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    IntVectorProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from ..errors import ProbeFileError
 from ..settings import BakeSettings
@@ -64,7 +72,8 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     )
     samples: IntProperty(
         name="Samples",
-        description="Cycles samples per capture pixel. Render time grows linearly with samples; noise falls as 1/sqrt(samples)",
+        description="Cycles samples per capture pixel. Render time grows linearly with samples; "
+                    "noise falls as 1/sqrt(samples)",
         min=1, soft_max=4096, default=_DEFAULTS.samples,
     )
     capture_resolution: IntProperty(
@@ -118,7 +127,8 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         ),
         items=(
             ('AUTO', "Auto", "Every lamp evaluated on the fly; beyond 8 lamps the weakest are baked into the SH"),
-            ('BAKED', "Baked", "Every lamp baked into the SH: cheapest to evaluate, but 1/d^2 falloff blurs across a cell"),
+            ('BAKED', "Baked",
+             "Every lamp baked into the SH: cheapest to evaluate, but 1/d^2 falloff blurs across a cell"),
             ('ON_THE_FLY', "On the Fly", (
                 "Every lamp evaluated at the shading point, times interpolated visibility: exact falloff, "
                 "costs a lamp evaluation per point"
@@ -210,9 +220,11 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     )
 
     # --- statistics of the stored bake
-    bake_time: FloatProperty(name="Bake Time", description="Wall time of the last bake, in seconds", unit='TIME_ABSOLUTE')
+    bake_time: FloatProperty(name="Bake Time", description="Wall time of the last bake, in seconds",
+                             unit='TIME_ABSOLUTE')
     probe_count: IntProperty(name="Probes", description="Probes in the stored bake")
-    invalid_probes: IntProperty(name="Invalid Probes", description="Probes inside geometry that no neighbour could fill")
+    invalid_probes: IntProperty(name="Invalid Probes",
+                                description="Probes inside geometry that no neighbour could fill")
     mean_noise: FloatProperty(
         name="Mean Noise", description="Mean relative standard error of the probes' L00 estimate", precision=4,
     )

@@ -21,8 +21,8 @@ from mathutils import Matrix
 
 from .. import environment
 from ..errors import SHProbesError
-from ..sh import CUBEMAP_FACES
 from ..settings import BakeSettings
+from ..sh import CUBEMAP_FACES
 from . import lamps as blender_lamps
 from . import operators, props
 
@@ -65,7 +65,8 @@ def _refuse(world, message):
 def _constant_input(world, socket, what):
     """The default value of an unlinked socket, as floats; a linked one is refused."""
     if socket.is_linked:
-        _refuse(world, f"{what} is driven by node '{socket.links[0].from_node.name}', which cannot be evaluated analytically")
+        _refuse(world, f"{what} is driven by node '{socket.links[0].from_node.name}', "
+                       "which cannot be evaluated analytically")
     value = socket.default_value
     return tuple(float(v) for v in value) if hasattr(value, "__len__") else float(value)
 
@@ -144,7 +145,8 @@ def _read_multiply(world, node):
         _refuse(world, f"Mix node '{node.name}' must be an unclamped Multiply to scale the environment's colour")
     factor = _constant_input(world, _socket(node, "Factor_Float"), f"the Factor of '{node.name}'")
     a, b = _socket(node, "A_Color"), _socket(node, "B_Color")
-    textures = [socket for socket in (a, b) if getattr(_source(socket)[0], "bl_idname", "ShaderNodeRGB") != "ShaderNodeRGB"]
+    textures = [socket for socket in (a, b)
+                if getattr(_source(socket)[0], "bl_idname", "ShaderNodeRGB") != "ShaderNodeRGB"]
     if len(textures) > 1:
         _refuse(world, f"Mix node '{node.name}' multiplies two textures; only texture times colour is supported")
     texture_socket = textures[0] if textures else a
@@ -327,9 +329,11 @@ class SH_PROBES_OT_project_world(bpy.types.Operator):
         return operators.poll_can_add_object(cls, context)
 
     def execute(self, context):
-        location = tuple(self.location if self.properties.is_property_set("location") else context.scene.cursor.location)
+        given = self.properties.is_property_set("location")
+        location = tuple(self.location if given else context.scene.cursor.location)
         try:
-            volume = world_volume(self.source, self.lmax, context.scene.world, bpy.path.abspath(self.filepath), location)
+            volume = world_volume(self.source, self.lmax, context.scene.world, bpy.path.abspath(self.filepath),
+                                  location)
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}

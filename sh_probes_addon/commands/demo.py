@@ -45,12 +45,14 @@ PREVIEW_SAMPLES = 8  # the preview is emission for camera rays: samples only ant
 
 
 def add_arguments(parser):
-    parser.add_argument("--out", default="out", metavar="DIR", help="directory for demo_volume.exr and demo_preview.png")
+    parser.add_argument("--out", default="out", metavar="DIR",
+                        help="directory for demo_volume.exr and demo_preview.png")
     parser.add_argument("--quick", action="store_true",
                         help="a 2x2x2 grid, few samples and a tiny picture: seconds, for tests")
     parser.add_argument("--resolution", nargs=3, type=int, metavar=("NX", "NY", "NZ"),
                         help="probes along X, Y, Z" + _defaults("resolution"))
-    parser.add_argument("--samples", type=int, metavar="N", help="bake samples per capture direction" + _defaults("samples"))
+    parser.add_argument("--samples", type=int, metavar="N",
+                        help="bake samples per capture direction" + _defaults("samples"))
     parser.add_argument("--reference-samples", type=int, metavar="N",
                         help="Cycles samples of the reference picture" + _defaults("reference_samples"))
     parser.add_argument("--size", nargs=2, type=int, metavar=("W", "H"),
@@ -69,9 +71,9 @@ def run(args):
     import bpy
 
     from ..blender import demo_scene, preview, scene_building
+    from ..blender.bake import bake_volume
     from ..blender.camera_pixels import camera_pixels
     from ..blender.compat import eevee_engine
-    from ..blender.bake import bake_volume
 
     options = dict(QUICK if args.quick else FULL)
     for key, value in (("resolution", args.resolution), ("samples", args.samples),
@@ -89,8 +91,8 @@ def run(args):
     scene = bpy.context.scene
     room = demo_scene.build_room(scene, options["resolution"], options["samples"], options["capture_resolution"])
     _progress(started, f"built the demo room; baking {int(np.prod(options['resolution']))} probes")
-    result = bake_volume(scene, room.volume, room.settings,
-                         progress=lambda fraction, message: _progress(started, f"bake {100 * fraction:3.0f}% {message}"))
+    result = bake_volume(scene, room.volume, room.settings, progress=lambda fraction, message: _progress(
+        started, f"bake {100 * fraction:3.0f}% {message}"))
     volume = result.volume
     volume_path = os.path.join(args.out, "demo_volume.exr")
     volume.save(volume_path)
