@@ -6,11 +6,15 @@
 - no file in ``sh_probes_addon/`` is over MAX_LINES lines unless its docstring says why after
   LONG_MODULE_MARKER;
 - only ``blender/`` and ``commands/`` import Blender's modules, and ``commands/`` only inside functions
-  (``run`` and its helpers), so ``--help`` and the bpy-free commands run without bpy.
+  (``run`` and its helpers), so ``--help`` and the bpy-free commands run without bpy;
+- the rooms of docs/ARCHITECTURE.md: ``sh/`` imports numpy and the standard library only, the other
+  bpy-free modules import neither ``blender/`` nor ``commands/`` at module level, ``blender/`` never
+  imports ``commands/``, and nothing in the add-on imports the truth, the tests or the benchmarks.
 """
 
 import ast
 import os
+import sys
 
 import pytest
 
@@ -194,6 +198,52 @@ def test_only_the_glue_imports_blender(path):
         assert glue_imports(path) == [], f"{path}: blender/ only inside run"
 
 
+def project_imports(path, module_level_only=False):
+    """(line, absolute module) of every import of a project module in ``path``; each name of a
+    ``from package import name`` counts as ``package.name``."""
+    tree = _parse(path)
+    nodes = tree.body if module_level_only else ast.walk(tree)
+    found = []
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names if _in_project(alias.name)]
+        elif isinstance(node, ast.ImportFrom):
+            module = _resolve(path, node)
+            if module is not None:
+                found += [(node.lineno, f"{module}.{alias.name}") for alias in node.names]
+    return found
+
+
+def other_imports(path):
+    """Top modules of every import in ``path`` that is neither relative nor of the project."""
+    found = set()
+    for node in ast.walk(_parse(path)):
+        if isinstance(node, ast.Import):
+            found |= {alias.name.split(".")[0] for alias in node.names if not _in_project(alias.name)}
+        elif isinstance(node, ast.ImportFrom) and not node.level and not _in_project(node.module):
+            found.add(node.module.split(".")[0])
+    return found
+
+
+@pytest.mark.parametrize("path", list(_python_files(os.path.join(PACKAGE, "sh"))))
+def test_the_sh_core_imports_numpy_and_itself_only(path):
+    assert other_imports(path) - set(sys.stdlib_module_names) <= {"numpy"}
+    assert all(module.startswith(f"{PACKAGE}.sh.") for _, module in project_imports(path)), path
+
+
+@pytest.mark.parametrize("path", list(_python_files(PACKAGE)))
+def test_each_room_imports_only_the_rooms_above_it(path):
+    modules = [module for _, module in project_imports(path)]
+    assert not [module for module in modules if not module.startswith(PACKAGE)], f"{path}: imports outside the add-on"
+    glue = (f"{PACKAGE}.blender.", f"{PACKAGE}.commands.")
+    if path.startswith(os.path.join(PACKAGE, "blender")):
+        assert not [module for module in modules if module.startswith(glue[1])], path
+    elif not path.startswith(BLENDER_GLUE[1]) and path != os.path.join(PACKAGE, "cli.py"):
+        # register() imports the glue inside the function: importing the package needs no bpy.
+        module_level = [module for _, module in project_imports(path, module_level_only=True)]
+        assert not [module for module in module_level if module.startswith(glue)], path
+
+
 # The checks themselves, on small sources: each rule fails where it should.
 
 
@@ -230,3 +280,10 @@ def test_the_blender_check_sees_module_level_and_lazy_imports(scratch):
     assert glue_imports(path) == [(2, "sh_probes_addon.blender")]
     core = _write(scratch, os.path.join(PACKAGE, "core.py"), "from mathutils import Vector\n")
     assert blender_imports(core) == [(1, "mathutils", False)]
+
+
+def test_the_room_checks_see_what_a_module_imports(scratch):
+    path = _write(scratch, os.path.join(PACKAGE, "thing.py"),
+                  "import numpy\nfrom .blender import props\nfrom sh_probes_truth.plane import plane_truth\n")
+    assert project_imports(path) == [(2, "sh_probes_addon.blender.props"), (3, "sh_probes_truth.plane.plane_truth")]
+    assert other_imports(path) == {"numpy"}
