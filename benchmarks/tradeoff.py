@@ -346,9 +346,8 @@ class SceneBench:
     def add_probe_truth(self, volume, samples, seed=11):
         """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
         12 icosahedron normals in PROBE_TURNS turns each (``probe_normals``); ``score`` then adds err_probe_rms."""
-        from sh_probes_truth.plane import plane_truth
-
         from benchmarks import scenes
+        from sh_probes_truth.plane import plane_truth
 
         positions = volume.probe_positions().reshape(-1, 3)
         kept = (volume.probe_state.reshape(-1) != PROBE_INVALID) & scenes.clear_of_meshes(self.scene, positions)

@@ -86,7 +86,7 @@ def _export_gltf(scene, path):
 
 
 def _screenshot(path):
-    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    sys.path.insert(0, os.path.join(ROOT, "tests"))  # the browser helper lives with the tests
     from headless_chromium import CLIENT, run_page, serve
 
     with serve({"/": CLIENT}) as (base, results):

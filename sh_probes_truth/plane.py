@@ -27,6 +27,7 @@ import tempfile
 
 import bpy
 import numpy as np
+from mathutils.kdtree import KDTree
 
 from sh_probes_addon import capture
 from sh_probes_addon.blender import osl_camera, scene_building
@@ -177,8 +178,6 @@ def plane_truth(scene, points, normals, samples=1024, pixels=2, size=PLANE_SIZE,
 def separated_layers(points, distance):
     """Layer index (N,) int per point such that two points of one layer are at least ``distance``
     apart: each layer is one render, so planes never cut or shade each other. Greedy, in input order."""
-    from mathutils.kdtree import KDTree
-
     tree = KDTree(len(points))
     for index, point in enumerate(points):
         tree.insert(point, index)
