@@ -164,7 +164,7 @@ class Bake(AutoRounds):
         self._phase = "running"
         resumed = f", {len(self.resumed)} resumed from the checkpoint" if self.resumed else ""
         self.report_progress(f"baking {int(np.prod(settings.resolution))} probes in {len(self.todo)} render "
-                              f"chunk(s){resumed}; {self.memory.describe()}")
+                             f"chunk(s){resumed}; {self.memory.describe()}")
 
     def lay_out(self):
         """The grid of ``settings.resolution`` in the volume object's box, its capture layout and render chunks."""

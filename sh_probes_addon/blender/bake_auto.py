@@ -60,7 +60,7 @@ class AutoRounds:
         self.allocate()
         self.memory = self.estimate_memory()  # the finer grid's arrays; the report gives the last grid's estimate
         self.report_progress(f"surface error {surface['median']:.3g} above the tolerance: baking a "
-                              f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
+                             f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
         return True
 
     def auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
