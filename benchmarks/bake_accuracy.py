@@ -1,5 +1,5 @@
 """Bake accuracy on the demo room (sh_probes_addon.blender.demo_scene: window and sky, sun, point lamp,
-emissive ceiling panel, furniture) against Cycles ground truth (``blender.truth.plane_truth``).
+emissive ceiling panel, furniture) against Cycles ground truth (``sh_probes_truth.plane.plane_truth``).
 
 40 random points, uniform in the probe volume and at least ``MARGIN`` from every mesh's bounding box and
 every lamp, each with a uniform random normal. For each bake the irradiance the volume returns
@@ -30,7 +30,7 @@ from benchmarks import scenes  # noqa: E402
 from benchmarks.scenes import free_points, random_normals  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 from sh_probes_addon.settings import BakeSettings  # noqa: E402
 
 POINTS = 40
@@ -126,7 +126,8 @@ def defaults_table(args, truth_samples):
         rows.append((name, "x".join(map(str, grid)), f"{100 * np.median(errors):.2f} %",
                      f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s"))
     defaults = BakeSettings()
-    print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, capture {defaults.capture_resolution}, "
+    print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, "
+          f"capture {defaults.capture_resolution}, "
           f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}), {POINTS} random points per scene "
           f"(seed {args.seed}), truth {truth_samples} samples x 16 pixels.\n")
     print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "bake wall"), rows))

@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from benchmarks import scenes  # noqa: E402
 from sh_probes_addon.blender import preview  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 
 POINTS = 40
 MARGIN = 0.15  # metres from any mesh's bounding box and from the lamp
@@ -103,7 +103,8 @@ def errors_by_mode(scene, built, settings, truth_samples, rng):
         volume = bake_volume(scene, built.volume, dataclasses.replace(settings, lamp_mode=mode)).volume
         estimate = volume.irradiance(points, normals)
         magnitude = np.linalg.norm(truth, axis=1)
-        found[mode] = np.linalg.norm(estimate - truth, axis=1) / np.maximum(magnitude, FLOOR_SHARE * np.median(magnitude))
+        found[mode] = np.linalg.norm(estimate - truth, axis=1) / np.maximum(magnitude,
+                                                                           FLOOR_SHARE * np.median(magnitude))
     return found
 
 

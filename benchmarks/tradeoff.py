@@ -40,6 +40,11 @@ import time
 import numpy as np
 
 import common  # first: puts the repository on sys.path
+from sh_probes_addon.capture import LUMINANCE
+from sh_probes_addon.volume import PROBE_INVALID
+
+# What needs bpy (benchmarks.scenes, blender/, eevee_compare) is imported where it is used: the tests
+# import this module's pure helpers without bpy.
 
 FLOOR_SHARE = 0.05  # relative errors divide by at least this share of the median truth magnitude
 NORMALS_PER_POINT = 32  # random normals per point in the search for negative irradiance
@@ -241,8 +246,6 @@ def probe_normals(count, rng, turns=None):
 def probe_rms_errors(estimate, truth):
     """Auto's error measure per probe from (n, k, 3) RGB irradiance at k normals each: the RMS over the
     normals of the luminance error, over the mean luminance of the truth. Returns (n,)."""
-    from sh_probes_addon.capture import LUMINANCE
-
     estimate = np.asarray(estimate, dtype=np.float64) @ LUMINANCE
     truth = np.asarray(truth, dtype=np.float64) @ LUMINANCE
     return np.sqrt(np.mean((estimate - truth) ** 2, axis=1)) / np.mean(truth, axis=1)
@@ -313,7 +316,7 @@ class SceneBench:
         ``seed``); their truth is rendered with ``truth_samples``, unless ``truth`` (from an earlier
         SceneBench of this scene and seed, whose file has since been reset) is given."""
         from benchmarks import scenes
-        from sh_probes_addon.blender.truth import plane_truth
+        from sh_probes_truth.plane import plane_truth
 
         self.scene = common.fresh_scene()
         self.built = scenes.build(name, self.scene)
@@ -343,10 +346,8 @@ class SceneBench:
     def add_probe_truth(self, volume, samples, seed=11):
         """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
         12 icosahedron normals in PROBE_TURNS turns each (``probe_normals``); ``score`` then adds err_probe_rms."""
-        from sh_probes_addon.blender.truth import plane_truth
-        from sh_probes_addon.volume import PROBE_INVALID
-
         from benchmarks import scenes
+        from sh_probes_truth.plane import plane_truth
 
         positions = volume.probe_positions().reshape(-1, 3)
         kept = (volume.probe_state.reshape(-1) != PROBE_INVALID) & scenes.clear_of_meshes(self.scene, positions)
@@ -500,7 +501,8 @@ def run_auto(names, tolerance, values, points, truth_samples):
         bench = SceneBench(name, points, truth_samples)
         warm_up, _, _ = bench.bake(bench.built.settings)  # untimed; Auto keeps its grid, so its probes are these
         bench.add_probe_truth(warm_up, AUTO_TRUTH_SAMPLES)
-        print(f"{name}: truth at {len(bench.probe_points)} probes x {bench.probe_normal_sets.shape[1]} normals, {AUTO_TRUTH_SAMPLES} spp x 4 px, "
+        print(f"{name}: truth at {len(bench.probe_points)} probes x {bench.probe_normal_sets.shape[1]} normals, "
+              f"{AUTO_TRUTH_SAMPLES} spp x 4 px, "
               f"{bench.probe_truth_seconds:.1f} s, its own noise {bench.probe_truth_noise:.4f} in Auto's measure",
               flush=True)
         auto = bench.score("auto", tolerance, dataclasses.replace(bench.built.settings, quality="AUTO",
@@ -512,12 +514,14 @@ def run_auto(names, tolerance, values, points, truth_samples):
                     auto_gradients=plan.get("gradients", {}).get("kept"), renders=report["renders"],
                     timings=report["timings"], probe_truth_noise=bench.probe_truth_noise)
         rows.append(auto)
-        print(f"  auto {auto[TIME]:6.2f} s CPU  probe RMS {auto['err_probe_rms']:.4f} (bake {auto['err_probe_bake']:.4f}, "
+        print(f"  auto {auto[TIME]:6.2f} s CPU  probe RMS {auto['err_probe_rms']:.4f} "
+              f"(bake {auto['err_probe_bake']:.4f}, "
               f"max {auto['err_probe_bake_max']:.4f})  median {auto['err_median']:.4f}  "
               f"order {auto['auto_order']}, {auto['auto_samples']} samples per direction at capture "
               f"{auto['auto_capture']}, gradients "
               f"{auto['auto_gradients']}, {auto['renders']} renders, wall timings {report['timings']}, noise "
-              f"{plan.get('samples')}, resolution { {k: v for k, v in plan.get('resolution', {}).items() if k != 'chunks'} }, "
+              f"{plan.get('samples')}, "
+              f"resolution { {k: v for k, v in plan.get('resolution', {}).items() if k != 'chunks'} }, "
               f"skipped {plan['skipped']}", flush=True)
         mine = []
         for runs in (sweep(bench.built.settings, candidate_values), extra_candidates(bench.built.settings)):
@@ -562,7 +566,8 @@ def auto_table(summaries, tolerance):
         auto, cheapest, key = item["auto"], item["cheapest"], item["error_key"]
         body.append([
             item["scene"], item["criterion"], f"{auto['probe_truth_noise']:.4f}",
-            f"order {auto['auto_order']}, {auto['auto_samples']} spp, capture {auto['auto_capture']}", f"{auto[TIME]:.2f}",
+            f"order {auto['auto_order']}, {auto['auto_samples']} spp, capture {auto['auto_capture']}",
+            f"{auto[TIME]:.2f}",
             f"{auto[key]:.4f}",
             f"{auto['err_median']:.4f}", common.verdict(item["auto_meets"]),
             describe(cheapest["settings"]) if cheapest else "none", f"{cheapest[TIME]:.2f}" if cheapest else "-",

@@ -16,7 +16,6 @@ if BENCHMARKS not in sys.path:
 
 import tradeoff  # noqa: E402
 
-
 # --- Pure helpers ------------------------------------------------------------------------------------
 
 
@@ -54,7 +53,7 @@ def test_sweep_varies_one_knob_at_a_time():
     assert [(knob, value) for knob, value, _ in runs] == [
         ("default", "default"), ("lmax", 1), ("lmax", 3), ("grid", 0.5), ("grid", 2.0), ("window", "HANNING")]
     base = default.to_dict()
-    for knob, value, settings in runs[1:]:
+    for knob, _, settings in runs[1:]:
         changed = {key for key, item in settings.to_dict().items() if item != base[key]}
         assert changed == {"resolution" if knob == "grid" else knob}
     assert runs[3][2].resolution == (2, 2, 1) and runs[4][2].resolution == (8, 8, 4)
@@ -135,7 +134,7 @@ def test_scene_builds_a_valid_benchmark(blender, name, rng):
     # Held-out points: inside the box, clear of every mesh's bounding box by the margin.
     points = scenes.free_points(scene, built.volume, 200, rng, margin=0.05)
     assert points.shape == (200, 3) and np.all(np.abs(local(points)) <= 0.98 + 1e-9)
-    lower, upper = scenes._mesh_boxes(scene)
+    lower, upper = scenes.mesh_boxes(scene)
     assert len(lower) >= 3
     inside = np.all((points[:, None] > lower - 0.05) & (points[:, None] < upper + 0.05), axis=2)
     assert not inside.any()

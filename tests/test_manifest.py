@@ -93,7 +93,8 @@ def test_every_requirements_file_pins_the_bundled_openexr():
 
 
 def test_wheel_name_parses_into_pip_download_arguments():
-    assert package.parse_wheel_name("openexr-3.5.3-cp313-cp313-win_amd64.whl") == ("openexr==3.5.3", "3.13", "win_amd64")
+    parsed = package.parse_wheel_name("openexr-3.5.3-cp313-cp313-win_amd64.whl")
+    assert parsed == ("openexr==3.5.3", "3.13", "win_amd64")
     assert package.parse_wheel_name("openexr-3.5.3-cp311-cp311-manylinux_2_28_x86_64.whl").python_version == "3.11"
 
 
@@ -105,6 +106,19 @@ def downloaded_wheels(manifest):
         pytest.skip(f"cannot download the bundled OpenEXR wheels: {error}")
     directory = package.WHEELS_DIR
     return sorted(name for name in os.listdir(directory) if name.endswith(".whl"))
+
+
+def test_the_shipped_source_holds_no_test_or_benchmark_reference(tmp_path):
+    """The plane truth (``sh_probes_truth``) is a reference for tests and benchmarks: the extension's source
+    neither holds it nor imports it, nor anything else from outside the add-on."""
+    build_dir = package.assemble(str(tmp_path / "source"))
+    shipped = sorted(os.path.relpath(path, build_dir)
+                     for path in glob.glob(os.path.join(build_dir, "**", "*.py"), recursive=True))
+    assert "blender/bake.py" in shipped and not any("truth" in name for name in shipped)
+    outside = re.compile(r"^\s*(from|import)\s+(sh_probes_truth|tests|benchmarks|scripts)\b", re.MULTILINE)
+    for name in shipped:
+        with open(os.path.join(build_dir, name), encoding="utf-8") as file:
+            assert not outside.search(file.read()), name
 
 
 def test_downloaded_wheels_match_the_list(manifest):

@@ -167,11 +167,11 @@ def test_inactive_settings_are_greyed_out(addon, volume_object):
 
     settings = volume_object.sh_probes
     settings.gradient_mode, settings.include_lamps, settings.window = 'ANALYTIC', False, 'NONE'
-    assert not panels._setting_is_active(settings, "fd_step")
-    assert not panels._setting_is_active(settings, "shadow_rays")
-    assert not panels._setting_is_active(settings, "window_width")
+    assert not panels.setting_is_active(settings, "fd_step")
+    assert not panels.setting_is_active(settings, "shadow_rays")
+    assert not panels.setting_is_active(settings, "window_width")
     settings.gradient_mode, settings.include_lamps, settings.window = 'FINITE_DIFFERENCE', True, 'LANCZOS'
-    assert all(panels._setting_is_active(settings, name) for name in ("fd_step", "shadow_rays", "window_width"))
+    assert all(panels.setting_is_active(settings, name) for name in ("fd_step", "shadow_rays", "window_width"))
 
 
 def test_object_panel_on_a_plain_empty_offers_the_checkbox_only(addon):
@@ -220,7 +220,7 @@ def test_validity_colours_follow_probe_state(addon, volume_object):
 def test_no_draw_handler_in_background_mode(addon):
     from sh_probes_addon.blender import probe_display
 
-    assert addon.app.background and probe_display.probe_display._handle is None
+    assert addon.app.background and probe_display.probe_display.handle is None
 
 
 class RecordingGPU:
@@ -234,13 +234,12 @@ class RecordingGPU:
             shader=types.SimpleNamespace(from_builtin=self._from_builtin),
             state=types.SimpleNamespace(depth_test_set=lambda mode: self.calls.append(("depth_test", mode))),
         )
-        self.batch_module = types.SimpleNamespace(batch_for_shader=self._batch_for_shader)
 
     def _from_builtin(self, name):
         self.calls.append(("shader", name))
         return self.shader
 
-    def _batch_for_shader(self, shader, kind, content):
+    def batch_for_shader(self, shader, kind, content):
         assert shader is self.shader and kind == 'POINTS' and set(content) == {"pos", "color"}
         batch = types.SimpleNamespace(content=content, draw=lambda used: self.calls.append(("draw", id(batch))))
         self.batches.append(batch)
@@ -248,14 +247,12 @@ class RecordingGPU:
 
 
 def test_probe_display_draws_each_baked_volume_and_caches_its_batch(addon, monkeypatch):
-    import sys
-
     from sh_probes_addon.blender import probe_display, props
 
     bpy = addon
     recording = RecordingGPU()
-    monkeypatch.setitem(sys.modules, "gpu", recording.module)
-    monkeypatch.setitem(sys.modules, "gpu_extras.batch", recording.batch_module)
+    monkeypatch.setattr(probe_display, "gpu", recording.module)
+    monkeypatch.setattr(probe_display, "batch_for_shader", recording.batch_for_shader)
     bpy.ops.sh_probes.add_volume(resolution=(2, 1, 1))
     baked = bpy.context.active_object
     state = np.array([0, 3], dtype=np.uint8).reshape(2, 1, 1)

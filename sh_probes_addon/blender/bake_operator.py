@@ -16,7 +16,6 @@ In a saved file every finished render chunk is kept in a checkpoint folder besid
 when a checkpoint there matches the volume (``resumable_checkpoint``). A plain bake discards it.
 """
 
-import importlib
 import os
 
 import bpy
@@ -24,27 +23,19 @@ from bpy.props import BoolProperty
 
 from .. import capture, checkpoint
 from ..errors import SHProbesError
-from . import props
+from . import bake, props
+from .operators import poll_active_volume
 
 TICK_SECONDS = 0.01  # a chunk renders for much longer; the tick only hands control back to the UI
 
 _running_operator = None  # the modal bake in progress, for the undo/load handlers
 
 
-def bake_module():
-    """``blender.bake``, imported on first use: registration stays light, and tests can substitute it."""
-    return importlib.import_module(".bake", __package__)
-
-
 def poll_can_bake(cls, context):
-    if context.mode != 'OBJECT':
-        cls.poll_message_set("Switch to Object Mode to bake")
+    if not poll_active_volume(cls, context):
         return False
     if context.scene.sh_probes.bake_running:
         cls.poll_message_set("A bake is already running")
-        return False
-    if not props.is_volume_object(context.active_object):
-        cls.poll_message_set("Make an SH probe volume active (add one with Add Volume)")
         return False
     return True
 
@@ -81,7 +72,7 @@ def resumable_checkpoint(obj):
         settings = props.bake_settings_from_object(obj)
     except SHProbesError:
         return False
-    return manifest.get("world_from_grid") == bake_module().volume_transform(obj, settings.resolution).tolist()
+    return manifest.get("world_from_grid") == bake.volume_transform(obj, settings.resolution).tolist()
 
 
 def result_bake_time(result):
@@ -141,8 +132,8 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
             return {'CANCELLED'}
         self._begin(context)
         try:
-            result = bake_module().bake_volume(scene, obj, settings, progress=self._progress_callback(context),
-                                               **self._checkpoint_options(obj))
+            result = bake.bake_volume(scene, obj, settings, progress=self._progress_callback(context),
+                                      **self._checkpoint_options(obj))
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}
@@ -171,14 +162,14 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
         try:
             if settings is None:
                 settings = props.bake_settings_from_object(obj)
-            bake = bake_module().Bake(scene, obj, settings, progress=self._progress_callback(context),
-                                      **self._checkpoint_options(obj))
-            bake.start()
+            running = bake.Bake(scene, obj, settings, progress=self._progress_callback(context),
+                                **self._checkpoint_options(obj))
+            running.start()
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}
         global _running_operator
-        self._bake = bake
+        self._bake = running
         self._scene_name, self._object_name = scene.name, obj.name
         self._begin(context)
         self._timer = context.window_manager.event_timer_add(TICK_SECONDS, window=context.window)
@@ -281,11 +272,12 @@ class SH_PROBES_OT_bake(bpy.types.Operator):
         props.store_volume(obj, result.volume, bake_time=result_bake_time(result))
         result.remove_checkpoint()
         stats = obj.sh_probes
-        self.report({'INFO'}, f"Baked {stats.probe_count} probes in {stats.bake_time:.1f} s ({stats.invalid_probes} invalid)")
+        self.report({'INFO'}, f"Baked {stats.probe_count} probes in {stats.bake_time:.1f} s "
+                              f"({stats.invalid_probes} invalid)")
 
 
 @bpy.app.handlers.persistent
-def _abort_running_bake(*_args):
+def abort_running_bake(*_args):
     if _running_operator is not None:
         _running_operator.abort("Bake cancelled: undo, redo or file load during the bake")
 
@@ -297,11 +289,11 @@ classes = (SH_PROBES_OT_bake,)
 
 def register_extras():
     for name in _ABORT_HANDLERS:
-        getattr(bpy.app.handlers, name).append(_abort_running_bake)
+        getattr(bpy.app.handlers, name).append(abort_running_bake)
 
 
 def unregister_extras():
     for name in _ABORT_HANDLERS:
         handlers = getattr(bpy.app.handlers, name)
-        if _abort_running_bake in handlers:
-            handlers.remove(_abort_running_bake)
+        if abort_running_bake in handlers:
+            handlers.remove(abort_running_bake)

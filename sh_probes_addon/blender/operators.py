@@ -13,7 +13,9 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from mathutils import Matrix
 
 from ..errors import SHProbesError
+from ..export_three import export_three
 from ..settings import BakeSettings
+from ..volume import ProbeVolume, local_from_grid
 from . import props
 
 VOLUME_NAME = "SH Probe Volume"
@@ -38,18 +40,22 @@ def poll_can_add_object(cls, context):
     return True
 
 
-def poll_active_volume(cls, context, need_bake=False):
-    """True when the active object is a probe volume (with a stored bake if ``need_bake``)."""
+def poll_volume(cls, context, obj, need_bake=False):
+    """True in Object Mode when ``obj`` is a probe volume (with a stored bake if ``need_bake``)."""
     if not poll_object_mode(cls, context):
         return False
-    obj = context.active_object
     if not props.is_volume_object(obj):
         cls.poll_message_set("Make an SH probe volume active (add one with Add Volume)")
         return False
     if need_bake and not props.has_stored_volume(obj):
-        cls.poll_message_set("The active volume has no bake yet")
+        cls.poll_message_set(f"The volume {obj.name!r} has no bake yet")
         return False
     return True
+
+
+def poll_active_volume(cls, context, need_bake=False):
+    """``poll_volume`` of the active object."""
+    return poll_volume(cls, context, context.active_object, need_bake)
 
 
 def selection_world_bounds(context):
@@ -190,8 +196,6 @@ class SH_PROBES_OT_export_three(bpy.types.Operator):
         return {'RUNNING_MODAL'}
 
     def execute(self, context):
-        from ..export_three import export_three
-
         directory = bpy.path.abspath(self.directory)
         obj = context.active_object
         try:
@@ -221,8 +225,6 @@ class SH_PROBES_OT_import_volume(bpy.types.Operator, ImportHelper):
         return poll_can_add_object(cls, context)
 
     def execute(self, context):
-        from ..volume import ProbeVolume, local_from_grid
-
         path = bpy.path.abspath(self.filepath)
         try:
             volume = ProbeVolume.load(path)

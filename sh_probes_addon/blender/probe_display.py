@@ -6,7 +6,9 @@ background mode, where the gpu module cannot draw). ``Scene.sh_probes.show_probe
 """
 
 import bpy
+import gpu
 import numpy as np
+from gpu_extras.batch import batch_for_shader
 
 from ..errors import SHProbesError
 from . import props
@@ -45,22 +47,20 @@ class ProbeDisplay:
 
     def __init__(self):
         self._cache = {}  # object name -> (baked_data, display_mode, batch or None)
-        self._handle = None
+        self.handle = None
 
     def add_handler(self):
         if bpy.app.background:  # no GPU context to draw with
             return
-        self._handle = bpy.types.SpaceView3D.draw_handler_add(self.draw, (), 'WINDOW', 'POST_VIEW')
+        self.handle = bpy.types.SpaceView3D.draw_handler_add(self.draw, (), 'WINDOW', 'POST_VIEW')
 
     def remove_handler(self):
-        if self._handle is not None:
-            bpy.types.SpaceView3D.draw_handler_remove(self._handle, 'WINDOW')
-            self._handle = None
+        if self.handle is not None:
+            bpy.types.SpaceView3D.draw_handler_remove(self.handle, 'WINDOW')
+            self.handle = None
         self._cache.clear()
 
     def draw(self):
-        import gpu
-
         context = bpy.context
         scene_settings = context.scene.sh_probes
         if not scene_settings.show_probes:
@@ -75,8 +75,6 @@ class ProbeDisplay:
         gpu.state.depth_test_set('NONE')
 
     def _batch(self, shader, obj, display_mode):
-        from gpu_extras.batch import batch_for_shader
-
         data = obj.sh_probes.baked_data
         cached = self._cache.get(obj.name)
         if cached is not None and cached[0] == data and cached[1] == display_mode:
@@ -88,7 +86,8 @@ class ProbeDisplay:
             volume = None  # a damaged bake shows no probes; exporting or baking reports the error
         if volume is not None:
             positions = volume.probe_positions().reshape(-1, 3).astype(np.float32)
-            batch = batch_for_shader(shader, 'POINTS', {"pos": positions, "color": display_colours(volume, display_mode)})
+            batch = batch_for_shader(shader, 'POINTS',
+                                     {"pos": positions, "color": display_colours(volume, display_mode)})
         self._cache[obj.name] = (data, display_mode, batch)
         return batch
 

@@ -14,10 +14,19 @@ import dataclasses
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, IntVectorProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    IntVectorProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from ..errors import ProbeFileError
 from ..settings import BakeSettings
+from ..volume import PROBE_INVALID, ProbeVolume
 
 _DEFAULTS = BakeSettings()
 
@@ -63,7 +72,8 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     )
     samples: IntProperty(
         name="Samples",
-        description="Cycles samples per capture pixel. Render time grows linearly with samples; noise falls as 1/sqrt(samples)",
+        description="Cycles samples per capture pixel. Render time grows linearly with samples; "
+                    "noise falls as 1/sqrt(samples)",
         min=1, soft_max=4096, default=_DEFAULTS.samples,
     )
     capture_resolution: IntProperty(
@@ -117,7 +127,8 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         ),
         items=(
             ('AUTO', "Auto", "Every lamp evaluated on the fly; beyond 8 lamps the weakest are baked into the SH"),
-            ('BAKED', "Baked", "Every lamp baked into the SH: cheapest to evaluate, but 1/d^2 falloff blurs across a cell"),
+            ('BAKED', "Baked",
+             "Every lamp baked into the SH: cheapest to evaluate, but 1/d^2 falloff blurs across a cell"),
             ('ON_THE_FLY', "On the Fly", (
                 "Every lamp evaluated at the shading point, times interpolated visibility: exact falloff, "
                 "costs a lamp evaluation per point"
@@ -209,9 +220,11 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
     )
 
     # --- statistics of the stored bake
-    bake_time: FloatProperty(name="Bake Time", description="Wall time of the last bake, in seconds", unit='TIME_ABSOLUTE')
+    bake_time: FloatProperty(name="Bake Time", description="Wall time of the last bake, in seconds",
+                             unit='TIME_ABSOLUTE')
     probe_count: IntProperty(name="Probes", description="Probes in the stored bake")
-    invalid_probes: IntProperty(name="Invalid Probes", description="Probes inside geometry that no neighbour could fill")
+    invalid_probes: IntProperty(name="Invalid Probes",
+                                description="Probes inside geometry that no neighbour could fill")
     mean_noise: FloatProperty(
         name="Mean Noise", description="Mean relative standard error of the probes' L00 estimate", precision=4,
     )
@@ -284,8 +297,6 @@ def store_volume(obj, volume, bake_time=None):
 
     ``bake_time`` in seconds; None takes ``volume.metadata['timings']['total']`` when present.
     """
-    from ..volume import PROBE_INVALID
-
     props = obj.sh_probes
     props.baked_data = base64.b64encode(volume.to_bytes()).decode("ascii")
     if bake_time is None:
@@ -302,8 +313,6 @@ def has_stored_volume(obj):
 
 def stored_volume(obj):
     """The object's baked ProbeVolume, or None when it has none; raises ProbeFileError for damaged data."""
-    from ..volume import ProbeVolume
-
     data = obj.sh_probes.baked_data
     if not data:
         return None
@@ -324,7 +333,7 @@ def clear_volume(obj):
 
 
 @bpy.app.handlers.persistent
-def _reset_bake_flags(_filepath=None):
+def reset_bake_flags(_filepath=None):
     """A file saved while a bake ran (or after a crash mid-bake) must not block baking forever."""
     for scene in bpy.data.scenes:
         scene.sh_probes.bake_running = False
@@ -338,11 +347,11 @@ classes = (SHProbesObjectSettings, SHProbesSceneSettings)
 def register_extras():
     bpy.types.Object.sh_probes = PointerProperty(type=SHProbesObjectSettings)
     bpy.types.Scene.sh_probes = PointerProperty(type=SHProbesSceneSettings)
-    bpy.app.handlers.load_post.append(_reset_bake_flags)
+    bpy.app.handlers.load_post.append(reset_bake_flags)
 
 
 def unregister_extras():
-    if _reset_bake_flags in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.remove(_reset_bake_flags)
+    if reset_bake_flags in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(reset_bake_flags)
     del bpy.types.Scene.sh_probes
     del bpy.types.Object.sh_probes

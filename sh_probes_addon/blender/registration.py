@@ -10,6 +10,8 @@ import sys
 
 import bpy
 
+from ..cli import main as cli_main
+
 MODULES = ("props", "operators", "bake_operator", "preview", "world", "panels", "probe_display")
 CLI_COMMAND = "sh_probes"
 
@@ -41,10 +43,8 @@ def ensure_oslquery_importable():
     return path
 
 
-def _cli_handler(argv):
-    from ..cli import main
-
-    return main(argv)
+def cli_handler(argv):
+    return cli_main(argv)
 
 
 def register():
@@ -55,7 +55,7 @@ def register():
             bpy.utils.register_class(cls)
         if hasattr(module, "register_extras"):
             module.register_extras()
-    _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, _cli_handler)
+    _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, cli_handler)
 
 
 def unregister():

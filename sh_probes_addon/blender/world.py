@@ -21,9 +21,10 @@ from mathutils import Matrix
 
 from .. import environment
 from ..errors import SHProbesError
-from ..sh import CUBEMAP_FACES
 from ..settings import BakeSettings
-from . import lamps as lamp_glue
+from ..sh import CUBEMAP_FACES
+from . import lamps as blender_lamps
+from . import operators, props
 
 WORLD_PROBE_NAME = "World Probe"
 
@@ -64,7 +65,8 @@ def _refuse(world, message):
 def _constant_input(world, socket, what):
     """The default value of an unlinked socket, as floats; a linked one is refused."""
     if socket.is_linked:
-        _refuse(world, f"{what} is driven by node '{socket.links[0].from_node.name}', which cannot be evaluated analytically")
+        _refuse(world, f"{what} is driven by node '{socket.links[0].from_node.name}', "
+                       "which cannot be evaluated analytically")
     value = socket.default_value
     return tuple(float(v) for v in value) if hasattr(value, "__len__") else float(value)
 
@@ -143,7 +145,8 @@ def _read_multiply(world, node):
         _refuse(world, f"Mix node '{node.name}' must be an unclamped Multiply to scale the environment's colour")
     factor = _constant_input(world, _socket(node, "Factor_Float"), f"the Factor of '{node.name}'")
     a, b = _socket(node, "A_Color"), _socket(node, "B_Color")
-    textures = [socket for socket in (a, b) if getattr(_source(socket)[0], "bl_idname", "ShaderNodeRGB") != "ShaderNodeRGB"]
+    textures = [socket for socket in (a, b)
+                if getattr(_source(socket)[0], "bl_idname", "ShaderNodeRGB") != "ShaderNodeRGB"]
     if len(textures) > 1:
         _refuse(world, f"Mix node '{node.name}' multiplies two textures; only texture times colour is supported")
     texture_socket = textures[0] if textures else a
@@ -277,17 +280,17 @@ def world_volume(source, lmax, world=None, path="", location=(0.0, 0.0, 0.0), si
 
 # Object types that can occlude, reflect or scatter light: any of them in the render means a probe's
 # light is not distant only. Lamps' own geometry types plus hair curves, point clouds and volumes.
-_SCENE_GEOMETRY_TYPES = frozenset(lamp_glue.GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
+_SCENE_GEOMETRY_TYPES = frozenset(blender_lamps.GEOMETRY_TYPES) | {"CURVES", "POINTCLOUD", "VOLUME"}
 
 
 def distant_world(scene, depsgraph, lmax):
     """(coefficients (K, 3), reason) when the render holds no geometry, so probes see only the world and
     unshadowed lamps and need no render; (None, reason) otherwise. ``reason`` is a sentence for the report."""
-    collections = lamp_glue.render_collections(scene)
-    with lamp_glue.render_evaluation(depsgraph):  # what renders, viewport-hidden objects included
+    collections = blender_lamps.render_collections(scene)
+    with blender_lamps.render_evaluation(depsgraph):  # what renders, viewport-hidden objects included
         for instance in depsgraph.object_instances:
             obj = instance.object
-            if obj.type in _SCENE_GEOMETRY_TYPES and lamp_glue.instance_renders(depsgraph, instance, collections):
+            if obj.type in _SCENE_GEOMETRY_TYPES and blender_lamps.instance_renders(depsgraph, instance, collections):
                 return None, f"the render holds geometry ('{obj.name}'), which occludes and reflects light"
     try:
         light = read_world(scene.world)
@@ -323,20 +326,14 @@ class SH_PROBES_OT_project_world(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != 'OBJECT':
-            cls.poll_message_set("Switch to Object Mode")
-            return False
-        if context.collection is None or context.collection.library is not None:
-            cls.poll_message_set("The active collection cannot take new objects")
-            return False
-        return True
+        return operators.poll_can_add_object(cls, context)
 
     def execute(self, context):
-        from . import operators, props
-
-        location = tuple(self.location if self.properties.is_property_set("location") else context.scene.cursor.location)
+        given = self.properties.is_property_set("location")
+        location = tuple(self.location if given else context.scene.cursor.location)
         try:
-            volume = world_volume(self.source, self.lmax, context.scene.world, bpy.path.abspath(self.filepath), location)
+            volume = world_volume(self.source, self.lmax, context.scene.world, bpy.path.abspath(self.filepath),
+                                  location)
         except SHProbesError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}

@@ -27,6 +27,11 @@ import sys
 import time
 
 import numpy as np
+import OpenEXR
+
+from ..errors import SHProbesError
+
+# bpy and blender/ are imported inside run: --help runs without bpy.
 
 HELP = "Bake the built-in demo room, preview it, render reference vs preview to OUT/demo_preview.png."
 
@@ -40,12 +45,14 @@ PREVIEW_SAMPLES = 8  # the preview is emission for camera rays: samples only ant
 
 
 def add_arguments(parser):
-    parser.add_argument("--out", default="out", metavar="DIR", help="directory for demo_volume.exr and demo_preview.png")
+    parser.add_argument("--out", default="out", metavar="DIR",
+                        help="directory for demo_volume.exr and demo_preview.png")
     parser.add_argument("--quick", action="store_true",
                         help="a 2x2x2 grid, few samples and a tiny picture: seconds, for tests")
     parser.add_argument("--resolution", nargs=3, type=int, metavar=("NX", "NY", "NZ"),
                         help="probes along X, Y, Z" + _defaults("resolution"))
-    parser.add_argument("--samples", type=int, metavar="N", help="bake samples per capture direction" + _defaults("samples"))
+    parser.add_argument("--samples", type=int, metavar="N",
+                        help="bake samples per capture direction" + _defaults("samples"))
     parser.add_argument("--reference-samples", type=int, metavar="N",
                         help="Cycles samples of the reference picture" + _defaults("reference_samples"))
     parser.add_argument("--size", nargs=2, type=int, metavar=("W", "H"),
@@ -63,11 +70,10 @@ def _defaults(*keys):
 def run(args):
     import bpy
 
-    from ..blender import demo_scene, preview
+    from ..blender import demo_scene, preview, scene_building
+    from ..blender.bake import bake_volume
     from ..blender.camera_pixels import camera_pixels
     from ..blender.compat import eevee_engine
-    from ..blender.bake import bake_volume
-    from ..errors import SHProbesError
 
     options = dict(QUICK if args.quick else FULL)
     for key, value in (("resolution", args.resolution), ("samples", args.samples),
@@ -85,8 +91,8 @@ def run(args):
     scene = bpy.context.scene
     room = demo_scene.build_room(scene, options["resolution"], options["samples"], options["capture_resolution"])
     _progress(started, f"built the demo room; baking {int(np.prod(options['resolution']))} probes")
-    result = bake_volume(scene, room.volume, room.settings,
-                         progress=lambda fraction, message: _progress(started, f"bake {100 * fraction:3.0f}% {message}"))
+    result = bake_volume(scene, room.volume, room.settings, progress=lambda fraction, message: _progress(
+        started, f"bake {100 * fraction:3.0f}% {message}"))
     volume = result.volume
     volume_path = os.path.join(args.out, "demo_volume.exr")
     volume.save(volume_path)
@@ -96,7 +102,7 @@ def run(args):
     pixels = camera_pixels(bpy.context.evaluated_depsgraph_get(), scene, room.preview_objects)
     _progress(started, f"ray-cast {pixels.hit.size} pixel centres")
     # White diffuse: what the preview material shows to every non-camera ray.
-    reference_material = demo_scene._diffuse("Demo reference white", (1.0, 1.0, 1.0))
+    reference_material = scene_building.diffuse_material("Demo reference white", (1.0, 1.0, 1.0))
     for obj in room.preview_objects:
         obj.material_slots[0].material = reference_material
     half = options["reference_samples"] // 2
@@ -206,8 +212,6 @@ def _render_settings(scene, width, height):
 
 def _render(bpy, scene, directory, label, samples, seed, started):
     """Render the scene camera's view with ``samples`` at ``seed``: linear RGBA (H, W, 4), rows top to bottom."""
-    import OpenEXR
-
     scene.cycles.samples = samples
     scene.cycles.seed = seed
     path = os.path.join(directory, "demo_render.exr")

@@ -27,13 +27,14 @@ import tempfile
 
 import bpy
 import numpy as np
+from mathutils.kdtree import KDTree
 
-from .. import capture
-from ..errors import BakeError
-from . import demo_scene, osl_camera
-from .capture_io import render_capture
-from .capture_render import render_view_layer, use_capture_film
-from .scene_state import SceneChanges
+from sh_probes_addon import capture
+from sh_probes_addon.blender import osl_camera, scene_building
+from sh_probes_addon.blender.capture_io import render_capture
+from sh_probes_addon.blender.capture_render import render_view_layer, use_capture_film
+from sh_probes_addon.blender.scene_state import SceneChanges
+from sh_probes_addon.errors import BakeError
 
 __all__ = ["plane_truth", "PLANE_SIZE"]
 
@@ -177,8 +178,6 @@ def plane_truth(scene, points, normals, samples=1024, pixels=2, size=PLANE_SIZE,
 def separated_layers(points, distance):
     """Layer index (N,) int per point such that two points of one layer are at least ``distance``
     apart: each layer is one render, so planes never cut or shade each other. Greedy, in input order."""
-    from mathutils.kdtree import KDTree
-
     tree = KDTree(len(points))
     for index, point in enumerate(points):
         tree.insert(point, index)
@@ -213,7 +212,7 @@ def _checked(points, normals):
 
 def _white_material(changes):
     """Albedo 1 Lambertian (a Diffuse BSDF at its default roughness 0)."""
-    return changes.adopt("materials", demo_scene._diffuse("sh_probes truth white", (1.0, 1.0, 1.0)))
+    return changes.adopt("materials", scene_building.diffuse_material("sh_probes truth white", (1.0, 1.0, 1.0)))
 
 
 def _add_planes(scene, changes, points, normals, size, material):
