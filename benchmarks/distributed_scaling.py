@@ -29,7 +29,7 @@ import tempfile
 import time
 
 import common  # noqa: E402  (puts the repository on sys.path)
-from sh_probes_addon import chunks, distributed  # noqa: E402
+from sh_probes_addon import partition, distributed  # noqa: E402
 from sh_probes_addon.volume import ProbeVolume  # noqa: E402
 
 SCENE_SCRIPT = """
@@ -84,7 +84,7 @@ def _distributed_run(cluster, blend, bake_args, chunk_count, directory):
     out = os.path.join(directory, f"dask_{len(cluster.workers)}w_{chunk_count}c.exr")
     report = distributed.bake_distributed(blend, out, bake_args, cluster.scheduler_address, chunk_count)
     bake_rss = {}
-    for chunk in report["chunks"]:
+    for chunk in report["parts"]:
         bake_rss[chunk["worker"]] = max(bake_rss.get(chunk["worker"], 0.0), chunk["peak_rss_mib"] or 0.0)
     return ProbeVolume.load(out), report, bake_rss
 
@@ -121,7 +121,7 @@ def main():
     with open(report_path, encoding="utf-8") as stream:
         single_rss = json.load(stream)["memory"]["peak_rss_mb"]
     probes = options.resolution[0] * options.resolution[1] * options.resolution[2]
-    render_chunks = chunks.render_chunk_count(options.resolution, options.probes_per_render)
+    render_chunks = partition.render_batch_count(options.resolution, options.probes_per_render)
 
     rows = [("single process, no Dask", 1, 1, single_seconds, single_cpu, None, single_rss, None, True)]
     cluster_start = {}
@@ -137,7 +137,7 @@ def main():
                 identical = volume.allclose(single, rtol=0.0, atol=0.0, ignore=("metadata",))
                 worker_rss = _worker_rss_mib(cluster)
                 rows.append(("Dask LocalCluster", workers, chunk_count, report["timings"]["total"],
-                             sum(chunk["cpu_seconds"] for chunk in report["chunks"]), report["timings"]["merge"],
+                             sum(part["cpu_seconds"] for part in report["parts"]), report["timings"]["merge"],
                              max(bake_rss.values()), max(worker_rss.values()), identical))
         finally:
             cluster.close()

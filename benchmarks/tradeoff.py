@@ -344,12 +344,12 @@ class SceneBench:
         """Truth for Auto's error measure at ``volume``'s valid probes that keep clear of every mesh, at
         12 icosahedron normals in PROBE_TURNS turns each (``probe_normals``); ``score`` then adds err_probe_rms."""
         from sh_probes_addon.blender.truth import plane_truth
-        from sh_probes_addon.volume import PROBE_INVALID
+        from sh_probes_addon.validity import INVALID
 
         from benchmarks import scenes
 
         positions = volume.probe_positions().reshape(-1, 3)
-        kept = (volume.probe_state.reshape(-1) != PROBE_INVALID) & scenes.clear_of_meshes(self.scene, positions)
+        kept = (volume.probe_state.reshape(-1) != INVALID) & scenes.clear_of_meshes(self.scene, positions)
         self.probe_points = positions[kept]
         self.probe_normal_sets = probe_normals(len(self.probe_points), np.random.default_rng(seed))
         count = self.probe_normal_sets.shape[1]

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from .sh import coeff_count, evaluate
-from .sh._validate import band_limit, finite_array, unit_vectors
+from .sh.checks import band_limit, finite_array, unit_vectors
 
 __all__ = [
     "COPIES",
@@ -29,6 +29,7 @@ __all__ = [
     "BYTES_PER_CAPTURE_PIXEL",
     "GAUSS_ORDER",
     "LUMINANCE",
+    "checked_capture_resolution",
     "square_to_sphere",
     "sphere_to_square",
     "tile_coordinates",
@@ -109,7 +110,7 @@ def sphere_to_square(directions):
 
 def tile_coordinates(resolution):
     """Pixel-centre square coordinates (u, v), each (R, R) indexed [row, column], rows top to bottom."""
-    resolution = _resolution(resolution)
+    resolution = checked_capture_resolution(resolution)
     centres = (2.0 * np.arange(resolution) + 1.0) / resolution - 1.0
     u, v = np.meshgrid(centres, -centres)
     return u, v
@@ -123,7 +124,7 @@ def tile_directions(resolution):
 
 def pixel_solid_angle(resolution):
     """Solid angle of every tile pixel, 4 pi / R^2 steradians."""
-    return 4.0 * np.pi / _resolution(resolution) ** 2
+    return 4.0 * np.pi / checked_capture_resolution(resolution) ** 2
 
 
 def _gauss_nodes():
@@ -169,7 +170,7 @@ def pixel_basis(resolution, lmax):
     Gauss-Legendre nodes each; for even R the map is smooth on every triangle, so a constant tile
     projects to c_00 = sqrt(4 pi) L and the other coefficients vanish to rounding.
     """
-    return _pixel_basis(_resolution(resolution), band_limit("lmax", lmax))
+    return _pixel_basis(checked_capture_resolution(resolution), band_limit("lmax", lmax))
 
 
 @functools.lru_cache(maxsize=16)
@@ -245,7 +246,7 @@ def probes_per_render(capture_resolution, probes_per_render=0, memory_budget_mb=
     if probes_per_render > 0:
         return int(probes_per_render)
     pixels = max(1, int(memory_budget_mb)) * 2**20 // BYTES_PER_CAPTURE_PIXEL
-    return max(1, min(MAX_PROBES_PER_RENDER, pixels // (COPIES * _resolution(capture_resolution) ** 2)))
+    return max(1, min(MAX_PROBES_PER_RENDER, pixels // (COPIES * checked_capture_resolution(capture_resolution) ** 2)))
 
 
 # A bake past either limit needs confirmation (--force on the CLI): hours of Cycles time or more
@@ -260,7 +261,7 @@ def bake_cost(resolution, capture_resolution, samples, finite_difference, per_re
     Rays count the radiance capture (samples rounded up to COPIES), the geometry pass and, for
     finite-difference gradients, the six shifted captures. A 64-sample probe at 16 px is ~16k rays."""
     probes = int(np.prod(resolution))
-    pixels = _resolution(capture_resolution) ** 2
+    pixels = checked_capture_resolution(capture_resolution) ** 2
     radiance_renders = 7 if finite_difference else 1
     rays = probes * pixels * COPIES * (-(-int(samples) // COPIES) * radiance_renders + GEOMETRY_SAMPLES)
     peak = min(probes, per_render) * COPIES * pixels * BYTES_PER_CAPTURE_PIXEL / 2**20
@@ -412,7 +413,8 @@ def lamp_capture_bounces(max_bounces):
     max_bounces = int(max_bounces)
     return max_bounces - 1 if max_bounces > 0 else None
 
-def _resolution(resolution):
+def checked_capture_resolution(resolution):
+    """A capture tile's side in pixels as an int >= 2; ValueError otherwise."""
     if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
         raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
     return int(resolution)

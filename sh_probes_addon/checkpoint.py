@@ -1,15 +1,20 @@
-"""Checkpoints of a running bake, bpy-free: every finished render chunk on disk, so a killed bake resumes.
+"""Checkpoints of a running bake, bpy-free: every finished render batch on disk, so a killed bake resumes.
 
 A checkpoint is a folder (``VOL.exr.partial/`` next to the CLI's output) holding ``manifest.json``, the
-bake's inputs (scene hash, volume transform, every setting, the capture path, the render chunks, the
-scene's light paths and lamps, the Blender version), and one ``chunk_NNNNNN.bin`` per finished render
-chunk. Every file is written atomically (``volume.write_atomic``: temporary file, fsync, rename), so a
-kill leaves either the whole file or none. A chunk file is ``MAGIC``, the SHA-256 of the manifest it
-belongs to, the SHA-256 of its payload and the payload, a ``numpy.savez`` archive of the chunk's
-arrays and its JSON notes; a file whose magic, digests, names or shapes disagree is refused (and the
-chunk rendered again), never trusted. A render chunk's result depends only on the bake's inputs and its
-own number (``chunks``: fixed probes, fixed seed), so chunks read back from a checkpoint and chunks
-rendered after the resume give the same bits as one uninterrupted bake.
+bake's inputs (scene hash, volume transform, every setting, the capture path, the render batches, the
+scene's light paths and lamps, the Blender version), and one batch file ``chunk_NNNNNN.bin`` per
+finished render batch (the file name is the historical one, kept so older checkpoints resume). Every
+file is written atomically (``volume.write_atomic``: temporary file, fsync, rename), so a kill leaves
+either the whole file or none. A batch file is ``MAGIC``, the SHA-256 of the manifest it belongs to,
+the SHA-256 of its payload and the payload, a ``numpy.savez`` archive of the batch's arrays and its
+JSON notes; a file whose magic, digests, names or shapes disagree is refused (and the batch rendered
+again), never trusted. A render batch's result depends only on the bake's inputs and its own number
+(``partition``: fixed probes, fixed seed), so batches read back from a checkpoint and batches rendered
+after the resume give the same bits as one uninterrupted bake.
+
+Checkpoints of versions before the rename of "chunk" say ``render_chunks`` in the manifest, ``chunk``
+in its settings (for ``part``) and in a batch file's notes; they are read as the current names, and a
+resumed checkpoint keeps its own manifest, so its batch files' manifest digests still match.
 """
 
 import glob
@@ -35,6 +40,7 @@ __all__ = [
     "bake_manifest",
     "manifest_difference",
     "Checkpoint",
+    "BATCH_FILE_PREFIX",
 ]
 
 FORMAT = "sh_probes-checkpoint-1"
@@ -42,7 +48,8 @@ MAGIC = b"SHPCKPT1"
 MANIFEST_NAME = "manifest.json"
 FOLDER_SUFFIX = ".partial"
 _DIGEST_BYTES = 32
-_NOTES = "notes_json"  # the payload member holding the chunk's JSON notes
+_NOTES = "notes_json"  # the payload member holding the batch's JSON notes
+BATCH_FILE_PREFIX = "chunk_"  # batch files are chunk_NNNNNN.bin, the name older checkpoints have too
 
 
 def checkpoint_folder(output_path):
@@ -69,7 +76,7 @@ def read_manifest(folder):
 
 
 def bake_manifest(scene_hash, world_from_grid, settings, blender_version, capture_path, probes_per_render,
-                  render_chunk_count, light_paths, lamps):
+                  render_batch_count, light_paths, lamps):
     """The manifest of a bake: JSON-ready, with ``world_from_grid`` (4, 4) as exact float64 values,
     ``settings`` a ``BakeSettings.to_dict()``, ``light_paths`` the scene's Cycles light-path settings
     and ``lamps`` their ``Lamp.to_dict()`` list."""
@@ -81,7 +88,7 @@ def bake_manifest(scene_hash, world_from_grid, settings, blender_version, captur
         "settings": json.loads(json.dumps(settings)),
         "capture_path": str(capture_path),
         "probes_per_render": int(probes_per_render),
-        "render_chunks": int(render_chunk_count),
+        "render_batches": int(render_batch_count),
         "light_paths": json.loads(json.dumps(light_paths)),
         "lamps": json.loads(json.dumps(lamps)),
     }
@@ -94,8 +101,19 @@ _LABELS = (
     ("world_from_grid", "volume transform"),
     ("capture_path", "capture path"),
     ("probes_per_render", "probes per render"),
-    ("render_chunks", "render chunk count"),
+    ("render_batches", "render batch count"),
 )
+
+
+def _with_current_names(manifest):
+    """``manifest`` with the names older versions wrote (``render_chunks``, setting ``chunk``) renamed."""
+    manifest = dict(manifest)
+    if "render_chunks" in manifest and "render_batches" not in manifest:
+        manifest["render_batches"] = manifest.pop("render_chunks")
+    settings = manifest.get("settings")
+    if isinstance(settings, dict) and "chunk" in settings and "part" not in settings:
+        manifest["settings"] = {("part" if key == "chunk" else key): value for key, value in settings.items()}
+    return manifest
 
 
 def manifest_difference(found, expected):
@@ -104,6 +122,7 @@ def manifest_difference(found, expected):
     Values compare exactly: a bit-identical resume needs exactly the same inputs."""
     if not isinstance(found, dict):
         return "the manifest is not a JSON object"
+    found = _with_current_names(found)
     for key, label in _LABELS:
         if found.get(key) != expected[key]:
             if key in ("scene_hash", "world_from_grid"):
@@ -135,11 +154,29 @@ def _canonical(manifest):
     return json.dumps(manifest, sort_keys=True, separators=(",", ":")).encode("utf-8")
 
 
+def _manifest_file(path):
+    """(the manifest at ``path``, None), or (None, why it is unreadable)."""
+    try:
+        with open(path, "rb") as handle:
+            return json.loads(handle.read().decode("utf-8")), None
+    except (OSError, ValueError) as error:
+        return None, f"its manifest is unreadable ({type(error).__name__})"
+
+
+def _remove_temporaries(folder):
+    """Half-written files of a killed bake (``write_atomic``'s temporaries)."""
+    for path in glob.glob(os.path.join(glob.escape(folder), ".*.tmp")):
+        try:
+            os.remove(path)
+        except OSError:
+            pass
+
+
 class Checkpoint:
     """The checkpoint folder ``folder`` of the bake described by ``manifest``.
 
-    ``Checkpoint.open`` starts a new one or (``resume``) takes over a matching one; ``write_chunk``
-    stores a finished render chunk, ``read_chunk`` reads one back (None when absent or untrustworthy,
+    ``Checkpoint.open`` starts a new one or (``resume``) takes over a matching one; ``write_batch``
+    stores a finished render batch, ``read_batch`` reads one back (None when absent or untrustworthy,
     with the reason in ``rejected``), ``remove`` deletes the folder once the volume is written.
     """
 
@@ -147,7 +184,7 @@ class Checkpoint:
         self.folder = os.fspath(folder)
         self.manifest = manifest
         self.manifest_digest = hashlib.sha256(_canonical(manifest)).digest()
-        self.rejected = []  # (render chunk, reason) of chunk files refused by read_chunk
+        self.rejected = []  # (render batch, reason) of batch files refused by read_batch
 
     @classmethod
     def open(cls, folder, manifest, resume=False, discard_mismatch=False):
@@ -161,10 +198,11 @@ class Checkpoint:
             if not os.path.isdir(checkpoint.folder) or not os.path.isfile(path):
                 raise BakeError(f"{checkpoint.folder} is in the way of the bake's checkpoint and is not one: "
                                 "move or delete it")
-            difference = checkpoint._difference(path) if resume else "not resumed"
+            found, difference = _manifest_file(path) if resume else (None, "not resumed")
+            difference = difference or manifest_difference(found, manifest)
             if difference is None:
-                checkpoint._remove_temporaries()
-                return checkpoint
+                _remove_temporaries(checkpoint.folder)
+                return cls(folder, found)  # its own manifest: an older version's names hash as they were written
             if resume and not discard_mismatch:
                 raise BakeError(f"the checkpoint {checkpoint.folder} is not from this bake: {difference}; "
                                 "it is kept as it was (bake without resuming, or with --force, to discard it)")
@@ -180,58 +218,42 @@ class Checkpoint:
             raise
         return checkpoint
 
-    def _difference(self, path):
-        try:
-            with open(path, "rb") as handle:
-                found = json.loads(handle.read().decode("utf-8"))
-        except (OSError, ValueError) as error:
-            return f"its manifest is unreadable ({type(error).__name__})"
-        return manifest_difference(found, self.manifest)
+    def batch_path(self, batch):
+        return os.path.join(self.folder, f"{BATCH_FILE_PREFIX}{int(batch):06d}.bin")
 
-    def _remove_temporaries(self):
-        """Half-written files of a killed bake (``write_atomic``'s temporaries)."""
-        for path in glob.glob(os.path.join(glob.escape(self.folder), ".*.tmp")):
-            try:
-                os.remove(path)
-            except OSError:
-                pass
-
-    def chunk_path(self, chunk):
-        return os.path.join(self.folder, f"chunk_{int(chunk):06d}.bin")
-
-    def write_chunk(self, chunk, arrays, notes):
-        """Store render chunk ``chunk``: ``arrays`` {name: ndarray}, ``notes`` a JSON-ready dict. Atomic."""
+    def write_batch(self, batch, arrays, notes):
+        """Store render batch ``batch``: ``arrays`` {name: ndarray}, ``notes`` a JSON-ready dict. Atomic."""
         buffer = io.BytesIO()
         members = {name: np.ascontiguousarray(value) for name, value in arrays.items()}
-        text = json.dumps(dict(notes, chunk=int(chunk)), default=_json_scalar)
+        text = json.dumps(dict(notes, batch=int(batch)), default=_json_scalar)
         members[_NOTES] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
         np.savez(buffer, **members)
         payload = buffer.getvalue()
-        write_atomic(self.chunk_path(chunk), MAGIC + self.manifest_digest + hashlib.sha256(payload).digest() + payload)
+        write_atomic(self.batch_path(batch), MAGIC + self.manifest_digest + hashlib.sha256(payload).digest() + payload)
 
-    def read_chunk(self, chunk, shapes):
-        """Render chunk ``chunk`` as (arrays, notes), or None when it has no file or the file cannot be
+    def read_batch(self, batch, shapes):
+        """Render batch ``batch`` as (arrays, notes), or None when it has no file or the file cannot be
         trusted (the reason goes to ``rejected`` and the file is deleted). ``shapes`` {name: (shape, dtype)}
         names every array the file must hold, exactly."""
-        path = self.chunk_path(chunk)
+        path = self.batch_path(batch)
         if not os.path.exists(path):
             return None
         try:
-            return self._parse(path, chunk, shapes)
+            return self._parse(path, batch, shapes)
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
-            self.rejected.append((int(chunk), str(error) or type(error).__name__))
+            self.rejected.append((int(batch), str(error) or type(error).__name__))
             try:
                 os.remove(path)
             except OSError:
                 pass
             return None
 
-    def _parse(self, path, chunk, shapes):
+    def _parse(self, path, batch, shapes):
         with open(path, "rb") as handle:
             data = handle.read()
         header = len(MAGIC) + 2 * _DIGEST_BYTES
         if len(data) < header or data[: len(MAGIC)] != MAGIC:
-            raise ValueError("not a checkpoint chunk file (truncated or overwritten)")
+            raise ValueError("not a checkpoint batch file (truncated or overwritten)")
         if data[len(MAGIC) : len(MAGIC) + _DIGEST_BYTES] != self.manifest_digest:
             raise ValueError("written for another manifest")
         payload = data[header:]
@@ -248,8 +270,8 @@ class Checkpoint:
                     raise ValueError(f"array {name} is {value.dtype}{value.shape}, expected {np.dtype(dtype)}{tuple(shape)}")
                 arrays[name] = value
             notes = json.loads(archive[_NOTES].tobytes().decode("utf-8"))
-        if not isinstance(notes, dict) or notes.get("chunk") != int(chunk):
-            raise ValueError("holds another render chunk")
+        if not isinstance(notes, dict) or notes.get("batch", notes.get("chunk")) != int(batch):
+            raise ValueError("holds another render batch")
         return arrays, notes
 
     def remove(self):

@@ -18,7 +18,7 @@ import numpy as np
 from . import sh
 from .errors import SHProbesError
 from .settings import BakeSettings
-from .sh._validate import band_limit, finite_array
+from .sh.checks import band_limit, finite_array
 
 __all__ = [
     "MAPPING_TYPES",

@@ -27,7 +27,8 @@ import numpy as np
 
 from . import sh
 from .errors import SHProbesError
-from .volume import PROBE_INVALID, ProbeVolume, write_atomic
+from .validity import INVALID
+from .volume import ProbeVolume, write_atomic
 
 __all__ = [
     "THREE_FROM_BLENDER",
@@ -241,7 +242,7 @@ def export_three(volume, out_dir, resolution=None, name="volume"):
     Problems the user can act on (rotated volume, unwritable directory) raise SHProbesError."""
     prepared = prepare_volume(volume, resolution, name)
     truncation = truncation_error(prepared)
-    valid = prepared.probe_state != PROBE_INVALID
+    valid = prepared.probe_state != INVALID
     report = {
         "source": name,
         "source_resolution": list(volume.resolution),

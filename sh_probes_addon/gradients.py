@@ -12,7 +12,7 @@ import numpy as np
 
 from . import validity
 from .sh import evaluate, evaluate_gradient
-from .sh._validate import band_limit, finite_array, unit_vectors
+from .sh.checks import band_limit, finite_array, unit_vectors
 
 __all__ = ["DEFAULT_GRAZING_COSINE", "SLOPE_BOUND", "analytic_gradient", "finite_difference_gradient",
            "limit_gradients", "neighbour_limited_gradients"]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import sh
-from .sh._validate import band_limit, finite_array, unit_vectors
+from .sh.checks import band_limit, finite_array, unit_vectors
 
 __all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "LAMP_MODES", "AUTO_ON_THE_FLY_LIMIT", "default_mode", "resolve_mode",
            "limit_on_the_fly"]

@@ -20,9 +20,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import sh, surface_error
+from . import sh, surface_error, validity
 from .capture import COPIES, LUMINANCE, noise_estimate, project
-from .sh._validate import finite_array
+from .errors import BakeError
+from .settings import BakeSettings
+from .sh.checks import finite_array
+from .volume import ProbeVolume
 
 __all__ = [
     "AUTO_REFERENCE_ORDER",
@@ -527,11 +530,8 @@ class AutoPlan:
     """
 
     def __init__(self, settings):
-        from .errors import BakeError
-        from .settings import BakeSettings
-
-        if settings.chunk[1] > 1:
-            raise BakeError("Auto quality decides from the whole volume: bake it in one part, not in chunks")
+        if settings.part[1] > 1:
+            raise BakeError("Auto quality decides from the whole volume: bake it in one part, not split into parts")
         self.settings = settings
         self._set_budget(*error_budget(settings.tolerance))
         values = settings.to_dict()
@@ -649,8 +649,6 @@ class AutoPlan:
         """The volume Auto keeps: the order, gradients and zonal model chosen from ``volume`` (baked
         at the working settings), the user's window applied last. Fills ``report``; with ``checks``
         (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``)."""
-        from .volume import PROBE_INVALID, ProbeVolume
-
         report, settings = self.report, self.settings
         view = self.check_view(volume, checks)
         baked = None
@@ -658,7 +656,7 @@ class AutoPlan:
             volume, baked = self.choose_lamp_storage(volume, view)
         shape = volume.resolution
         flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
-        valid = volume.probe_state.reshape(-1) != PROBE_INVALID
+        valid = volume.probe_state.reshape(-1) != validity.INVALID
         if self.distant is not None:
             report["modelled"].append("distant light only (world and unshadowed lamps), projected analytically")
             report["skipped"].append("rendering: the volume sees no geometry, so nothing occludes or bounces light")

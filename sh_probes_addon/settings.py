@@ -28,15 +28,15 @@ class BakeSettings:
     validity_threshold: float = 0.25  # back-face hit fraction over which a probe is invalid
     dilation_radius: int = 2
     seed: int = 0
-    memory_budget_mb: int = 1024  # bounds the probes rendered per chunk
-    probes_per_render: int = 0  # 0: as many as the memory budget allows; fixed, so chunk layout never depends on --chunk
-    chunk: tuple = (0, 1)  # (index, count): bake only this part of the probes
+    memory_budget_mb: int = 1024  # bounds the probes of one render batch
+    probes_per_render: int = 0  # 0: as many as the memory budget allows; fixed, so the batches never depend on --part
+    part: tuple = (0, 1)  # (index, count): bake only this part of the probes (docs/farm.md)
     quality: str = "FIXED"  # AUTO picks order, gradients, samples and model to meet the tolerance
     tolerance: float = 0.02  # AUTO's target for the median relative irradiance error at surfaces
 
     def __post_init__(self):
         self.resolution = tuple(int(n) for n in self.resolution)
-        self.chunk = tuple(int(n) for n in self.chunk)
+        self.part = tuple(int(n) for n in self.part)
         self.validate()
 
     def validate(self):
@@ -73,9 +73,9 @@ class BakeSettings:
         ):
             if not value >= minimum:  # also refuses NaN
                 raise BakeError(f"{name} must be >= {minimum}, got {value}")
-        index, count = self.chunk
+        index, count = self.part
         if count < 1 or not 0 <= index < count:
-            raise BakeError(f"chunk must be I/N with 0 <= I < N, got {index}/{count}")
+            raise BakeError(f"part must be I/N with 0 <= I < N, got {index}/{count}")
 
     def to_dict(self):
         """JSON-ready dict (tuples become lists)."""
@@ -83,6 +83,10 @@ class BakeSettings:
 
     @classmethod
     def from_dict(cls, data):
-        """Inverse of to_dict; unknown keys are ignored so older files still load."""
+        """Inverse of to_dict; unknown keys are ignored so older files still load, and their ``chunk``
+        (the name ``part`` had before) is read as ``part``."""
         known = {f.name for f in fields(cls)}
-        return cls(**{key: value for key, value in data.items() if key in known})
+        values = {key: value for key, value in data.items() if key in known}
+        if "part" not in values and "chunk" in data:
+            values["part"] = data["chunk"]
+        return cls(**values)

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import sh
-from .sh._validate import finite_array
+from .sh.checks import finite_array
 
 __all__ = [
     "CheckProbes",

@@ -8,12 +8,14 @@ valid neighbours (``dilate``), and stores ``probe_states`` (ProbeVolume.probe_st
 
 import numpy as np
 
-from .sh._validate import finite_array, unit_vectors
+from .sh.checks import finite_array, unit_vectors
 
-__all__ = ["VALID", "RELOCATED", "DILATED", "INVALID", "invalid_mask", "dilate", "probe_states",
+__all__ = ["VALID", "RELOCATED", "DILATED", "INVALID", "PROBE_STATES", "invalid_mask", "dilate", "probe_states",
            "relocation_offsets"]
 
+# The probe states stored in ProbeVolume.probe_state (uint8); their one definition.
 VALID, RELOCATED, DILATED, INVALID = 0, 1, 2, 3
+PROBE_STATES = {VALID: "valid", RELOCATED: "relocated", DILATED: "dilated", INVALID: "invalid"}
 
 
 def invalid_mask(backface_fraction, threshold):

@@ -31,25 +31,21 @@ import OpenEXR
 
 from . import sh
 from .errors import ProbeFileError
-from .sh._validate import band_limit, finite_array, unit_vectors
+from .validity import PROBE_STATES
+from .sh.checks import band_limit, finite_array, unit_vectors
 
 __all__ = [
     "ProbeVolume",
     "ProbeFileError",
     "local_from_grid",
     "write_atomic",
+    "checked_grid_resolution",
     "FORMAT_NAME",
     "FORMAT_VERSION",
-    "PROBE_VALID",
-    "PROBE_RELOCATED",
-    "PROBE_DILATED",
-    "PROBE_INVALID",
 ]
 
 FORMAT_NAME = "sh_probes.volume"
 FORMAT_VERSION = 1
-
-PROBE_VALID, PROBE_RELOCATED, PROBE_DILATED, PROBE_INVALID = 0, 1, 2, 3
 
 # Caps on what a file may declare, checked against the header before anything large is allocated.
 MAX_LMAX = 32
@@ -73,7 +69,7 @@ def local_from_grid(resolution, size=1.0):
     ``resolution`` (nx, ny, nz) probes, ``size`` the half-width s of the box (``empty_display_size``):
     index i along an axis of n probes maps to s * (-1 + (2i + 1) / n).
     """
-    counts = np.asarray(_resolution(resolution), dtype=np.float64)
+    counts = np.asarray(checked_grid_resolution(resolution), dtype=np.float64)
     size = float(size)
     if not (math.isfinite(size) and size > 0.0):
         raise ValueError(f"size must be a positive finite number, got {size!r}")
@@ -139,7 +135,7 @@ class ProbeVolume:
                       indirect light, baked lamps)
     gradients         float32 (nx, ny, nz, 3, K, 3) d coefficient / d world position (per metre), or None
     backface_fraction float32 (nx, ny, nz) in [0, 1], default 0
-    probe_state       uint8 (nx, ny, nz): PROBE_VALID, _RELOCATED, _DILATED or _INVALID, default valid
+    probe_state       uint8 (nx, ny, nz): validity.VALID, RELOCATED, DILATED or INVALID, default valid
     noise             float32 (nx, ny, nz) >= 0, relative standard error of L00; default 0 (not estimated)
     lamps             on-the-fly lamps (objects with ``direct_irradiance(points, normals)`` and ``to_dict()``)
     lamp_visibility   float32 (n_lamps, nx, ny, nz) in [0, 1], default 1
@@ -166,7 +162,7 @@ class ProbeVolume:
         settings=None,
         metadata=None,
     ):
-        self.resolution = _resolution(resolution)
+        self.resolution = checked_grid_resolution(resolution)
         self.lmax = band_limit("lmax", lmax)
         grid = self.resolution
         count = sh.coeff_count(self.lmax)
@@ -414,7 +410,8 @@ class ProbeVolume:
 # Constructor checks --------------------------------------------------------------------------------
 
 
-def _resolution(resolution):
+def checked_grid_resolution(resolution):
+    """``resolution`` as a tuple of three ints >= 1 (a probe grid); ValueError otherwise."""
     try:
         values = tuple(resolution)
         valid = len(values) == 3 and not any(isinstance(n, bool) or int(n) != n or n < 1 for n in values)
@@ -462,8 +459,9 @@ def _probe_state(value, shape):
     array = np.asarray(value)
     if array.shape != tuple(shape):
         raise ValueError(f"probe_state must have shape {tuple(shape)}, got {array.shape}")
-    if not (np.issubdtype(array.dtype, np.number) and np.all(np.isin(array, (0, 1, 2, 3)))):
-        raise ValueError("probe_state must hold the integers 0 (valid), 1 (relocated), 2 (dilated), 3 (invalid)")
+    if not (np.issubdtype(array.dtype, np.number) and np.all(np.isin(array, list(PROBE_STATES)))):
+        states = ", ".join(f"{code} ({name})" for code, name in PROBE_STATES.items())
+        raise ValueError(f"probe_state must hold the integers {states}")
     return np.ascontiguousarray(array, dtype=np.uint8)
 
 

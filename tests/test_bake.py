@@ -330,7 +330,7 @@ def test_same_seed_is_bit_identical_and_chunks_merge_to_the_whole(blender):
     """Rerunning a bake, or baking it as two parts and merging them, gives the same bits; another
     seed gives other noise (so the comparison can fail)."""
     import scenes
-    from sh_probes_addon import chunks
+    from sh_probes_addon import partition
 
     scene = blender.context.scene
     scenes.world(scene, (0.4, 0.5, 0.6))
@@ -341,8 +341,8 @@ def test_same_seed_is_bit_identical_and_chunks_merge_to_the_whole(blender):
     whole = _bake(scene, volume, **settings).volume
     again = _bake(scene, volume, **settings).volume
     assert whole.allclose(again, rtol=0.0, atol=0.0), whole.differences(again)
-    parts = [_bake(scene, volume, chunk=(index, 2), **settings).volume for index in range(2)]
-    merged = chunks.merge(parts[::-1])
+    parts = [_bake(scene, volume, part=(index, 2), **settings).volume for index in range(2)]
+    merged = partition.merge(parts[::-1])
     assert merged.allclose(whole, rtol=0.0, atol=0.0), merged.differences(whole)
     other = _bake(scene, volume, **(settings | {"seed": 6})).volume
     assert not np.array_equal(other.coefficients, whole.coefficients)

@@ -30,12 +30,12 @@ def _digest(path):
         return hashlib.sha256(handle.read()).hexdigest()
 
 
-def _make_scene(bpy, path):
+def _make_scene(bpy, path, world=WORLD):
     import scenes
     from sh_probes_addon.settings import BakeSettings
 
     def build(scene):
-        scenes.world(scene, (WORLD, WORLD, WORLD))
+        scenes.world(scene, (world, world, world))
         scene.cycles.max_bounces = 5
         return (0.0, 0.0, 0.0), (1.0, 0.5, 0.5)
 
@@ -105,14 +105,43 @@ def test_every_setting_has_a_flag():
             "--dilation-radius", "3", "--seed", "11", "--memory-budget", "64", "--probes-per-render", "7",
             "--quality", "auto", "--tolerance", "0.05"]
     args = cli.build_parser().parse_args(argv)
-    settings = bake._settings(None, args, bake.parse_chunk("1/4"), BakeSettings)
+    settings = bake._settings(None, args, bake.parse_part("1/4"), BakeSettings)
     assert settings == BakeSettings(
         resolution=(3, 2, 1), lmax=3, samples=9, capture_resolution=6, gradient_mode="FINITE_DIFFERENCE",
         fd_step=0.2, include_lamps=False, lamp_mode="ON_THE_FLY", shadow_rays=5, window="MIN_RINGING",
         window_width=2.5, validity_threshold=0.4, dilation_radius=3, seed=11, memory_budget_mb=64,
-        probes_per_render=7, chunk=(1, 4), quality="AUTO", tolerance=0.05)
-    covered = {field for field, _ in bake.SETTING_FLAGS.values()} | {"resolution", "chunk", "include_lamps"}
+        probes_per_render=7, part=(1, 4), quality="AUTO", tolerance=0.05)
+    covered = {field for field, _ in bake.SETTING_FLAGS.values()} | {"resolution", "part", "include_lamps"}
     assert covered == set(BakeSettings().to_dict())
+
+
+@pytest.mark.render
+def test_parts_of_one_scene_merge_and_a_part_of_an_edited_scene_is_refused(scene_file, tmp_path, blender):
+    """Parts are matched by the scene's content: the two parts of one file merge, and a part of the
+    same file with only its world's colour changed (same objects, names and transforms) is refused."""
+    from sh_probes_addon.volume import ProbeVolume
+
+    edited = tmp_path / "edited.blend"
+    _make_scene(blender, edited, world=2 * WORLD)
+    paths = {}
+    for blend, index in ((scene_file, 0), (scene_file, 1), (edited, 1)):
+        paths[blend, index] = tmp_path / f"{blend.stem}_{index}.exr"
+        result = _cli("bake", blend, "--out", paths[blend, index], "--part", f"{index}/2", *FAST)
+        assert result.returncode == 0, result.stderr
+    hashes = {key: ProbeVolume.load(path).metadata["scene_hash"] for key, path in paths.items()}
+    assert hashes[scene_file, 0] == hashes[scene_file, 1] != hashes[edited, 1]
+
+    merged = tmp_path / "merged.exr"
+    result = _cli("merge", paths[scene_file, 0], paths[scene_file, 1], "--out", merged)
+    assert result.returncode == 0, result.stderr
+    # The constant world: every probe's L00 is WORLD sqrt(4 pi), from both parts.
+    l00 = ProbeVolume.load(merged).coefficients[..., 0, :]
+    np.testing.assert_allclose(l00, WORLD * math.sqrt(4.0 * math.pi), rtol=0.05)
+
+    result = _cli("merge", paths[scene_file, 0], paths[edited, 1], "--out", tmp_path / "refused.exr")
+    line = _one_error_line(result.returncode, result.stderr)
+    assert "is not from the same bake as" in line and "scene hash" in line
+    assert not (tmp_path / "refused.exr").exists()
 
 
 # Bad input: one line, no traceback, nothing written -------------------------------------------------
@@ -128,12 +157,13 @@ def _one_error_line(returncode, stderr, stdout=""):
 
 @pytest.mark.parametrize("argv,message", [
     (["bake", "missing.blend", "--out", "{out}"], "missing.blend: no such file"),
-    (["bake", "{scene}", "--out", "{out}", "--chunk", "3/2"], "--chunk I/N needs 0 <= I < N"),
-    (["bake", "{scene}", "--out", "{out}", "--chunk", "half"], "--chunk must look like I/N"),
+    (["bake", "{scene}", "--out", "{out}", "--part", "3/2"], "--part I/N needs 0 <= I < N"),
+    (["bake", "{scene}", "--out", "{out}", "--part", "half"], "--part must look like I/N"),
+    (["bake", "{scene}", "--out", "{out}", "--chunk", "3/2"], "--part I/N needs 0 <= I < N"),
     (["bake", "{scene}", "--out", "{out}", "--samples", "many"], "invalid int value: 'many'"),
     (["bake", "{scene}", "--out", "/no/such/dir/v.exr"], "the directory /no/such/dir does not exist"),
-    (["bake", "{scene}", "--out", "{out}", "--save", "--chunk", "0/2"], "does not combine with --chunk"),
-], ids=["missing-file", "chunk-range", "chunk-syntax", "argparse", "out-dir", "save-chunk"])
+    (["bake", "{scene}", "--out", "{out}", "--save", "--part", "0/2"], "does not combine with --part"),
+], ids=["missing-file", "part-range", "part-syntax", "old-chunk-flag", "argparse", "out-dir", "save-part"])
 def test_bad_arguments_exit_with_one_line(scene_file, tmp_path, argv, message):
     """Real processes; these are refused before bpy is even imported."""
     out = tmp_path / "v.exr"

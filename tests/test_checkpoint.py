@@ -1,6 +1,8 @@
-"""The bpy-free checkpoint (``checkpoint``) and memory estimate (``memory``): manifests, chunk files,
+"""The bpy-free checkpoint (``checkpoint``) and memory estimate (``memory``): manifests, batch files,
 integrity, and the estimate's arithmetic against hand-computed sizes and the process's own memory."""
 
+import hashlib
+import io
 import json
 import os
 
@@ -16,7 +18,7 @@ def _manifest(**changes):
     values = dict(
         scene_hash="blend:abc", world_from_grid=np.eye(4) * 0.1 + np.diag([0, 0, 0, 0.9]),
         settings=BakeSettings(resolution=(3, 2, 1)).to_dict(), blender_version="5.0.1", capture_path="TILED",
-        probes_per_render=2, render_chunk_count=3, light_paths={"max_bounces": 4, "use_fast_gi": False},
+        probes_per_render=2, render_batch_count=3, light_paths={"max_bounces": 4, "use_fast_gi": False},
         lamps=[{"name": "Sun", "kind": "SUN"}])
     values.update(changes)
     return checkpoint.bake_manifest(**values)
@@ -54,18 +56,18 @@ def test_every_input_that_changes_the_result_is_named(change, named):
     assert named in checkpoint.manifest_difference(_manifest(**change), _manifest())
 
 
-# Chunk files --------------------------------------------------------------------------------------
+# Batch files --------------------------------------------------------------------------------------
 
 
-def test_a_chunk_reads_back_bit_for_bit_with_its_notes(tmp_path, rng):
+def test_a_batch_reads_back_bit_for_bit_with_its_notes(tmp_path, rng):
     ours = checkpoint.Checkpoint.open(tmp_path / "ck", _manifest())
     arrays = _arrays(rng)
-    ours.write_chunk(1, arrays, {"invalid_found": np.int64(2), "warnings": ["w"], "auto": {"x": np.float64(0.1)}})
-    found, notes = ours.read_chunk(1, _shapes(arrays))
+    ours.write_batch(1, arrays, {"invalid_found": np.int64(2), "warnings": ["w"], "auto": {"x": np.float64(0.1)}})
+    found, notes = ours.read_batch(1, _shapes(arrays))
     for name, value in arrays.items():
         assert found[name].tobytes() == value.tobytes() and found[name].dtype == value.dtype
-    assert notes == {"invalid_found": 2, "warnings": ["w"], "auto": {"x": 0.1}, "chunk": 1}
-    assert ours.read_chunk(0, _shapes(arrays)) is None and ours.rejected == []
+    assert notes == {"invalid_found": 2, "warnings": ["w"], "auto": {"x": 0.1}, "batch": 1}
+    assert ours.read_batch(0, _shapes(arrays)) is None and ours.rejected == []
 
 
 def _damage_truncate(data):
@@ -81,36 +83,36 @@ def _damage_empty(_data):
 
 
 @pytest.mark.parametrize("damage", [_damage_truncate, _damage_flip, _damage_empty])
-def test_a_damaged_chunk_file_is_refused_and_deleted(tmp_path, rng, damage):
+def test_a_damaged_batch_file_is_refused_and_deleted(tmp_path, rng, damage):
     ours = checkpoint.Checkpoint.open(tmp_path / "ck", _manifest())
     arrays = _arrays(rng)
-    ours.write_chunk(0, arrays, {})
-    path = ours.chunk_path(0)
+    ours.write_batch(0, arrays, {})
+    path = ours.batch_path(0)
     with open(path, "rb") as handle:
         data = handle.read()
     with open(path, "wb") as handle:
         handle.write(damage(data))
-    assert ours.read_chunk(0, _shapes(arrays)) is None
+    assert ours.read_batch(0, _shapes(arrays)) is None
     assert len(ours.rejected) == 1 and ours.rejected[0][0] == 0
     assert not os.path.exists(path)
 
 
-def test_a_chunk_file_of_another_manifest_or_chunk_or_shape_is_refused(tmp_path, rng):
+def test_a_batch_file_of_another_manifest_or_batch_or_shape_is_refused(tmp_path, rng):
     folder = tmp_path / "ck"
     arrays = _arrays(rng)
     theirs = checkpoint.Checkpoint.open(folder, _manifest(scene_hash="blend:other"))
-    theirs.write_chunk(0, arrays, {})
+    theirs.write_batch(0, arrays, {})
     ours = checkpoint.Checkpoint(folder, _manifest())
-    assert ours.read_chunk(0, _shapes(arrays)) is None and "another manifest" in ours.rejected[-1][1]
+    assert ours.read_batch(0, _shapes(arrays)) is None and "another manifest" in ours.rejected[-1][1]
 
     ours = checkpoint.Checkpoint.open(folder, _manifest())
-    ours.write_chunk(0, arrays, {})
-    os.replace(ours.chunk_path(0), ours.chunk_path(2))  # a file under another chunk's name
-    assert ours.read_chunk(2, _shapes(arrays)) is None and "another render chunk" in ours.rejected[-1][1]
+    ours.write_batch(0, arrays, {})
+    os.replace(ours.batch_path(0), ours.batch_path(2))  # a file under another batch's name
+    assert ours.read_batch(2, _shapes(arrays)) is None and "another render batch" in ours.rejected[-1][1]
 
-    ours.write_chunk(1, arrays, {})
+    ours.write_batch(1, arrays, {})
     wrong = dict(_shapes(arrays), coefficients=((2, 9, 3), np.float32))
-    assert ours.read_chunk(1, wrong) is None and "coefficients" in ours.rejected[-1][1]
+    assert ours.read_batch(1, wrong) is None and "coefficients" in ours.rejected[-1][1]
 
 
 # Opening a folder ---------------------------------------------------------------------------------
@@ -118,16 +120,46 @@ def test_a_chunk_file_of_another_manifest_or_chunk_or_shape_is_refused(tmp_path,
 
 def test_resume_keeps_a_matching_checkpoint_and_drops_half_written_files(tmp_path, rng):
     folder = tmp_path / "ck"
-    checkpoint.Checkpoint.open(folder, _manifest()).write_chunk(0, _arrays(rng), {})
+    checkpoint.Checkpoint.open(folder, _manifest()).write_batch(0, _arrays(rng), {})
     (folder / ".chunk_000001.bin.1234.tmp").write_bytes(b"half")
     ours = checkpoint.Checkpoint.open(folder, _manifest(), resume=True)
     assert sorted(os.listdir(folder)) == ["chunk_000000.bin", "manifest.json"]
-    assert ours.read_chunk(0, _shapes(_arrays(rng))) is not None
+    assert ours.read_batch(0, _shapes(_arrays(rng))) is not None
+
+
+def _old_batch_file(path, manifest, arrays, batch):
+    """A batch file as versions before the rename wrote it: its notes say ``chunk``."""
+    buffer = io.BytesIO()
+    notes = np.frombuffer(json.dumps({"chunk": batch}).encode("utf-8"), dtype=np.uint8)
+    np.savez(buffer, **arrays, notes_json=notes)
+    payload = buffer.getvalue()
+    digest = hashlib.sha256(json.dumps(manifest, sort_keys=True, separators=(",", ":")).encode("utf-8")).digest()
+    path.write_bytes(checkpoint.MAGIC + digest + hashlib.sha256(payload).digest() + payload)
+
+
+def test_a_checkpoint_written_before_the_rename_resumes(tmp_path, rng):
+    """Older versions wrote ``render_chunks`` and setting ``chunk`` in the manifest and ``chunk`` in a
+    batch file's notes: such a checkpoint still matches this bake, and its batch files read back."""
+    folder = tmp_path / "ck"
+    manifest = _manifest()
+    old = {("render_chunks" if key == "render_batches" else key): value for key, value in manifest.items()}
+    old["settings"] = {("chunk" if key == "part" else key): value for key, value in manifest["settings"].items()}
+    checkpoint.Checkpoint.open(folder, old)
+    arrays = _arrays(rng)
+    _old_batch_file(folder / "chunk_000000.bin", old, arrays, 0)
+    _old_batch_file(folder / "chunk_000001.bin", old, arrays, 2)  # a file under another batch's name
+    assert checkpoint.manifest_difference(old, manifest) is None
+    ours = checkpoint.Checkpoint.open(folder, manifest, resume=True)
+    found, notes = ours.read_batch(0, _shapes(arrays))
+    assert found["coefficients"].tobytes() == arrays["coefficients"].tobytes() and notes == {"chunk": 0}
+    assert ours.read_batch(1, _shapes(arrays)) is None and "another render batch" in ours.rejected[-1][1]
+    ours.write_batch(1, arrays, {})  # a batch rendered after the resume belongs to the same checkpoint
+    assert checkpoint.Checkpoint.open(folder, manifest, resume=True).read_batch(1, _shapes(arrays)) is not None
 
 
 def test_a_mismatched_checkpoint_is_refused_in_one_line_and_kept(tmp_path, rng):
     folder = tmp_path / "ck"
-    checkpoint.Checkpoint.open(folder, _manifest()).write_chunk(0, _arrays(rng), {})
+    checkpoint.Checkpoint.open(folder, _manifest()).write_batch(0, _arrays(rng), {})
     before = sorted(os.listdir(folder))
     changed = _manifest(settings=BakeSettings(resolution=(3, 2, 1), samples=16).to_dict())
     with pytest.raises(BakeError) as error:
@@ -142,7 +174,7 @@ def test_a_mismatched_checkpoint_is_refused_in_one_line_and_kept(tmp_path, rng):
 
 def test_a_fresh_bake_discards_an_old_checkpoint_but_never_a_folder_that_is_not_one(tmp_path, rng):
     folder = tmp_path / "ck"
-    checkpoint.Checkpoint.open(folder, _manifest()).write_chunk(0, _arrays(rng), {})
+    checkpoint.Checkpoint.open(folder, _manifest()).write_batch(0, _arrays(rng), {})
     checkpoint.Checkpoint.open(folder, _manifest())
     assert os.listdir(folder) == ["manifest.json"]
     other = tmp_path / "mine"

@@ -56,7 +56,7 @@ def test_every_option_with_a_value_when_left_out_names_it(capsys, monkeypatch):
     (("demo",), "--size", "(default: 256 192; --quick: 48 36)"),
     (("demo",), "--out", "(default: out)"),
     (("project-world",), "--order", "(default: 2)"),
-    (("bake",), "--dask-chunks", "(default: one per worker thread of the cluster)"),  # 0 means that
+    (("bake",), "--dask-part-count", "(default: one per worker thread of the cluster)"),  # 0 means that
 ])
 def test_help_shows_the_default(capsys, monkeypatch, command, option, shown):
     assert _option_line(_help(capsys, monkeypatch, *command), option).endswith(shown)

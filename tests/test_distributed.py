@@ -1,9 +1,9 @@
-"""Distributed bake on a local Dask cluster (loopback only): merged chunks equal the single-process bake.
+"""Distributed bake on a local Dask cluster (loopback only): merged parts equal the single-process bake.
 
-The cluster runs two spawned worker processes on 127.0.0.1; each chunk is a real ``python -m
-sh_probes_addon bake`` process rendering one probe of a 3 x 1 x 1 grid (one probe per render chunk), so
+The cluster runs two spawned worker processes on 127.0.0.1; each part is a real ``python -m
+sh_probes_addon bake`` process rendering one probe of a 3 x 1 x 1 grid (one probe per render batch), so
 the middle probe, deep inside an emissive cube (too deep to be moved out), can only be dilated after the
-merge. The Deadline-style shell example of farm/ runs the same chunks through the plain CLI.
+merge. The Deadline-style shell example of farm/ runs the same parts through the plain CLI.
 """
 
 import argparse
@@ -18,7 +18,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from sh_probes_addon import chunks, distributed
+from sh_probes_addon import partition, distributed
 from sh_probes_addon.errors import BakeError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -47,7 +47,7 @@ def _bake_like_parser():
     parser.add_argument("--denoise", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--exclude", action="append")
     parser.add_argument("--verbose", "-v", action="count", default=0)
-    parser.add_argument("--chunk", default="0/1")
+    parser.add_argument("--part", default="0/1")
     parser.add_argument("--report")
     parser.add_argument("--save", action="store_true")
     distributed.add_arguments(parser)
@@ -60,7 +60,7 @@ def test_bake_options_are_forwarded_and_the_client_options_are_not():
         "my scene.blend", "--out", "v.exr", "--samp", "4", "--bounds", "-1", "-2", "-3", "1", "2", "3.5",
         "--resolution", "4", "4", "2", "--volume", "-odd name-", "--gradients", "finite-difference",
         "--indirect-only", "--no-denoise", "--exclude", "a", "--exclude", "b", "-vv", "--report", "r.json",
-        "--save", "--dask", "tcp://127.0.0.1:1", "--dask-chunks", "5",
+        "--save", "--dask", "tcp://127.0.0.1:1", "--dask-part-count", "5",
     ])
     blend, argv = distributed.forwarded_bake_args(parser, args)
     assert blend == "my scene.blend"
@@ -80,18 +80,19 @@ def test_the_bake_command_forwards_its_own_options():
         "--dask-chunks", "2",
     ])
     blend, argv = distributed.forwarded_bake_args(args._bake_parser, args)
-    assert blend == "s.blend" and not {"--out", "--report", "--dask", "--dask-chunks"} & {a.split("=")[0] for a in argv}
-    chunk_args = vars(args._bake_parser.parse_args([blend, *argv, "--out", "part.exr"]))
-    client_only = {"out", "report", "dask", "dask_chunks", "_run"}
-    assert {k: v for k, v in chunk_args.items() if k not in client_only} == \
+    assert args.dask_part_count == 2  # --dask-chunks is --dask-part-count's old name, still accepted
+    assert blend == "s.blend" and not {"--out", "--report", "--dask", "--dask-part-count"} & {a.split("=")[0] for a in argv}
+    part_args = vars(args._bake_parser.parse_args([blend, *argv, "--out", "part.exr"]))
+    client_only = {"out", "report", "dask", "dask_part_count", "_run"}
+    assert {k: v for k, v in part_args.items() if k not in client_only} == \
         {k: v for k, v in vars(args).items() if k not in client_only | {"command"}}
-    assert chunk_args["probes_per_render"] == 3 and chunk_args["resolution"] == [4, 4, 2]
+    assert part_args["probes_per_render"] == 3 and part_args["resolution"] == [4, 4, 2]
 
 
-def test_chunk_does_not_combine_with_dask():
+def test_part_does_not_combine_with_dask():
     parser = _bake_like_parser()
-    args = parser.parse_args(["s.blend", "--out", "v.exr", "--chunk", "1/3", "--dask", "tcp://127.0.0.1:1"])
-    with pytest.raises(BakeError, match="--chunk and --dask"):
+    args = parser.parse_args(["s.blend", "--out", "v.exr", "--part", "1/3", "--dask", "tcp://127.0.0.1:1"])
+    with pytest.raises(BakeError, match="--part and --dask"):
         distributed.run_from_args(args)
 
 
@@ -179,23 +180,24 @@ def test_dask_bake_equals_the_single_process_bake(cluster, scene_path, reference
     assert reference.probe_state.ravel().tolist() == [0, 2, 0]
     out, parts, report_path = tmp_path / "vol.exr", tmp_path / "parts", tmp_path / "report.json"
     result = _cli("bake", scene_path, *BAKE_ARGS, "--out", str(out), "--dask", cluster.scheduler_address,
-                  "--dask-chunks", "3", "--dask-parts", str(parts), "--report", str(report_path))
+                  "--dask-part-count", "3", "--dask-parts", str(parts), "--report", str(report_path))
     assert result.returncode == 0, result.stdout + result.stderr
     _assert_same_bake(ProbeVolume.load(out), reference)
-    assert "(3 of 3 chunks)" in result.stdout
+    assert "(3 of 3 parts)" in result.stdout
 
     # Spawned, not forked: this process holds bpy, the workers never loaded it (the bakes ran in their children).
     assert "bpy" in sys.modules and _workers_with_bpy(cluster) == []
 
     report = json.loads(report_path.read_text())
-    assert report["chunk_count"] == 3 and [c["index"] for c in report["chunks"]] == [0, 1, 2]
-    assert len({c["worker"] for c in report["chunks"]}) == 2  # both workers baked
+    assert report["part_count"] == 3 and [c["index"] for c in report["parts"]] == [0, 1, 2]
+    assert len({c["worker"] for c in report["parts"]}) == 2  # both workers baked
     # A bpy process each, not the worker itself: Blender's memory, and its start alone costs CPU.
-    assert all(c["peak_rss_mib"] > 50 and c["cpu_seconds"] > 0.3 for c in report["chunks"])
+    assert all(c["peak_rss_mib"] > 50 and c["cpu_seconds"] > 0.3 for c in report["parts"])
     names = sorted(os.listdir(parts))
-    assert names == [chunks.part_file_name(i, 3) for i in range(3)]
+    assert names == [partition.part_file_name(i, 3) for i in range(3)]
 
-    # Re-running a chunk writes the same file, and merging the parts again gives the same volume.
+    # Re-running a part (with --part's old name --chunk) writes the same file, and merging the parts
+    # again gives the same volume.
     rerun = tmp_path / "rerun.exr"
     result = _cli("bake", scene_path, *BAKE_ARGS, "--chunk", "1/3", "--out", str(rerun))
     assert result.returncode == 0, result.stderr
@@ -207,15 +209,15 @@ def test_dask_bake_equals_the_single_process_bake(cluster, scene_path, reference
 
 
 KILL_ONCE = textwrap.dedent("""
-    # Test faults: the first attempt of chunk 1/3 kills the Dask worker running it once its bake has
-    # started (scene open, probes set up), then the bake itself; the first attempt of chunk 2/3 fails.
+    # Test faults: the first attempt of part 1/3 kills the Dask worker running it once its bake has
+    # started (scene open, probes set up), then the bake itself; the first attempt of part 2/3 fails.
     import os, signal, subprocess, sys
     marker, command = sys.argv[1], sys.argv[3:]
-    chunk = command[command.index("--chunk") + 1]
-    if chunk == "2/3" and not os.path.exists(marker + ".failed"):
+    part = command[command.index("--part") + 1]
+    if part == "2/3" and not os.path.exists(marker + ".failed"):
         open(marker + ".failed", "w").close()
-        sys.exit("test fault: chunk 2/3 fails once")
-    if chunk == "1/3" and not os.path.exists(marker):
+        sys.exit("test fault: part 2/3 fails once")
+    if part == "1/3" and not os.path.exists(marker):
         bake = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
         for line in bake.stderr:
             if "sh_probes: baking" in line:
@@ -241,25 +243,25 @@ def test_a_killed_worker_does_not_change_the_result(cluster, scene_path, referen
     out = tmp_path / "vol.exr"
     report = distributed.bake_distributed(
         scene_path, out, BAKE_ARGS, cluster.scheduler_address, 3, progress=lambda f, m: messages.append((f, m)),
-        chunk_command=[sys.executable, str(wrapper), str(marker), "--", sys.executable, "-m", "sh_probes_addon"],
+        bake_command=[sys.executable, str(wrapper), str(marker), "--", sys.executable, "-m", "sh_probes_addon"],
     )
-    assert os.path.exists(f"{marker}.failed")  # chunk 2/3 failed once and was retried
+    assert os.path.exists(f"{marker}.failed")  # part 2/3 failed once and was retried
     killed, part_existed = marker.read_text().split()
     assert part_existed == "False"  # killed mid-bake, before its part was written
     with pytest.raises(ProcessLookupError):
         os.kill(int(killed), 0)  # the fault fired: that worker process is gone
     _assert_same_bake(ProbeVolume.load(out), reference)
     assert [f for f, _ in messages] == pytest.approx([1 / 3, 2 / 3, 1.0])
-    assert messages[-1][1].endswith("(3 of 3 chunks)")
-    assert report["chunk_count"] == 3 and not os.path.exists(f"{out}.parts")
+    assert messages[-1][1].endswith("(3 of 3 parts)")
+    assert report["part_count"] == 3 and not os.path.exists(f"{out}.parts")
     assert np.isfinite(report["timings"]["merge"]) and report["timings"]["merge"] < report["timings"]["total"]
 
 
-def test_a_chunk_failing_every_retry_stops_the_bake(cluster, scene_path, tmp_path):
+def test_a_part_failing_every_retry_stops_the_bake(cluster, scene_path, tmp_path):
     failing = [sys.executable, "-c", "import sys; print('test fault: no Blender here'); sys.exit(3)"]
-    with pytest.raises(BakeError, match=r"chunk \d/2 failed after 1 retries: .*status 3.*no Blender here"):
+    with pytest.raises(BakeError, match=r"part \d/2 failed after 1 retries: .*status 3.*no Blender here"):
         distributed.bake_distributed(scene_path, tmp_path / "vol.exr", BAKE_ARGS, cluster.scheduler_address, 2,
-                                     retries=1, chunk_command=failing)
+                                     retries=1, bake_command=failing)
     assert not (tmp_path / "vol.exr").exists()
 
 
@@ -268,9 +270,9 @@ def test_a_chunk_failing_every_retry_stops_the_bake(cluster, scene_path, tmp_pat
 
 @pytest.mark.render
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
-def test_shell_farm_example_bakes_three_chunks_equal_to_one(scene_path, reference, tmp_path):
-    """1 chunk against 3 chunks, compared exactly, through farm/deadline/bake_chunks.sh; then the merge
-    it runs refuses a missing chunk and a chunk of another bake."""
+def test_shell_farm_example_bakes_three_parts_equal_to_one(scene_path, reference, tmp_path):
+    """1 part against 3 parts, compared exactly, through farm/deadline/bake_chunks.sh; then the merge
+    it runs refuses a missing part and a part of another bake."""
     from sh_probes_addon.volume import ProbeVolume
 
     out = tmp_path / "level.exr"
@@ -284,11 +286,11 @@ def test_shell_farm_example_bakes_three_chunks_equal_to_one(scene_path, referenc
     result = farm("all")
     assert result.returncode == 0, result.stderr
     _assert_same_bake(ProbeVolume.load(out), reference)
-    part = out.parent / f"{out.name}.parts" / chunks.part_file_name(1, 3)
+    part = out.parent / f"{out.name}.parts" / partition.part_file_name(1, 3)
 
     part.unlink()
     result = farm("merge")
-    assert result.returncode == 1 and "sh_probes: error: missing chunk 1/3: 2 of 3 parts given" in result.stderr
+    assert result.returncode == 1 and "sh_probes: error: missing part 1/3: 2 of 3 parts given" in result.stderr
 
     environment["BAKE_ARGS"] += " --seed 7"
     result = farm("bake", "1")

@@ -28,7 +28,7 @@ def _relative_error(estimate, truth):
 
 def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
     bpy = addon
-    from sh_probes_addon import chunks, validity
+    from sh_probes_addon import partition, validity
     from sh_probes_addon.blender import demo_scene, truth
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.volume import ProbeVolume
@@ -37,8 +37,8 @@ def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
     room = demo_scene.build_room(scene, resolution=(6, 5, 4), samples=8, capture_resolution=8)
     # Two parts: a part keeps the raw per-probe gradients, the merge applies the neighbour steps.
     parts = [bake_volume(scene, room.volume, dataclasses.replace(room.settings, probes_per_render=60,
-                                                                 chunk=(index, 2))).volume for index in range(2)]
-    merged = chunks.merge(parts)
+                                                                 part=(index, 2))).volume for index in range(2)]
+    merged = partition.merge(parts)
     # The cylinder stands where two probes would be: they are relocated, just off its surface.
     assert np.count_nonzero(merged.probe_state == validity.RELOCATED) >= 2
     raw = ProbeVolume(merged.resolution, merged.world_from_grid, merged.lmax, merged.coefficients,

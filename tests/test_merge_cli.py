@@ -6,19 +6,19 @@ import sys
 
 import pytest
 
-from sh_probes_addon import chunks, cli
+from sh_probes_addon import partition, cli
 from sh_probes_addon.volume import ProbeVolume
-from test_chunks import _full_volume, _split
+from volumes import full_volume, split_into_parts
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture
 def part_files(rng, tmp_path):
-    full = _full_volume(rng)
+    full = full_volume(rng)
     paths = []
-    for index, part in enumerate(_split(full, 7, 3)):
-        path = tmp_path / chunks.part_file_name(index, 3)
+    for index, part in enumerate(split_into_parts(full, 7, 3)):
+        path = tmp_path / partition.part_file_name(index, 3)
         part.save(path)
         paths.append(str(path))
     return full, paths
@@ -29,10 +29,10 @@ def test_merge_round_trip_equals_the_single_machine_bake(part_files, tmp_path, c
     out = tmp_path / "merged volume é.exr"
     assert cli.main(["merge", *paths[::-1], "--out", str(out)]) == 0
     merged = ProbeVolume.load(out)
-    single = chunks.apply_neighbour_steps(full)
+    single = partition.apply_neighbour_steps(full)
     assert merged.allclose(single, rtol=0.0, atol=0.0, ignore=("metadata",)), merged.differences(single)
     dilated = int((merged.probe_state == 2).sum())
-    assert f"merged 3 chunks (60 probes, {dilated} dilated" in capsys.readouterr().out
+    assert f"merged 3 parts (60 probes, {dilated} dilated" in capsys.readouterr().out
     # Merging again gives the identical file.
     again = tmp_path / "again.exr"
     assert cli.main(["merge", *paths, "--out", str(again)]) == 0
@@ -51,14 +51,14 @@ def test_missing_part_is_refused_without_output(part_files, tmp_path, capsys):
     _, paths = part_files
     out = tmp_path / "vol.exr"
     err = _fails(["merge", paths[0], paths[2], "--out", str(out)], capsys)
-    assert "missing chunk 1/3" in err
+    assert "missing part 1/3" in err
     assert not out.exists()
 
 
 def test_repeated_part_and_output_over_a_part_are_refused(part_files, tmp_path, capsys):
     _, paths = part_files
     err = _fails(["merge", *paths, paths[1], "--out", str(tmp_path / "vol.exr")], capsys)
-    assert "chunk 1/3 is given twice" in err and paths[1] in err
+    assert "part 1/3 is given twice" in err and paths[1] in err
     before = open(paths[2], "rb").read()
     err = _fails(["merge", *paths, "--out", paths[2]], capsys)
     assert "is one of the parts" in err
@@ -80,5 +80,5 @@ def test_command_line_failure_is_one_line_and_exit_1(part_files, tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )
     assert result.returncode == 1
-    assert result.stderr.strip().splitlines() == ["sh_probes: error: missing chunks 1/3, 2/3: 1 of 3 parts given"]
+    assert result.stderr.strip().splitlines() == ["sh_probes: error: missing parts 1/3, 2/3: 1 of 3 parts given"]
     assert not any(name.startswith("vol") for name in os.listdir(tmp_path))

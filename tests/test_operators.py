@@ -216,7 +216,7 @@ def test_bake_settings_from_object_round_trip_and_errors(addon):
     assert isinstance(result, BakeSettings)
     assert result.resolution == (5, 1, 3) and result.gradient_mode == "FINITE_DIFFERENCE"
     assert result.fd_step == 0.1  # float32 property, read back as the decimal the user typed
-    assert set(props.ui_setting_names()) | {"chunk"} == set(BakeSettings().to_dict())
+    assert set(props.ui_setting_names()) | {"part"} == set(BakeSettings().to_dict())
     settings.capture_resolution = 2
     props.apply_settings_to_object(obj, BakeSettings(lmax=12, samples=3))
     assert (settings.lmax, settings.samples) == (props.UI_MAX_LMAX, 3)

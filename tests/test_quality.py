@@ -11,7 +11,8 @@ from sh_probes_addon import capture, environment, quality, sh
 from sh_probes_addon.errors import BakeError
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
-from sh_probes_addon.volume import PROBE_INVALID, ProbeVolume, local_from_grid
+from sh_probes_addon.validity import INVALID
+from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
 SQRT_4PI = math.sqrt(4.0 * math.pi)
 SUN_DIRECTION = np.array([0.3, 0.2, 0.9]) / np.linalg.norm([0.3, 0.2, 0.9])
@@ -362,16 +363,16 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
     assert kept.metadata["auto"]["order"]["chosen"] == 8
 
 
-def test_auto_plan_counts_valid_probes_and_refuses_chunked_bakes():
+def test_auto_plan_counts_valid_probes_and_refuses_split_bakes():
     settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO")
     plan = quality.AutoPlan(settings)
     probes = np.stack([sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.0)]).reshape(2, 1, 1, -1, 3)
-    state = np.array([0, PROBE_INVALID], dtype=np.uint8).reshape(2, 1, 1)
+    state = np.array([0, INVALID], dtype=np.uint8).reshape(2, 1, 1)
     volume = ProbeVolume((2, 1, 1), local_from_grid((2, 1, 1)), 16, probes, probe_state=state)
     kept = plan.decide(volume)
     assert kept.lmax == plan.report["order"]["chosen"] < 8  # the bare-Dirac probe is invalid: it does not count
     with pytest.raises(BakeError, match="one part"):
-        quality.AutoPlan(BakeSettings(quality="AUTO", chunk=(0, 2)))
+        quality.AutoPlan(BakeSettings(quality="AUTO", part=(0, 2)))
     with pytest.raises(BakeError, match="tolerance"):
         BakeSettings(quality="AUTO", tolerance=0.0)
 

@@ -32,7 +32,7 @@ bake_chunk() {
         || { echo "bake_chunks.sh: task index must be in 0..$((CHUNKS - 1)), got '$index'" >&2; exit 2; }
     mkdir -p "$parts_dir"
     # The part is written atomically: a task that is re-run, or runs twice, leaves the same file.
-    "${sh_probes[@]}" bake "$SCENE" "${bake_args[@]}" --chunk "$index/$CHUNKS" --out "$(part_path "$index")"
+    "${sh_probes[@]}" bake "$SCENE" "${bake_args[@]}" --part "$index/$CHUNKS" --out "$(part_path "$index")"
 }
 
 merge_parts() {

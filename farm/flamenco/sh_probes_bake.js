@@ -30,7 +30,7 @@ const JOB_TYPE = {
     ],
 };
 
-// The part file name every sh_probes farm integration uses (sh_probes_addon.chunks.part_file_name).
+// The part file name every sh_probes farm integration uses (sh_probes_addon.partition.part_file_name).
 function partFileName(index, count) {
     const pad = (n) => String(n).padStart(4, "0");
     return `chunk_${pad(index)}_of_${pad(count)}.exr`;
@@ -75,7 +75,7 @@ function compileJob(job) {
         const part = path.join(partsDir, partFileName(index, count));
         const task = author.Task(`bake-chunk-${index}-of-${count}`, "blender");
         task.addCommand(sh_probes(["bake", settings.blendfile].concat(
-            bakeOptions, ["--chunk", `${index}/${count}`, "--out", part])));
+            bakeOptions, ["--part", `${index}/${count}`, "--out", part])));
         task.addDependency(prepare);
         job.addTask(task);
         parts.push(part);

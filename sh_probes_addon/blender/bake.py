@@ -1,6 +1,6 @@
 """The one bake: ``Bake`` (start / step / finish / cancel) and ``bake_volume``, which drives it.
 
-Each ``step`` bakes one render chunk (``chunks.render_chunks``): it applies the capture settings
+Each ``step`` bakes one render batch (``partition.render_batches``): it applies the capture settings
 through ``scene_state.SceneChanges``, renders (``capture_render.CaptureRenderer``) a geometry pass
 (hit distance, normal, back faces) and the radiance capture of the chunk's probes, moves probes out
 of geometry where it can, renders the finite-difference shifts when asked, and restores the scene
@@ -27,7 +27,7 @@ import uuid
 import bpy
 import numpy as np
 
-from .. import capture, chunks, memory, probe_batch, quality, sh, surface_error, validity
+from .. import capture, memory, partition, probe_batch, quality, sh, surface_error, validity
 from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
@@ -129,7 +129,7 @@ class Bake:
         if self.samples_per_copy < 2:
             self.warn(f"with fewer than {2 * capture.COPIES} samples Cycles puts the one sample of every pixel at "
                       "the same spot: the capture is point-sampled, edges are biased, and the noise estimate reads 0")
-        self.scene_hash = _scene_hash(self.scene)
+        self.scene_hash = scene_content_hash(self.scene, self._depsgraph())
         self.light_paths = {name: _plain(getattr(self.scene.cycles, name)) for name in LIGHT_PATH_SETTINGS}
         self.capture_light_paths = capture.radiance_light_paths(self.light_paths)
 
@@ -177,9 +177,9 @@ class Bake:
         self.fd_step = settings.fd_step * self.cell_size
         self.probes_per_render = capture.probes_per_render(
             settings.capture_resolution, settings.probes_per_render, settings.memory_budget_mb)
-        self.render_chunks = chunks.render_chunks(settings.resolution, self.probes_per_render)
-        index, count = settings.chunk
-        self.todo = chunks.chunk_render_chunks(settings.resolution, self.probes_per_render, index, count)
+        self.render_chunks = partition.render_batches(settings.resolution, self.probes_per_render)
+        index, count = settings.part
+        self.todo = partition.part_render_batches(settings.resolution, self.probes_per_render, index, count)
 
     def _allocate(self):
         """Empty per-probe arrays for the grid and no chunk done."""
@@ -234,7 +234,7 @@ class Bake:
             raise BakeError("finish() needs a bake whose chunks have all been rendered")
         volume = self.kept if self.kept is not None else self._assemble()
         report = bake_report(self, volume)
-        if self.settings.chunk[1] == 1:  # a part keeps no run-dependent data, so a re-run chunk writes the same bytes
+        if self.settings.part[1] == 1:  # a part keeps no run-dependent data, so a re-run chunk writes the same bytes
             volume.metadata["timings"] = report["timings"]
         self._phase = "finished"
         self.fraction = 1.0
@@ -245,7 +245,7 @@ class Bake:
         """The ProbeVolume of the chunks baked so far (dilated for a whole bake, part metadata for a chunk)."""
         settings = self.settings
         resolution = tuple(settings.resolution)
-        index, count = settings.chunk
+        index, count = settings.part
         metadata = {
             "blender_version": bpy.app.version_string,
             "scene": self.scene.name,
@@ -254,7 +254,7 @@ class Bake:
             "capture_path": self.capture_path,
         }
         if count > 1:
-            metadata.update(chunks.part_metadata(resolution, self.probes_per_render, index, count))
+            metadata.update(partition.part_metadata(resolution, self.probes_per_render, index, count))
         volume = ProbeVolume(
             resolution, self.world_from_grid, settings.lmax,
             self.coefficients.reshape(resolution + self.coefficients.shape[1:]),
@@ -269,7 +269,7 @@ class Bake:
         )
         if count == 1:
             started = time.perf_counter()
-            volume = chunks.apply_neighbour_steps(volume)
+            volume = partition.apply_neighbour_steps(volume)
             self.timer.add("validity", started)
         return volume
 
@@ -373,14 +373,14 @@ class Bake:
 
     def _open_checkpoint(self):
         manifest = bake_manifest(
-            scene_content_hash(self.scene, self._depsgraph()), self.world_from_grid, self.settings.to_dict(), bpy.app.version_string,
+            self.scene_hash, self.world_from_grid, self.settings.to_dict(), bpy.app.version_string,
             self.capture_path, self.probes_per_render, len(self.render_chunks), self.light_paths,
             [lamp.to_dict() for lamp in self.lamps])
         self.checkpoint = Checkpoint.open(self.checkpoint_folder, manifest, self.resume, self.discard_mismatch)
         if not self.resume:
             return
         for chunk in self.todo:
-            found = self.checkpoint.read_chunk(chunk, self._chunk_shapes(chunk))
+            found = self.checkpoint.read_batch(chunk, self._chunk_shapes(chunk))
             if found is None:
                 if self.auto is not None:  # Auto's first chunk sets the budget of the later ones: resume a prefix
                     break
@@ -412,7 +412,7 @@ class Bake:
         notes = {"invalid_found": self.invalid_found - invalid, "relocated": self.relocated - relocated,
                  "non_finite_pixels": self.non_finite_pixels - non_finite, "warnings": self.warnings[warnings:],
                  "auto": self.auto.progress_state(*auto) if self.auto is not None else None}
-        self.checkpoint.write_chunk(chunk, self._chunk_arrays(self.render_chunks[chunk]), notes)
+        self.checkpoint.write_batch(chunk, self._chunk_arrays(self.render_chunks[chunk]), notes)
 
     def _apply_chunk(self, chunk, arrays, notes):
         flat = self.render_chunks[chunk]
@@ -701,22 +701,3 @@ def _world_map_pixels(scene):
 
 def _plain(value):
     return value if isinstance(value, (bool, int, float, str)) else str(value)
-
-
-def _scene_hash(scene):
-    """Identity of the baked scene for matching chunk parts: the saved .blend's bytes when it is
-    unmodified, else a digest of the scene's objects (names, types, transforms, data names)."""
-    digest = hashlib.sha256()
-    digest.update(scene.name.encode("utf-8"))
-    path = bpy.data.filepath
-    if path and not bpy.data.is_dirty and os.path.isfile(path):
-        with open(path, "rb") as handle:
-            for block in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(block)
-        return "blend:" + digest.hexdigest()
-    for obj in sorted(scene.objects, key=lambda item: item.name):
-        digest.update(repr((obj.name, obj.type, getattr(obj.data, "name", None),
-                            [tuple(round(v, 9) for v in row) for row in obj.matrix_world])).encode("utf-8"))
-    digest.update(repr(scene.world.name if scene.world else None).encode("utf-8"))
-    return "scene:" + digest.hexdigest()
-

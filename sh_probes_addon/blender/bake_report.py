@@ -18,7 +18,7 @@ def bake_report(bake, volume):
     settings = bake.settings
     seconds = dict(bake.timer.seconds)
     seconds["total"] = time.perf_counter() - bake.started
-    index, count = settings.chunk
+    index, count = settings.part
     baked = int(sum(len(bake.render_chunks[c]) for c in bake.todo))
     states = volume.probe_state
     noise = bake.noise[np.concatenate([bake.render_chunks[c] for c in bake.todo])] if bake.todo else np.zeros(0)

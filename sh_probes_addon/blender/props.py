@@ -21,8 +21,8 @@ from ..settings import BakeSettings
 
 _DEFAULTS = BakeSettings()
 
-# ``chunk`` splits one bake across several CLI processes; the UI always bakes the whole volume.
-UI_EXCLUDED_SETTINGS = ("chunk",)
+# ``part`` splits one bake across several CLI processes; the UI always bakes the whole volume.
+UI_EXCLUDED_SETTINGS = ("part",)
 UI_MAX_LMAX = 8
 
 
@@ -284,7 +284,7 @@ def store_volume(obj, volume, bake_time=None):
 
     ``bake_time`` in seconds; None takes ``volume.metadata['timings']['total']`` when present.
     """
-    from ..volume import PROBE_INVALID
+    from ..validity import INVALID
 
     props = obj.sh_probes
     props.baked_data = base64.b64encode(volume.to_bytes()).decode("ascii")
@@ -292,7 +292,7 @@ def store_volume(obj, volume, bake_time=None):
         bake_time = volume.metadata.get("timings", {}).get("total", 0.0)
     props.bake_time = float(bake_time)
     props.probe_count = int(np.prod(volume.resolution))
-    props.invalid_probes = int(np.count_nonzero(volume.probe_state == PROBE_INVALID))
+    props.invalid_probes = int(np.count_nonzero(volume.probe_state == INVALID))
     props.mean_noise = float(np.mean(volume.noise)) if volume.noise is not None else 0.0
 
 

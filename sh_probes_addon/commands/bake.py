@@ -5,12 +5,13 @@ object and the file is saved, after its previous bytes were copied to ``SCENE.bl
 own name for a backup). The volume is a probe volume object of the file (``--volume``, or the only one
 there is) or a box given by ``--bounds``. Every BakeSettings knob has a flag; a flag left out keeps
 the volume's own value. Progress goes to stderr; Ctrl-C and SIGTERM cancel the bake, restore the
-scene and leave no output file. Every finished render chunk is kept in the checkpoint folder
+scene and leave no output file. Every finished render batch is kept in the checkpoint folder
 ``VOL.exr.partial/`` until the volume is written, so a bake killed in any way continues with
 ``--resume`` (docs/reliability.md). ``blender -b -c sh_probes bake ...`` runs the same code, and there
 SCENE.blend may be left out to bake the file Blender has open.
 """
 
+import argparse
 import contextlib
 import json
 import os
@@ -31,7 +32,7 @@ CAPTURE_CHOICES = {"auto": None, "tiled": "TILED", "panorama": "PANORAMA"}
 VOLUME_NAME = "sh_probes CLI volume"
 BACKUP_SUFFIX = "1"  # SCENE.blend -> SCENE.blend1, as Blender names the previous version of a file
 
-# Flag destination -> (BakeSettings field, choices mapping or None). --resolution, --chunk and
+# Flag destination -> (BakeSettings field, choices mapping or None). --resolution, --part and
 # --indirect-only need their own handling.
 SETTING_FLAGS = {
     "order": ("lmax", None),
@@ -69,7 +70,7 @@ def add_arguments(parser):
     grid.add_argument("--samples", type=int, metavar="N", help="Cycles samples per capture direction")
     grid.add_argument("--capture-resolution", type=int, metavar="R", help="capture tile side in pixels")
     grid.add_argument("--capture", choices=sorted(CAPTURE_CHOICES), default="auto",
-                      help="capture path: one tiled OSL render per chunk, or one panorama per probe "
+                      help="capture path: one tiled OSL render per batch of probes, or one panorama per probe "
                            "(auto: tiled on CPU and OptiX, panorama on other GPU back ends)")
     grid.add_argument("--seed", type=int, metavar="S", help="Cycles seed of the bake")
 
@@ -95,12 +96,14 @@ def add_arguments(parser):
 
     run_group = parser.add_argument_group("resources and output")
     run_group.add_argument("--memory-budget", type=int, metavar="MB",
-                           help="memory for one render chunk's images; bounds the probes per render, and "
-                                "given here, a bake whose one render chunk is estimated over it is refused "
+                           help="memory for one render batch's images; bounds the probes per render, and "
+                                "given here, a bake whose one render batch is estimated over it is refused "
                                 "before rendering (default: the volume's, 1024 for --bounds)")
     run_group.add_argument("--probes-per-render", type=int, metavar="N",
-                           help="probes per render chunk (0: as many as the memory budget allows)")
-    run_group.add_argument("--chunk", metavar="I/N", help="bake only chunk I of N (merge the parts with 'merge'; default: the whole volume)")
+                           help="probes per render batch (0: as many as the memory budget allows)")
+    run_group.add_argument("--part", metavar="I/N",
+                           help="bake only part I of N (merge the parts with 'merge'; default: the whole volume)")
+    run_group.add_argument("--chunk", dest="part", metavar="I/N", help=argparse.SUPPRESS)  # --part's old name
     run_group.add_argument("--report", metavar="REPORT.json",
                            help="write the bake report (timings, probe counts, noise, settings, capture path)")
     run_group.add_argument("--resume", action="store_true",
@@ -133,14 +136,14 @@ def _name_setting_defaults(parser):
         action.help += f" (default: the volume's; a new one's: {value})"
 
 
-def parse_chunk(text):
+def parse_part(text):
     """'I/N' as (I, N), with 0 <= I < N."""
     try:
-        index, count = (int(part) for part in text.split("/"))
+        index, count = (int(number) for number in text.split("/"))
     except ValueError:
-        raise SHProbesError(f"--chunk must look like I/N (e.g. 0/4), got {text!r}") from None
+        raise SHProbesError(f"--part must look like I/N (e.g. 0/4), got {text!r}") from None
     if count < 1 or not 0 <= index < count:
-        raise SHProbesError(f"--chunk I/N needs 0 <= I < N, got {text!r}")
+        raise SHProbesError(f"--part I/N needs 0 <= I < N, got {text!r}")
     return index, count
 
 
@@ -155,15 +158,15 @@ def _check_writable(path, what):
 
 
 def run(args):
-    if args.save and (args.dask or args.chunk):
-        raise SHProbesError("--save stores a whole bake in the .blend: it does not combine with --chunk or --dask")
+    if args.save and (args.dask or args.part):
+        raise SHProbesError("--save stores a whole bake in the .blend: it does not combine with --part or --dask")
     if args.dask:
         if args.blend is None:
             raise SHProbesError("--dask needs SCENE.blend")
         return distributed.run_from_args(args)
 
     # What can be checked without bpy is checked before its slow import.
-    chunk = parse_chunk(args.chunk) if args.chunk else None
+    part = parse_part(args.part) if args.part else None
     if args.blend is not None and not os.path.isfile(args.blend):
         raise SHProbesError(f"{args.blend}: no such file")
     _check_writable(args.out, "output")
@@ -175,7 +178,7 @@ def run(args):
 
     import sh_probes_addon
     from .. import capture
-    from ..checkpoint import checkpoint_folder
+    from ..checkpoint import BATCH_FILE_PREFIX, checkpoint_folder
     from ..settings import BakeSettings
     from ..blender.bake import bake_volume
 
@@ -197,7 +200,7 @@ def run(args):
     try:
         scene = _scene(bpy, args.scene)
         volume_object = _volume_object(bpy, scene, args, blend)
-        settings = _settings(volume_object, args, chunk, BakeSettings)
+        settings = _settings(volume_object, args, part, BakeSettings)
         too_costly = capture.cost_warning(settings)
         if too_costly and not args.force:
             raise SHProbesError(f"{too_costly}; lower the resolution or samples, or add --force")
@@ -220,8 +223,8 @@ def run(args):
                                  enforce_memory_budget=args.memory_budget is not None)
             _write_outputs(bpy, args, blend, scene, volume_object, settings, result, cancel)
         except SHProbesError:
-            if started and any(name.startswith("chunk_") for name in _listdir(folder)):
-                print(f"sh_probes: the finished render chunks are kept in {folder}: add --resume to continue",
+            if started and any(name.startswith(BATCH_FILE_PREFIX) for name in _listdir(folder)):
+                print(f"sh_probes: the finished render batches are kept in {folder}: add --resume to continue",
                       file=sys.stderr)
             raise
         result.remove_checkpoint()
@@ -375,7 +378,7 @@ def _volume_object(bpy, scene, args, blend):
     return volumes[0]
 
 
-def _settings(volume_object, args, chunk, settings_class):
+def _settings(volume_object, args, part, settings_class):
     """The volume's own settings (defaults for a --bounds box) with the command line's overrides."""
     from ..blender.props import bake_settings_from_object
 
@@ -387,8 +390,8 @@ def _settings(volume_object, args, chunk, settings_class):
             values[field] = choices[value] if choices else value
     if args.resolution is not None:
         values["resolution"] = args.resolution
-    if chunk is not None:
-        values["chunk"] = chunk
+    if part is not None:
+        values["part"] = part
     if args.indirect_only:
         values["include_lamps"] = False
     return settings_class.from_dict(values)

@@ -6,7 +6,7 @@ proportional to (y, z, x); directions in Blender's world frame (Z up).
 
 import numpy as np
 
-from ._validate import band_limit, finite_array, unit_vectors
+from .checks import band_limit, finite_array, unit_vectors
 
 __all__ = ["coeff_count", "index", "degree_order", "evaluate", "rotate_zonal"]
 

@@ -14,7 +14,7 @@ the poles and for any band.
 
 import numpy as np
 
-from ._validate import band_limit, unit_vectors
+from .checks import band_limit, unit_vectors
 from .basis import degree_order, evaluate, index
 
 __all__ = ["evaluate_gradient"]

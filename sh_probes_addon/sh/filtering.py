@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from ._validate import band_limit, finite_array, unit_vectors
+from .checks import band_limit, finite_array, unit_vectors
 from .basis import degree_order, evaluate
 
 __all__ = [

@@ -7,7 +7,7 @@ radiance (or irradiance) afterwards. See docs/conventions.md, "Lights".
 
 import numpy as np
 
-from ._validate import band_limit, finite_array, unit_vectors
+from .checks import band_limit, finite_array, unit_vectors
 from .basis import degree_order, evaluate, rotate_zonal
 from .derivatives import evaluate_gradient
 

@@ -5,7 +5,7 @@ Layouts and solid angles are documented in docs/conventions.md ("Projection").
 
 import numpy as np
 
-from ._validate import band_limit, finite_array, unit_vectors
+from .checks import band_limit, finite_array, unit_vectors
 from .basis import coeff_count, evaluate
 
 __all__ = [

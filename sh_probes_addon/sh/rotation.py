@@ -11,7 +11,7 @@ import functools
 
 import numpy as np
 
-from ._validate import band_limit, finite_array, unit_vectors
+from .checks import band_limit, finite_array, unit_vectors
 
 __all__ = ["rotation_blocks", "rotation_matrix", "rotate", "rotation_between"]
 

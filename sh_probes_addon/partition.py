@@ -1,16 +1,20 @@
-"""Splitting a bake across machines and merging the parts, bpy-free. See docs/farm.md.
+"""Splitting a bake across machines into parts and merging the parts, bpy-free. See docs/farm.md.
+
+Words: a *render batch* is the probes of one Cycles image; a *part* is the share of the bake one
+machine runs (``BakeSettings.part``, ``bake --part I/N``).
 
 Probes are numbered by their flat index in C order of the grid, ``flat = (i * ny + j) * nz + k``,
-the order of ``ProbeVolume.coefficients.reshape(-1, K, 3)``. The grid is cut into *render chunks*
-of ``probes_per_render`` consecutive probes; render chunk ``r`` is one Cycles image, always with the
+the order of ``ProbeVolume.coefficients.reshape(-1, K, 3)``. The grid is cut into render batches
+of ``probes_per_render`` consecutive probes; render batch ``r`` is one Cycles image, always with the
 same probes in the same tiles and the same seed, so a probe's result never depends on how the bake
-is split. Bake chunk ``I`` of ``N`` renders the render chunks ``r`` with ``r % N == I``
-(round-robin): neighbouring render chunks, which tend to cost the same, go to different machines.
+is split. Part ``I`` of ``N`` renders the render batches ``r`` with ``r % N == I`` (round-robin):
+neighbouring render batches, which tend to cost the same, go to different machines.
 
-A *part* is an ordinary ProbeVolume file holding one bake chunk: its probes outside the chunk are
-zero and its metadata carries ``chunk``, ``probes`` and ``scene_hash``. Steps that need neighbouring
-probes (validity dilation) are skipped in a part and run by ``merge`` on the whole grid, through the
-same ``apply_neighbour_steps`` a single-machine bake ends with.
+A part file is an ordinary ProbeVolume file holding one part: its probes outside the part are zero
+and its metadata carries ``part``, ``probes`` and ``scene_hash`` (files of versions before the
+rename say ``chunk`` for ``part``, in the metadata and in the settings; both are read). Steps that
+need neighbouring probes (validity dilation) are skipped in a part and run by ``merge`` on the whole
+grid, through the same ``apply_neighbour_steps`` a single-machine bake ends with.
 """
 
 import numpy as np
@@ -19,14 +23,14 @@ from . import validity
 from .errors import BakeError
 from .gradients import neighbour_limited_gradients
 from .settings import BakeSettings
-from .volume import _resolution
+from .volume import checked_grid_resolution
 
 __all__ = [
     "PARTITION",
-    "render_chunk_count",
-    "render_chunks",
-    "chunk_render_chunks",
-    "chunk_probes",
+    "render_batch_count",
+    "render_batches",
+    "part_render_batches",
+    "part_probes",
     "part_metadata",
     "part_file_name",
     "is_part",
@@ -40,8 +44,10 @@ PARTITION = "round-robin-v1"
 # The arrays that hold one value (or block) per probe.
 _PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state", "noise", "lamp_visibility")
 
-# Metadata keys that describe a part rather than the bake; a merged volume drops them.
-_PART_KEYS = ("chunk", "probes")
+# Metadata keys that describe a part rather than the bake; a merged volume drops them. "chunk" is
+# the name older versions gave "part".
+_PART_KEY, _LEGACY_PART_KEY = "part", "chunk"
+_PART_KEYS = (_PART_KEY, _LEGACY_PART_KEY, "probes")
 
 
 def _positive_int(name, value):
@@ -50,72 +56,87 @@ def _positive_int(name, value):
     return int(value)
 
 
-def _chunk(index, count):
+def _checked_part(index, count):
     count = _positive_int("count", count)
     if isinstance(index, bool) or int(index) != index or not 0 <= index < count:
         raise ValueError(f"index must be an integer in [0, {count}), got {index!r}")
     return int(index), count
 
 
-def render_chunk_count(resolution, probes_per_render):
-    """Number of render chunks of the grid: ceil(nx * ny * nz / probes_per_render)."""
-    nx, ny, nz = _resolution(resolution)
+def render_batch_count(resolution, probes_per_render):
+    """Number of render batches of the grid: ceil(nx * ny * nz / probes_per_render)."""
+    nx, ny, nz = checked_grid_resolution(resolution)
     return -(-(nx * ny * nz) // _positive_int("probes_per_render", probes_per_render))
 
 
-def render_chunks(resolution, probes_per_render):
-    """The fixed render chunks of a grid: a list of int64 arrays of flat probe indices.
+def render_batches(resolution, probes_per_render):
+    """The fixed render batches of a grid: a list of int64 arrays of flat probe indices.
 
     resolution (nx, ny, nz); probes_per_render >= 1, the already resolved size (never derived from
-    the chunk count or the machine). Chunk r holds probes [r * P, min((r + 1) * P, nx * ny * nz)).
+    the part count or the machine). Batch r holds probes [r * P, min((r + 1) * P, nx * ny * nz)).
     """
-    nx, ny, nz = _resolution(resolution)
+    nx, ny, nz = checked_grid_resolution(resolution)
     size = _positive_int("probes_per_render", probes_per_render)
     total = nx * ny * nz
     return [np.arange(start, min(start + size, total), dtype=np.int64) for start in range(0, total, size)]
 
 
-def chunk_render_chunks(resolution, probes_per_render, index, count):
-    """Render-chunk numbers that bake chunk ``index`` of ``count`` renders, ascending (may be empty)."""
-    index, count = _chunk(index, count)
-    return list(range(index, render_chunk_count(resolution, probes_per_render), count))
+def part_render_batches(resolution, probes_per_render, index, count):
+    """Render-batch numbers that part ``index`` of ``count`` renders, ascending (may be empty)."""
+    index, count = _checked_part(index, count)
+    return list(range(index, render_batch_count(resolution, probes_per_render), count))
 
 
-def chunk_probes(resolution, probes_per_render, index, count):
-    """Flat probe indices (int64, ascending) that bake chunk ``index`` of ``count`` covers: those of its
-    render chunks, i.e. the probes p with (p // probes_per_render) % count == index."""
-    nx, ny, nz = _resolution(resolution)
+def part_probes(resolution, probes_per_render, index, count):
+    """Flat probe indices (int64, ascending) that part ``index`` of ``count`` covers: those of its
+    render batches, i.e. the probes p with (p // probes_per_render) % count == index."""
+    nx, ny, nz = checked_grid_resolution(resolution)
     total = nx * ny * nz
     size = _positive_int("probes_per_render", probes_per_render)
-    starts = size * np.asarray(chunk_render_chunks(resolution, size, index, count), dtype=np.int64)
-    # Built from the chunk's own render chunks, so the cost is its size, not the grid's.
+    starts = size * np.asarray(part_render_batches(resolution, size, index, count), dtype=np.int64)
+    # Built from the part's own render batches, so the cost is its size, not the grid's.
     probes = (starts[:, None] + np.arange(min(size, total), dtype=np.int64)).ravel()
     return probes[probes < total]
 
 
 def part_metadata(resolution, probes_per_render, index, count):
-    """The ``chunk`` and ``probes`` metadata entries of part ``index`` of ``count``, to add to a part file."""
-    index, count = _chunk(index, count)
+    """The ``part`` and ``probes`` metadata entries of part ``index`` of ``count``, to add to a part file."""
+    index, count = _checked_part(index, count)
     return {
-        "chunk": {"index": index, "count": count},
+        _PART_KEY: {"index": index, "count": count},
         "probes": {
             "partition": PARTITION,
             "probes_per_render": _positive_int("probes_per_render", probes_per_render),
-            "render_chunks": render_chunk_count(resolution, probes_per_render),
-            "count": int(chunk_probes(resolution, probes_per_render, index, count).size),
+            "render_batches": render_batch_count(resolution, probes_per_render),
+            "count": int(part_probes(resolution, probes_per_render, index, count).size),
         },
     }
 
 
 def part_file_name(index, count):
-    """The file name every farm integration gives part ``index`` of ``count``: chunk_0001_of_0008.exr."""
-    index, count = _chunk(index, count)
+    """The file name every farm integration gives part ``index`` of ``count``: chunk_0001_of_0008.exr
+    (the historical name, kept so farm scripts that look for it go on working)."""
+    index, count = _checked_part(index, count)
     return f"chunk_{index:04d}_of_{count:04d}.exr"
 
 
 def is_part(volume):
-    """True when ``volume`` holds one chunk of a split bake rather than a finished volume."""
-    return "chunk" in volume.metadata
+    """True when ``volume`` holds one part of a split bake rather than a finished volume."""
+    return _PART_KEY in volume.metadata or _LEGACY_PART_KEY in volume.metadata
+
+
+def _part_entry(mapping):
+    """The ``part`` entry of a part's metadata or settings, or the ``chunk`` entry older versions wrote."""
+    return mapping[_PART_KEY] if _PART_KEY in mapping else mapping.get(_LEGACY_PART_KEY)
+
+
+def _probes_entry(metadata):
+    """The ``probes`` entry of a part's metadata, with the ``render_chunks`` count of older versions
+    read as ``render_batches``."""
+    probes = metadata.get("probes")
+    if isinstance(probes, dict) and "render_chunks" in probes and "render_batches" not in probes:
+        probes = {("render_batches" if key == "render_chunks" else key): value for key, value in probes.items()}
+    return probes
 
 
 def _probe_rows(field, array, total):
@@ -151,24 +172,24 @@ def apply_neighbour_steps(volume):
     return volume.replace(coefficients=coefficients, gradients=gradients, probe_state=probe_state)
 
 
-def _part_chunk(volume, name):
+def _part_of(volume, name):
     """(index, count, probes_per_render) of a part; BakeError when ``volume`` is not a readable part."""
     if "merged_from" in volume.metadata:
-        raise BakeError(f"{name} is already a merged volume; merge only the chunk parts of one bake")
+        raise BakeError(f"{name} is already a merged volume; merge only the parts of one bake")
     if not is_part(volume):
-        raise BakeError(f"{name} is a finished volume, not a chunk part; merge only the chunk parts of one bake")
+        raise BakeError(f"{name} is a finished volume, not a part; merge only the parts of one bake")
     if not volume.metadata.get("scene_hash"):
         raise BakeError(f"{name} has no scene hash, so it cannot be matched to a bake")
-    chunk, probes = volume.metadata["chunk"], volume.metadata.get("probes")
-    if not isinstance(chunk, dict) or not isinstance(probes, dict):
-        raise BakeError(f"{name} has unreadable chunk metadata")
+    part, probes = _part_entry(volume.metadata), _probes_entry(volume.metadata)
+    if not isinstance(part, dict) or not isinstance(probes, dict):
+        raise BakeError(f"{name} has unreadable part metadata")
     if probes.get("partition") != PARTITION:
         raise BakeError(f"{name} was split by partition {probes.get('partition')!r}; this version merges {PARTITION!r}")
     try:
-        index, count = _chunk(chunk.get("index"), chunk.get("count"))
+        index, count = _checked_part(part.get("index"), part.get("count"))
         size = _positive_int("probes_per_render", probes.get("probes_per_render"))
     except (TypeError, ValueError) as error:
-        raise BakeError(f"{name} has unreadable chunk metadata: {error}") from None
+        raise BakeError(f"{name} has unreadable part metadata: {error}") from None
     return index, count, size
 
 
@@ -180,7 +201,7 @@ def _bake_difference(volume, reference):
             "Blender version": v.metadata.get("blender_version"),
             "grid resolution": tuple(v.resolution),
             "SH order": v.lmax,
-            "chunk count": v.metadata["chunk"]["count"],
+            "part count": _part_entry(v.metadata)["count"],
             "probes per render": v.metadata["probes"]["probes_per_render"],
             "gradients stored": v.gradients is not None,
         }
@@ -189,7 +210,7 @@ def _bake_difference(volume, reference):
     for label, value in ours.items():
         if value != theirs[label]:
             return f"{label} {value!r} differs from {theirs[label]!r}"
-    for key in sorted((set(volume.settings) | set(reference.settings)) - {"chunk"}):
+    for key in sorted((set(volume.settings) | set(reference.settings)) - {_PART_KEY, _LEGACY_PART_KEY}):
         if volume.settings.get(key) != reference.settings.get(key):
             return f"setting {key} {volume.settings.get(key)!r} differs from {reference.settings.get(key)!r}"
     if [lamp.to_dict() for lamp in volume.lamps] != [lamp.to_dict() for lamp in reference.lamps]:
@@ -204,12 +225,12 @@ def merge(parts, names=None):
     """Merge the parts of one split bake into the finished ProbeVolume.
 
     parts: list of ProbeVolume parts (any order); names: their file names, for messages (defaults to
-    "part 1", "part 2", ...). Refuses with BakeError, naming the files and chunks, when a volume is not
+    "part 1", "part 2", ...). Refuses with BakeError, naming the files and parts, when a volume is not
     a part or is already merged, when the parts come from different bakes (scene hash, Blender version,
-    grid, world_from_grid, SH order, chunk count, settings other than the chunk, lamps), or when a chunk
-    is missing or given twice. Each part contributes only the probes of its own chunk. The merged volume
-    then gets ``apply_neighbour_steps``; its settings have chunk (0, 1) and its metadata ``merged_from``
-    instead of ``chunk`` and ``probes``. The result depends only on the set of parts: merging the same
+    grid, world_from_grid, SH order, part count, settings other than the part, lamps), or when a part
+    is missing or given twice. Each part contributes only the probes of its own part. The merged volume
+    then gets ``apply_neighbour_steps``; its settings have part (0, 1) and its metadata ``merged_from``
+    instead of ``part`` and ``probes``. The result depends only on the set of parts: merging the same
     parts again, in any order, gives the same volume.
     """
     parts = list(parts)
@@ -219,32 +240,32 @@ def merge(parts, names=None):
     if not parts:
         raise BakeError("no parts to merge")
 
-    chunk_of = [_part_chunk(part, name) for part, name in zip(parts, names)]
+    part_of = [_part_of(part, name) for part, name in zip(parts, names)]
     for part, name in zip(parts[1:], names[1:]):
         difference = _bake_difference(part, parts[0])
         if difference:
             raise BakeError(f"{name} is not from the same bake as {names[0]}: {difference}")
-    for part, name, (index, count, size) in zip(parts, names, chunk_of):
+    for part, name, (index, count, size) in zip(parts, names, part_of):
         expected = part_metadata(part.resolution, size, index, count)["probes"]
-        if part.metadata["probes"] != expected:
-            raise BakeError(f"{name} describes its probes as {part.metadata['probes']}, "
-                            f"but chunk {index}/{count} of this grid is {expected}")
+        if _probes_entry(part.metadata) != expected:
+            raise BakeError(f"{name} describes its probes as {_probes_entry(part.metadata)}, "
+                            f"but part {index}/{count} of this grid is {expected}")
 
-    count = chunk_of[0][1]
+    count = part_of[0][1]
     by_index = {}
-    for (index, _, _), name in zip(chunk_of, names):
+    for (index, _, _), name in zip(part_of, names):
         if index in by_index:
-            raise BakeError(f"chunk {index}/{count} is given twice: {by_index[index]} and {name}")
+            raise BakeError(f"part {index}/{count} is given twice: {by_index[index]} and {name}")
         by_index[index] = name
     missing = [index for index in range(count) if index not in by_index]
     if missing:
         listed = ", ".join(f"{index}/{count}" for index in missing)
-        raise BakeError(f"missing chunk{'s' if len(missing) > 1 else ''} {listed}: {len(parts)} of {count} parts given")
+        raise BakeError(f"missing part{'s' if len(missing) > 1 else ''} {listed}: {len(parts)} of {count} parts given")
 
-    ordered = sorted(zip(chunk_of, parts), key=lambda item: item[0][0])
+    ordered = sorted(zip(part_of, parts), key=lambda item: item[0][0])
     first = ordered[0][1]
     total = int(np.prod(first.resolution))
-    covered = [chunk_probes(part.resolution, size, index, count) for (index, count, size), part in ordered]
+    covered = [part_probes(part.resolution, size, index, count) for (index, count, size), part in ordered]
     fields = {}
     for field in _PROBE_FIELDS:
         if getattr(first, field) is None:
@@ -255,9 +276,10 @@ def merge(parts, names=None):
             rows[probes] = _probe_rows(field, getattr(part, field), total)[probes]
         fields[field] = _from_probe_rows(field, rows, getattr(first, field).shape)
 
-    settings = dict(first.settings, chunk=[0, 1])
+    settings = {key: value for key, value in first.settings.items() if key != _LEGACY_PART_KEY}
+    settings[_PART_KEY] = [0, 1]
     metadata = {key: value for key, value in first.metadata.items() if key not in _PART_KEYS}
-    metadata["merged_from"] = {"chunk_count": count, "partition": PARTITION, "probes_per_render": chunk_of[0][2]}
+    metadata["merged_from"] = {"part_count": count, "partition": PARTITION, "probes_per_render": part_of[0][2]}
     merged = first.replace(settings=settings, metadata=metadata, **fields)
     return apply_neighbour_steps(merged)
 
