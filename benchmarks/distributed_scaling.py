@@ -1,20 +1,20 @@
 """Distributed bake on this machine: one Dask worker against two, the merge cost and memory per worker.
 
-Run: nice .venv/bin/python benchmarks/distributed_scaling.py [--resolution 4 4 2 --samples 64 --chunks 4]
+Run: nice .venv/bin/python benchmarks/distributed_scaling.py [--resolution 4 4 2 --samples 64 --parts 4]
 Needs requirements-distributed.txt (Linux or macOS). A LocalCluster of spawned worker processes on 127.0.0.1 bakes the
 same scene (a furnace world and two emissive boxes) that a plain single-process ``bake`` bakes first;
 every distributed result is checked bit for bit against it. Prints one markdown table:
-- wall: the whole ``bake_distributed`` call (connect, chunk processes, merge), cluster start excluded
+- wall: the whole ``bake_distributed`` call (connect, part processes, merge), cluster start excluded
   (a farm's cluster is already running);
 - merge: loading the parts, merging, dilating and writing the volume, on the client;
 - bake CPU: user + system CPU seconds of the bake processes, which other load on the machine barely
-  changes; its excess over the single bake, per chunk, is what one more chunk costs (a Blender start
+  changes; its excess over the single bake, per part, is what one more part costs (a Blender start
   and a scene sync);
-- bake RSS: the peak resident size of the chunk bake processes a worker ran (each is its own bpy
+- bake RSS: the peak resident size of the part bake processes a worker ran (each is its own bpy
   process); worker RSS: the Dask worker process itself, after the bake.
-Each row runs the same chunk count on 1 and on 2 workers, and chunks = workers, where only one
+Each row runs the same part count on 1 and on 2 workers, and parts = workers, where only one
 process start per worker is paid. Cycles already renders on every core, so on one machine this
-measures the overhead of chunks and Dask rather than a gain; see docs/farm.md for measured tables.
+measures the overhead of parts and Dask rather than a gain; see docs/farm.md for measured tables.
 """
 
 import argparse
@@ -29,7 +29,7 @@ import tempfile
 import time
 
 import common  # noqa: E402  (puts the repository on sys.path)
-from sh_probes_addon import partition, distributed  # noqa: E402
+from sh_probes_addon import distributed, partition  # noqa: E402
 from sh_probes_addon.volume import ProbeVolume  # noqa: E402
 
 SCENE_SCRIPT = """
@@ -80,12 +80,12 @@ def _worker_rss_mib(cluster):
         return client.run(lambda: psutil.Process().memory_info().rss / 2**20)
 
 
-def _distributed_run(cluster, blend, bake_args, chunk_count, directory):
-    out = os.path.join(directory, f"dask_{len(cluster.workers)}w_{chunk_count}c.exr")
-    report = distributed.bake_distributed(blend, out, bake_args, cluster.scheduler_address, chunk_count)
+def _distributed_run(cluster, blend, bake_args, part_count, directory):
+    out = os.path.join(directory, f"dask_{len(cluster.workers)}w_{part_count}c.exr")
+    report = distributed.bake_distributed(blend, out, bake_args, cluster.scheduler_address, part_count)
     bake_rss = {}
-    for chunk in report["parts"]:
-        bake_rss[chunk["worker"]] = max(bake_rss.get(chunk["worker"], 0.0), chunk["peak_rss_mib"] or 0.0)
+    for part in report["parts"]:
+        bake_rss[part["worker"]] = max(bake_rss.get(part["worker"], 0.0), part["peak_rss_mib"] or 0.0)
     return ProbeVolume.load(out), report, bake_rss
 
 
@@ -99,7 +99,7 @@ def main():
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--capture-resolution", type=int, default=8)
     parser.add_argument("--probes-per-render", type=int, default=4)
-    parser.add_argument("--chunks", type=int, default=4, help="chunk count of the fixed-chunk rows")
+    parser.add_argument("--parts", type=int, default=4, help="part count of the fixed-part-count rows")
     options = parser.parse_args()
 
     import dask
@@ -121,7 +121,7 @@ def main():
     with open(report_path, encoding="utf-8") as stream:
         single_rss = json.load(stream)["memory"]["peak_rss_mb"]
     probes = options.resolution[0] * options.resolution[1] * options.resolution[2]
-    render_chunks = partition.render_batch_count(options.resolution, options.probes_per_render)
+    render_batches = partition.render_batch_count(options.resolution, options.probes_per_render)
 
     rows = [("single process, no Dask", 1, 1, single_seconds, single_cpu, None, single_rss, None, True)]
     cluster_start = {}
@@ -132,18 +132,18 @@ def main():
                                    dashboard_address=None, silence_logs=logging.ERROR)
         cluster_start[workers] = time.perf_counter() - started
         try:
-            for chunk_count in sorted({workers, options.chunks}):
-                volume, report, bake_rss = _distributed_run(cluster, blend, bake_args, chunk_count, directory)
+            for part_count in sorted({workers, options.parts}):
+                volume, report, bake_rss = _distributed_run(cluster, blend, bake_args, part_count, directory)
                 identical = volume.allclose(single, rtol=0.0, atol=0.0, ignore=("metadata",))
                 worker_rss = _worker_rss_mib(cluster)
-                rows.append(("Dask LocalCluster", workers, chunk_count, report["timings"]["total"],
+                rows.append(("Dask LocalCluster", workers, part_count, report["timings"]["total"],
                              sum(part["cpu_seconds"] for part in report["parts"]), report["timings"]["merge"],
                              max(bake_rss.values()), max(worker_rss.values()), identical))
         finally:
             cluster.close()
 
     print(f"{probes} probes ({' x '.join(map(str, options.resolution))}), L2, {options.samples} samples, "
-          f"{options.capture_resolution} px tiles, {render_chunks} render chunks of {options.probes_per_render}; "
+          f"{options.capture_resolution} px tiles, {render_batches} render batches of {options.probes_per_render}; "
           f"{os.cpu_count()} CPU cores; cluster start (not in wall): "
           + ", ".join(f"{seconds:.1f} s for {workers}" for workers, seconds in cluster_start.items()))
     if load_before is not None:
@@ -151,12 +151,12 @@ def main():
               "other processes shared these cores")
     print()
     print(common.markdown_table(
-        ["run", "workers", "chunks", "wall (s)", "speed-up", "bake CPU (s)", "CPU overhead / chunk (s)", "merge (s)",
+        ["run", "workers", "parts", "wall (s)", "speed-up", "bake CPU (s)", "CPU overhead / part (s)", "merge (s)",
          "bake RSS / worker (MiB)", "worker RSS (MiB)", "bit-identical"],
-        [(name, workers, chunk_count, f"{wall:.2f}", f"{single_seconds / wall:.2f}", f"{cpu:.2f}",
-          f"{(cpu - single_cpu) / chunk_count:.2f}", _cell(merge, 3), _cell(bake_rss, 0), _cell(worker_rss, 0),
+        [(name, workers, part_count, f"{wall:.2f}", f"{single_seconds / wall:.2f}", f"{cpu:.2f}",
+          f"{(cpu - single_cpu) / part_count:.2f}", _cell(merge, 3), _cell(bake_rss, 0), _cell(worker_rss, 0),
           "yes" if identical else "NO")
-         for name, workers, chunk_count, wall, cpu, merge, bake_rss, worker_rss, identical in rows]))
+         for name, workers, part_count, wall, cpu, merge, bake_rss, worker_rss, identical in rows]))
     shutil.rmtree(directory)
     if not all(row[-1] for row in rows):
         sys.exit("a distributed bake differs from the single-process bake")

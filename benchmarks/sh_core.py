@@ -53,7 +53,7 @@ def main():
     print("lmax   K  evaluate Mdir/s  project ms  Mpix/s  ns/(pix*K)  basis GB/s  of copy  product ms  Python share")
     for lmax in BANDS:
         count = sh.coeff_count(lmax)
-        chunk = min(projection._CHUNK_SAMPLES, projection._CHUNK_BYTES // (8 * count))
+        chunk = projection.samples_per_block(lmax)
         chunks = -(-pixels // chunk)
         evaluate_s = median_seconds(lambda: sh.evaluate(directions, lmax), 7)
         project_s = median_seconds(lambda: sh.project_equirect(image, lmax), 7)

@@ -1,6 +1,6 @@
-"""Capture maths, bpy-free: the equal-area tile mapping, image layout, render-chunk size and seeds,
+"""Capture maths, bpy-free: the equal-area tile mapping, image layout, render-batch size and seeds,
 projection, the per-probe noise estimate and the geometry pass's decoding. docs/capture.md explains
-every choice here; chunks.py owns the partition of render chunks between machines.
+every choice here; partition.py owns the render batches and their split into parts between machines.
 
 A probe's capture is a tile of R x R pixels, rows top to bottom. Pixel (row a, column b) covers
 u in [2b/R - 1, 2(b+1)/R - 1] (rightwards) and v in [1 - 2(a+1)/R, 1 - 2a/R] (upwards) of the square
@@ -9,7 +9,7 @@ centre, -Z at its four corners, the equator on the diamond |u| + |v| = 1. Every 
 exactly 4 pi / R^2 steradians, so a pixel's value (Cycles averages uniform positions inside the pixel
 with a one-pixel box filter) is the mean radiance over its solid angle.
 
-A render chunk's image holds ``COPIES`` tiles per probe: copy c of probe t is tile c * n + t, tiles
+A render batch's image holds ``COPIES`` tiles per probe: copy c of probe t is tile c * n + t, tiles
 laid out row-major on a near-square grid. The copies see the same directions with independent
 samples; their mean is the radiance and their difference the noise estimate.
 """
@@ -46,7 +46,7 @@ __all__ = [
     "COST_LIMIT_MB",
     "bake_cost",
     "cost_warning",
-    "chunk_seed",
+    "render_seed",
     "grid_indices",
     "grid_positions",
     "smallest_cell_size",
@@ -236,11 +236,11 @@ def project(radiance, basis):
     return np.einsum("pk,npc->nkc", basis, radiance, optimize=True)
 
 
-# Render chunks -----------------------------------------------------------------------------------
+# Render batches ----------------------------------------------------------------------------------
 
 
 def probes_per_render(capture_resolution, probes_per_render=0, memory_budget_mb=1024):
-    """Probes in one render chunk: ``probes_per_render`` when > 0, else as many as the memory budget
+    """Probes in one render batch: ``probes_per_render`` when > 0, else as many as the memory budget
     allows at BYTES_PER_CAPTURE_PIXEL per pixel (COPIES tiles of R^2 pixels each), capped at
     MAX_PROBES_PER_RENDER. Depends on nothing else, so every machine cuts a bake the same way."""
     if probes_per_render > 0:
@@ -256,7 +256,7 @@ COST_LIMIT_MB = 8192
 
 
 def bake_cost(resolution, capture_resolution, samples, finite_difference, per_render):
-    """Rough cost of a bake: {'probes', 'rays' (camera rays rendered), 'peak_mb' (one chunk's images)}.
+    """Rough cost of a bake: {'probes', 'rays' (camera rays rendered), 'peak_mb' (one batch's images)}.
 
     Rays count the radiance capture (samples rounded up to COPIES), the geometry pass and, for
     finite-difference gradients, the six shifted captures. A 64-sample probe at 16 px is ~16k rays."""
@@ -279,9 +279,10 @@ def cost_warning(settings):
             f"for {cost['probes']} probes")
 
 
-def chunk_seed(seed, chunk_index):
-    """Cycles seed of a render chunk, from the bake seed and the chunk's index only (never the part)."""
-    return (int(seed) + 1_000_003 * int(chunk_index)) % 2**31
+def render_seed(seed, number):
+    """Cycles seed of render ``number``, from the bake seed and that number only (never the part): a
+    render batch's index, or a number derived from it for the renders a batch adds."""
+    return (int(seed) + 1_000_003 * int(number)) % 2**31
 
 
 # Grid geometry -----------------------------------------------------------------------------------

@@ -163,7 +163,7 @@ def limit_gradients(coefficients, gradients, world_from_grid, usable=None, bound
 
 
 def neighbour_limited_gradients(coefficients, gradients, world_from_grid, probe_state):
-    """The bake's neighbour step for gradients, on a complete grid after dilation (chunks.apply_neighbour_steps).
+    """The bake's neighbour step for gradients, on a complete grid after dilation (partition.apply_neighbour_steps).
 
     Only a VALID probe's gradient was measured where the volume uses it: a RELOCATED probe was captured
     elsewhere, just off the surface it was moved out of (where the gradient is largest), and a DILATED or

@@ -42,8 +42,8 @@ _ROUND_VERTICES_EXACT = 1024
 # AUTO stores at most this many lamps on the fly (the strongest); each adds 4.4% to a Cycles frame that
 # shows the preview everywhere (benchmarks/lamp_storage.py, docs/lamps.md).
 AUTO_ON_THE_FLY_LIMIT = 8
-# Points per batch in the area model, whose per-edge Jacobians take N x M x 9 floats.
-_AREA_CHUNK = 2048
+# Points the area model takes at a time, as its per-edge Jacobians take N x M x 9 floats.
+_AREA_POINTS_AT_ONCE = 2048
 
 
 def default_mode(kind):
@@ -328,7 +328,7 @@ class Lamp:
 
     def _area_unit_sh(self, points, lmax, gradient):
         """The lamp's polygon as the uniform cap with its solid angle and vector irradiance (bands 0, 1 exact),
-        in chunks of points so the per-edge Jacobians stay small."""
+        in batches of points so the per-edge Jacobians stay small."""
         count = len(points)
         coefficients = np.zeros((count, sh.coeff_count(lmax)))
         grad = np.zeros((count, 3, coefficients.shape[1])) if gradient else None
@@ -336,8 +336,8 @@ class Lamp:
             return coefficients, grad
         polygon = self.emitter_polygon()
         lit = np.flatnonzero(self._area_lit(points))
-        for start in range(0, len(lit), _AREA_CHUNK):
-            rows = lit[start:start + _AREA_CHUNK]
+        for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
+            rows = lit[start:start + _AREA_POINTS_AT_ONCE]
             cap, cap_gradient = _polygon_cap_sh(polygon, points[rows], lmax, gradient)
             coefficients[rows] = cap
             if gradient:
@@ -438,8 +438,8 @@ class Lamp:
             return out
         polygon = self.emitter_polygon()
         lit = np.flatnonzero(self._area_lit(points))
-        for start in range(0, len(lit), _AREA_CHUNK):
-            rows = lit[start:start + _AREA_CHUNK]
+        for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
+            rows = lit[start:start + _AREA_POINTS_AT_ONCE]
             vector, _ = _vector_irradiance(polygon, points[rows], jacobian=False)
             length = np.linalg.norm(vector, axis=-1)
             axis = vector / np.maximum(length, 1e-300)[:, None]

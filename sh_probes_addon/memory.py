@@ -4,10 +4,10 @@ The peak is the process's resident memory when the bake starts (Blender, the ope
 plus what the bake adds: Cycles' render session and scene (kernels, OSL, geometry and BVH, and the
 world's importance map, which for a world that is not constant is the largest part), the
 whole volume's arrays (held through the bake, copied a few times by dilation, the gradient limiter and
-the EXR write), and one render chunk's working set (the Cycles buffers, Blender's render result, the
+the EXR write), and one render batch's working set (the Cycles buffers, Blender's render result, the
 EXR written and read back, the float64 tiles, projection and gradient temporaries: a fixed cost per
-capture pixel, ``capture.BYTES_PER_CAPTURE_PIXEL``, and the shadow rays of the lamps). Render chunks
-run one after another, so one chunk counts. benchmarks/bake_memory.py measures the estimate against
+capture pixel, ``capture.BYTES_PER_CAPTURE_PIXEL``, and the shadow rays of the lamps). Render batches
+run one after another, so one batch counts. benchmarks/bake_memory.py measures the estimate against
 the measured peak; docs/reliability.md has the numbers.
 """
 
@@ -32,31 +32,32 @@ BYTES_PER_SHADOW_RAY = 64  # origins, directions and hits of one shadow ray, flo
 
 
 class MemoryEstimate:
-    """A bake's estimated peak memory: ``parts`` {label: MB} adding up to ``peak_mb``, and ``chunk_mb``,
-    one render chunk's working set (what the memory budget bounds)."""
+    """A bake's estimated peak memory: ``components`` {label: MB} adding up to ``peak_mb``, and
+    ``batch_mb``, one render batch's working set (what the memory budget bounds). ``to_dict`` keeps the
+    report's key names (``render_chunk_mb``, ``parts_mb``: docs/capture.md)."""
 
-    def __init__(self, parts, chunk_mb, probes_per_render):
-        self.parts = dict(parts)
-        self.chunk_mb = float(chunk_mb)
+    def __init__(self, components, batch_mb, probes_per_render):
+        self.components = dict(components)
+        self.batch_mb = float(batch_mb)
         self.probes_per_render = int(probes_per_render)
-        self.peak_mb = float(sum(self.parts.values()))
+        self.peak_mb = float(sum(self.components.values()))
 
     def describe(self):
         """One line: 'estimated peak memory 612 MB (process at start 250 MB, ...)'."""
-        parts = ", ".join(f"{label} {value:.0f} MB" for label, value in self.parts.items())
-        return f"estimated peak memory {self.peak_mb:.0f} MB ({parts})"
+        components = ", ".join(f"{label} {value:.0f} MB" for label, value in self.components.items())
+        return f"estimated peak memory {self.peak_mb:.0f} MB ({components})"
 
     def budget_refusal(self, budget_mb):
-        """The sentence refusing a bake whose one render chunk cannot fit ``budget_mb``, else None."""
-        if self.chunk_mb <= budget_mb:
+        """The sentence refusing a bake whose one render batch cannot fit ``budget_mb``, else None."""
+        if self.batch_mb <= budget_mb:
             return None
-        return (f"one render chunk of {self.probes_per_render} probe(s) needs about {self.chunk_mb:.0f} MB, over the "
+        return (f"one render batch of {self.probes_per_render} probe(s) needs about {self.batch_mb:.0f} MB, over the "
                 f"memory budget of {budget_mb} MB; lower the capture resolution or the probes per render, "
                 "or raise the budget")
 
     def to_dict(self):
-        return {"peak_mb": round(self.peak_mb, 1), "render_chunk_mb": round(self.chunk_mb, 1),
-                "parts_mb": {label: round(value, 1) for label, value in self.parts.items()}}
+        return {"peak_mb": round(self.peak_mb, 1), "render_chunk_mb": round(self.batch_mb, 1),
+                "parts_mb": {label: round(value, 1) for label, value in self.components.items()}}
 
 
 def world_map_pixels(sampling_method, resolution, varies):
@@ -71,23 +72,23 @@ def world_map_pixels(sampling_method, resolution, varies):
 def estimate_bake_memory(resident_at_start_mb, triangles, world_pixels, probes, coefficient_count, has_gradients,
                          lamp_count, on_the_fly_lamps, shadow_rays, probes_per_render, pixels_per_probe):
     """The MemoryEstimate of a bake of ``probes`` probes (``coefficient_count`` SH coefficients each,
-    gradients when ``has_gradients``), ``probes_per_render`` per render chunk of ``pixels_per_probe``
+    gradients when ``has_gradients``), ``probes_per_render`` per render batch of ``pixels_per_probe``
     capture pixels per copy, in a scene of ``triangles`` triangles, a world importance map of
     ``world_pixels`` (``world_map_pixels``) and ``lamp_count`` lamps (``on_the_fly_lamps`` of them
     stored with their visibility, ``shadow_rays`` each), in a process holding ``resident_at_start_mb``
     when the bake starts."""
     per_probe = 4 * (3 * coefficient_count * (4 if has_gradients else 1) + 3 + on_the_fly_lamps)
     per_render = min(int(probes), int(probes_per_render))
-    chunk = per_render * (capture.COPIES * pixels_per_probe * capture.BYTES_PER_CAPTURE_PIXEL
+    batch = per_render * (capture.COPIES * pixels_per_probe * capture.BYTES_PER_CAPTURE_PIXEL
                           + lamp_count * shadow_rays * BYTES_PER_SHADOW_RAY) / MB
-    parts = {
+    components = {
         "process at start": float(resident_at_start_mb),
         "Cycles session and scene": CYCLES_SESSION_MB + (triangles * BYTES_PER_TRIANGLE
                                                          + world_pixels * BYTES_PER_WORLD_MAP_PIXEL) / MB,
         "volume": VOLUME_COPIES * probes * per_probe / MB,
-        "one render chunk": chunk,
+        "one render batch": batch,
     }
-    return MemoryEstimate(parts, chunk, per_render)
+    return MemoryEstimate(components, batch, per_render)
 
 
 def resident_mb():

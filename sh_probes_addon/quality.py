@@ -285,9 +285,9 @@ def samples_for_noise(noise, samples, target, max_samples):
 
 
 def sample_to_target(render, first, samples, solid_angles, target, max_samples):
-    """Adaptive sampling of one render chunk to a noise target.
+    """Adaptive sampling of one render batch to a noise target.
 
-    ``render(samples, number)`` renders the chunk again with independent samples (pass ``number``)
+    ``render(samples, number)`` renders the batch again with independent samples (pass ``number``)
     and returns (mean, copy_a, copy_b), each (n, P, 3); ``first`` is that triple at ``samples``.
     The worst probe's noise (``capture.noise_estimate``) sets the extra samples; passes combine
     weighted by their sample counts, copy by copy, so the copies stay independent.
@@ -473,7 +473,7 @@ def repair_non_finite(copies):
 
     A pixel that is finite in another copy takes that copy's value (an independent estimate of the
     same pixel); one non-finite in every copy takes the mean of the probe's finite pixels. Returns
-    (repaired copies, count of non-finite values, flat probe numbers (in the chunk) rejected because
+    (repaired copies, count of non-finite values, flat probe numbers (in the batch) rejected because
     more than REJECT_NON_FINITE_FRACTION of their pixels were non-finite in every copy).
     """
     copies = np.asarray(copies, dtype=np.float64)
@@ -543,7 +543,7 @@ class AutoPlan:
         self.distant = None  # set by the bake: the world's SH when the volume sees only distant light
         self.samples_used = []  # (capture resolution, samples per copy), one entry per render
         self.resolution_error = np.zeros(int(np.prod(settings.resolution)))  # per probe, at its final capture
-        self.captures = []  # per render chunk: what choose_capture decided, with its numbers
+        self.captures = []  # per render batch: what choose_capture decided, with its numbers
         self.report = {"tolerance": settings.tolerance, "modelled": [], "skipped": []}
 
     def _set_budget(self, truncation, noise, resolution):
@@ -565,7 +565,7 @@ class AutoPlan:
         return captured
 
     def choose_capture(self, flat, first, height, width, basis, solid_angles, valid, samples):
-        """After a render chunk's first pass (``samples`` per copy, layout H x W, ``basis``): the
+        """After a render batch's first pass (``samples`` per copy, layout H x W, ``basis``): the
         probes to capture again, the resolution and the samples per copy to capture them with.
 
         ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. When any valid
@@ -575,7 +575,7 @@ class AutoPlan:
         """
         mean, copy_a, copy_b = first
         resolution = int(height)  # a tile is R x R, a panorama R x 2R
-        if not self.captures and np.any(valid):  # the first render chunk shares out the budget
+        if not self.captures and np.any(valid):  # the first render batch shares out the budget
             truncation = truncation_errors(project(mean, basis))[:, AUTO_MAX_ORDER]
             needed = float(truncation[np.asarray(valid, dtype=bool)].max())
             self._set_budget(*shared_budget(self.settings.tolerance, needed))
@@ -611,19 +611,19 @@ class AutoPlan:
         record["error_max_after"] = max(record.get("error_max_after", 0.0), float(errors.max()))
 
     def progress_state(self, captures_from=0, samples_from=0):
-        """What a render chunk left in this plan for the later ones and ``decide``, JSON-ready, for a
+        """What a render batch left in this plan for the later ones and ``decide``, JSON-ready, for a
         checkpoint: the error budget, and the ``captures`` and ``samples_used`` entries from the given
-        positions on (those the chunk added; ``resolution_error`` is kept per probe by the caller)."""
+        positions on (those the batch added; ``resolution_error`` is kept per probe by the caller)."""
         return {"budget": [float(self.truncation_target), float(self.noise_target), float(self.resolution_target)],
                 "budget_report": self.report.get("budget"), "captures": self.captures[captures_from:],
                 "samples_used": [[int(resolution), int(total)] for resolution, total in self.samples_used[samples_from:]]}
 
     def progress_counts(self):
-        """The positions ``progress_state`` takes to give only what the next chunk adds."""
+        """The positions ``progress_state`` takes to give only what the next batch adds."""
         return len(self.captures), len(self.samples_used)
 
     def restore_progress_state(self, state):
-        """Take up a ``progress_state`` of the next resumed render chunk, in chunk order."""
+        """Take up a ``progress_state`` of the next resumed render batch, in batch order."""
         self._set_budget(*state["budget"])
         if state["budget_report"] is not None:
             self.report["budget"] = state["budget_report"]
@@ -704,7 +704,7 @@ class AutoPlan:
         gradients = None
         if settings.gradient_mode == "FINITE_DIFFERENCE":
             report["skipped"].append("finite-difference renders: Auto differentiates the capture analytically "
-                                     "(6 fewer renders per chunk)")
+                                     "(6 fewer renders per batch)")
         if volume.gradients is not None:
             grid_gradients = volume.gradients[..., :count, :].astype(np.float64)
             constant, taylor = neighbour_errors(coefficients.reshape(shape + (count, 3)), grid_gradients,

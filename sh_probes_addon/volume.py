@@ -40,6 +40,7 @@ __all__ = [
     "local_from_grid",
     "write_atomic",
     "checked_grid_resolution",
+    "query_slices",
     "FORMAT_NAME",
     "FORMAT_VERSION",
 ]
@@ -57,10 +58,19 @@ MAX_PAYLOAD_BYTES = 4 << 30
 MAX_FILE_BYTES = MAX_HEADER_BYTES + MAX_PAYLOAD_BYTES
 
 # Bounds the float64 working set of sample() and irradiance(), whatever the number of points.
-_CHUNK_BYTES = 32 << 20
+QUERY_BYTES = 32 << 20
 
 _COLORS = ("R", "G", "B")
 _AXES = ("x", "y", "z")
+
+
+def query_slices(total, lmax):
+    """The slices of ``total`` points that ``sample`` and ``irradiance`` of an order-``lmax`` volume
+    evaluate at a time: as many as keep one corner's float64 working set within ``QUERY_BYTES``."""
+    # Gathered float32 gradients, corner value, products, weighted term and result.
+    floats_per_point = 10 * sh.coeff_count(lmax) * 3
+    rows = max(1, QUERY_BYTES // (8 * floats_per_point))
+    return [slice(start, start + rows) for start in range(0, total, rows)]
 
 
 def local_from_grid(resolution, size=1.0):
@@ -221,7 +231,7 @@ class ProbeVolume:
         flat = points.reshape(-1, 3)
         count = sh.coeff_count(self.lmax)
         result = np.empty((len(flat), count, 3))
-        for part in self._chunks(len(flat)):
+        for part in query_slices(len(flat), self.lmax):
             result[part] = self._sample_grid(self._grid(flat[part]), use_gradients)
         return result.reshape(points.shape[:-1] + (count, 3))
 
@@ -240,7 +250,7 @@ class ProbeVolume:
         flat_points, flat_normals = points.reshape(-1, 3), normals.reshape(-1, 3)
         result = np.empty((len(flat_points), 3))
         lamps = self.lamps if include_lamps else []
-        for part in self._chunks(len(flat_points)):
+        for part in query_slices(len(flat_points), self.lmax):
             grid = self._grid(flat_points[part])
             result[part] = sh.irradiance(self._sample_grid(grid, use_gradients), flat_normals[part])
             if lamps:
@@ -249,13 +259,6 @@ class ProbeVolume:
                     lit = lamp.direct_irradiance(flat_points[part], flat_normals[part])
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
         return result.reshape(points.shape)
-
-    def _chunks(self, total):
-        """Slices of at most as many points as keep one corner's float64 working set within _CHUNK_BYTES."""
-        # Gathered float32 gradients, corner value, products, weighted term and result.
-        floats_per_point = 10 * sh.coeff_count(self.lmax) * 3
-        rows = max(1, _CHUNK_BYTES // (8 * floats_per_point))
-        return [slice(start, start + rows) for start in range(0, total, rows)]
 
     def _grid(self, points):
         return _transform(self.grid_from_world[:3, :3], points) + self.grid_from_world[:3, 3]

@@ -1,4 +1,4 @@
-"""bpy-free capture maths: the equal-area tile map, pixel integrals, layout, chunks, noise, survey."""
+"""bpy-free capture maths: the equal-area tile map, pixel integrals, layout, render batches, noise, survey."""
 
 import math
 
@@ -152,10 +152,10 @@ def test_probes_per_render_depends_only_on_its_arguments():
     assert capture.probes_per_render(128, 0, 1) == 1
 
 
-def test_chunk_seeds_are_distinct_and_valid():
-    seeds = {capture.chunk_seed(5, index) for index in range(10000)}
+def test_render_seeds_are_distinct_and_valid():
+    seeds = {capture.render_seed(5, index) for index in range(10000)}
     assert len(seeds) == 10000 and all(0 <= seed < 2**31 for seed in seeds)
-    assert capture.chunk_seed(5, 3) == capture.chunk_seed(5, 3) != capture.chunk_seed(6, 3)
+    assert capture.render_seed(5, 3) == capture.render_seed(5, 3) != capture.render_seed(6, 3)
 
 
 def test_grid_positions_match_the_volume():

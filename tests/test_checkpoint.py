@@ -210,11 +210,11 @@ def test_one_render_chunk_is_its_capture_pixels_and_shadow_rays():
     estimate = memory.estimate_bake_memory(200.0, 0, 0, 10, 9, True, 2, 1, 5, 3, 64)
     expected = 3 * (2 * 64 * 256 + 2 * 5 * 64) / 2**20
     assert capture.COPIES == 2 and capture.BYTES_PER_CAPTURE_PIXEL == 256 and memory.BYTES_PER_SHADOW_RAY == 64
-    assert estimate.chunk_mb == pytest.approx(expected, rel=1e-12)
-    assert estimate.peak_mb == pytest.approx(sum(estimate.parts.values()))
+    assert estimate.batch_mb == pytest.approx(expected, rel=1e-12)
+    assert estimate.peak_mb == pytest.approx(sum(estimate.components.values()))
     assert estimate.budget_refusal(1) is None
     tight = memory.estimate_bake_memory(200.0, 0, 0, 10, 9, True, 0, 0, 5, 1, 2048 * 2048)  # one probe, 2 x 2048^2 px
-    assert tight.chunk_mb == pytest.approx(2048.0)
+    assert tight.batch_mb == pytest.approx(2048.0)
     assert "2048 MB, over the memory budget of 1024 MB" in tight.budget_refusal(1024)
     assert tight.budget_refusal(2048) is None
 

@@ -172,7 +172,7 @@ def test_a_bake_whose_one_chunk_cannot_fit_the_memory_budget_is_refused_before_r
                   "--samples", "4", "--order", "1")
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 1, result.stderr
-    assert lines[-1] == ("sh_probes: error: one render chunk of 1 probe(s) needs about 2 MB, over the memory budget "
+    assert lines[-1] == ("sh_probes: error: one render batch of 1 probe(s) needs about 2 MB, over the memory budget "
                          "of 1 MB; lower the capture resolution or the probes per render, or raise the budget")
     assert "rendered chunk" not in result.stderr and os.listdir(tmp_path) == []
 

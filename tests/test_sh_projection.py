@@ -148,13 +148,13 @@ def test_high_dynamic_range_stays_accurate(rng):
     assert error / np.max(np.abs(dim_only)) < 1e-4  # measured 4.5e-6: float64's limit at 1e12 contrast
 
 
-def test_project_samples_matches_explicit_sum_and_chunks(rng, monkeypatch):
+def test_project_samples_matches_explicit_sum_and_blocks(rng, monkeypatch):
     directions = rng.normal(size=(37, 3))
     values = rng.normal(size=(37, 2))
     weights = rng.random(37)
     expected = sum(w * np.outer(sh.evaluate(d, 3), v) for d, v, w in zip(directions, values, weights))
     np.testing.assert_allclose(sh.project_samples(directions, values, weights, 3), expected, atol=1e-14)
-    monkeypatch.setattr(projection, "_CHUNK_BYTES", 8 * 16 * 5)  # chunks of 5 samples
+    monkeypatch.setattr(projection, "BLOCK_BYTES", 8 * 16 * 5)  # blocks of 5 samples
     np.testing.assert_allclose(sh.project_samples(directions, values, weights, 3), expected, atol=1e-14)
     np.testing.assert_allclose(sh.project_samples(directions, values[:, 1], weights, 3), expected[:, 1], atol=1e-14)
 

@@ -341,13 +341,13 @@ def test_extreme_scales_stay_exact(rng, scale):
     np.testing.assert_allclose(vol.sample(points), truth, atol=1e-6 * np.abs(truth).max())
 
 
-def test_chunked_evaluation_is_bit_identical(rng, monkeypatch):
+def test_evaluation_in_slices_is_bit_identical(rng, monkeypatch):
     vol = full_volume(rng, lamps=1)
     points = rng.normal(size=(50, 3)) * 3.0
     normals = rng.normal(size=(50, 3))
     whole = vol.sample(points), vol.irradiance(points, normals)
-    monkeypatch.setattr(volume, "_CHUNK_BYTES", 1)  # one point per chunk
-    assert len(vol._chunks(50)) == 50
+    monkeypatch.setattr(volume, "QUERY_BYTES", 1)  # one point per slice
+    assert len(volume.query_slices(50, vol.lmax)) == 50
     np.testing.assert_array_equal(vol.sample(points), whole[0])
     np.testing.assert_array_equal(vol.irradiance(points, normals), whole[1])
 
@@ -366,8 +366,8 @@ def test_memory_stays_bounded_for_many_points(rng):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    unchunked = 50000 * count * 3 * 8 * 4  # just four (N, K, 3) float64 temporaries
-    assert peak < unchunked / 2, (peak, unchunked)
+    unsliced = 50000 * count * 3 * 8 * 4  # just four (N, K, 3) float64 temporaries
+    assert peak < unsliced / 2, (peak, unsliced)
 
 
 def test_query_shapes(rng):

@@ -461,7 +461,7 @@ class Bake:
         settings, layout = self.settings, self.layout
         flat = self.render_chunks[chunk_index]
         positions = capture.grid_positions(self.world_from_grid, capture.grid_indices(settings.resolution, flat))
-        seed = capture.chunk_seed(settings.seed, chunk_index)
+        seed = capture.render_seed(settings.seed, chunk_index)
         if self.auto is not None and self.auto.distant is not None:  # distant light only: nothing to render
             coefficients, gradient = self.auto.distant_light(positions, self.lamps, self.gradients is not None)
             self.coefficients[flat] = coefficients
@@ -540,7 +540,7 @@ class Bake:
         try:
             for part, start in enumerate(range(0, len(numbers), per_render)):
                 chosen = numbers[start : start + per_render]
-                part_seed = capture.chunk_seed(seed, 1 + part)
+                part_seed = capture.render_seed(seed, 1 + part)
                 fine_survey = renderer.survey(positions[chosen], part_seed)
                 captured = auto.sample_to_target(
                     lambda count, number: renderer.radiance(positions[chosen], part_seed + number, count),
@@ -558,10 +558,10 @@ class Bake:
         probe; the on-the-fly lamps' visibility there comes from shadow rays. An empty set when none fits."""
         settings, auto = self.settings, self.auto
         total = int(np.prod(settings.resolution))
-        rng = np.random.default_rng(capture.chunk_seed(settings.seed, len(self.render_chunks)))
+        rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_chunks)))
         candidates = surface_error.check_positions(
             self.world_from_grid, settings.resolution, surface_error.CHECK_CANDIDATES * surface_error.CHECK_PROBES, rng)
-        seed = capture.chunk_seed(settings.seed, len(self.render_chunks) + 1)
+        seed = capture.render_seed(settings.seed, len(self.render_chunks) + 1)
         if auto.distant is not None:  # nothing to render, nothing to keep clear of
             positions = candidates[:surface_error.CHECK_PROBES]
             coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included

@@ -240,7 +240,7 @@ class CaptureRenderer:
             for probe, position in enumerate(positions):
                 self.camera.location = tuple(position)
                 passes = self.render(self.layout.width, self.layout.height,
-                                      capture.chunk_seed(seed, 1 + capture.COPIES * probe + copy), samples)
+                                      capture.render_seed(seed, 1 + capture.COPIES * probe + copy), samples)
                 for name, image in passes.items():
                     if name not in out:
                         out[name] = np.empty((capture.COPIES, len(positions), image.shape[0] * image.shape[1],

@@ -20,10 +20,10 @@ __all__ = [
     "project_cubemap",
 ]
 
-# Samples are projected in chunks: 16k samples keep the recurrence's temporaries (128 KB each) in
-# cache, and the float64 basis matrix of a chunk never exceeds 64 MB (that bounds lmax >= 22).
-_CHUNK_SAMPLES = 16384
-_CHUNK_BYTES = 64 * 2**20
+# Samples are projected in blocks: 16k samples keep the recurrence's temporaries (128 KB each) in
+# cache, and the float64 basis matrix of a block never exceeds 64 MB (that bounds lmax >= 22).
+BLOCK_SAMPLES = 16384
+BLOCK_BYTES = 64 * 2**20
 
 # Face order and orientation: (forward, right, up) per face. Each face is the view of a 90-degree
 # camera at the centre looking along `forward`, rows top to bottom, columns left to right.
@@ -42,7 +42,7 @@ def project_samples(directions, values, weights, lmax):
 
     directions (N, 3) (normalised here), values (N,) or (N, C), weights (N,) (solid angle per
     sample in steradians, or 4 pi / N for uniform Monte Carlo). Returns (K,) or (K, C) float64,
-    K = (lmax+1)^2. The basis matrix is built in chunks of at most 16384 samples and 64 MB.
+    K = (lmax+1)^2. The basis matrix is built in blocks of ``samples_per_block(lmax)`` samples.
     """
     lmax = band_limit("lmax", lmax)
     directions = unit_vectors("directions", directions)
@@ -57,10 +57,15 @@ def project_samples(directions, values, weights, lmax):
         raise ValueError(f"weights must have shape ({count},), got {weights.shape}")
     weighted = (values.T * weights).T
     coeffs = np.zeros((coeff_count(lmax),) + values.shape[1:])
-    chunk = max(1, min(_CHUNK_SAMPLES, _CHUNK_BYTES // (8 * coeff_count(lmax))))
-    for start in range(0, count, chunk):
-        coeffs += evaluate(directions[start : start + chunk], lmax).T @ weighted[start : start + chunk]
+    block = samples_per_block(lmax)
+    for start in range(0, count, block):
+        coeffs += evaluate(directions[start : start + block], lmax).T @ weighted[start : start + block]
     return coeffs
+
+
+def samples_per_block(lmax):
+    """Samples ``project_samples`` projects at a time: at most 16384, and a basis matrix of at most 64 MB."""
+    return max(1, min(BLOCK_SAMPLES, BLOCK_BYTES // (8 * coeff_count(band_limit("lmax", lmax)))))
 
 
 def equirect_directions(h, w):
