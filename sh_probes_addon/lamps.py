@@ -28,12 +28,12 @@ import numpy as np
 from . import sh
 from .sh.checks import band_limit, finite_array, unit_vectors
 
-__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "LAMP_MODES", "AUTO_ON_THE_FLY_LIMIT", "default_mode", "resolve_mode",
+__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "default_mode", "resolve_mode",
            "limit_on_the_fly"]
 
 LAMP_KINDS = ("SUN", "POINT", "SPOT", "AREA")
 AREA_SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")
-LAMP_MODES = ("BAKED", "ON_THE_FLY")
+STORAGE_MODES = ("BAKED", "ON_THE_FLY")  # a lamp's storage; the bake's lamp_mode adds AUTO (settings.LAMP_MODES)
 
 # Vertices of the polygon standing in for DISK and ELLIPSE lamps (equal area): 64 in the SH model,
 # where the vector-irradiance error is ~1e-4, and 1024 for exact_irradiance (~1e-7).
@@ -73,8 +73,8 @@ def resolve_mode(kind, lamp_mode):
     """The storage mode for a lamp of ``kind`` under the bake's ``lamp_mode`` ('AUTO', 'BAKED', 'ON_THE_FLY')."""
     if lamp_mode == "AUTO":
         return default_mode(kind)
-    if lamp_mode not in LAMP_MODES:
-        raise ValueError(f"lamp_mode must be AUTO, BAKED or ON_THE_FLY, got {lamp_mode!r}")
+    if lamp_mode not in STORAGE_MODES:
+        raise ValueError(f"lamp_mode must be AUTO, {' or '.join(STORAGE_MODES)}, got {lamp_mode!r}")
     return lamp_mode
 
 
@@ -139,8 +139,8 @@ class Lamp:
         if self.shape not in AREA_SHAPES:
             raise ValueError(f"shape must be one of {', '.join(AREA_SHAPES)}, got {self.shape!r}")
         self.mode = self.mode or default_mode(self.kind)
-        if self.mode not in LAMP_MODES:
-            raise ValueError(f"mode must be BAKED or ON_THE_FLY, got {self.mode!r}")
+        if self.mode not in STORAGE_MODES:
+            raise ValueError(f"mode must be {' or '.join(STORAGE_MODES)}, got {self.mode!r}")
         self.normalize, self.soft_falloff, self.cast_shadow = (
             bool(self.normalize), bool(self.soft_falloff), bool(self.cast_shadow))
 

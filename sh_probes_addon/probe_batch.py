@@ -79,20 +79,8 @@ def add_baked_lamps(coefficients, gradient, lamps, visibility, positions, lmax):
 
 def apply_window(coefficients, gradient, settings):
     """The ``settings``' de-ringing window (``window``, ``window_width``) on every probe's SH
-    (n, K, 3) and, with the same factors, its gradient (n, 3, K, 3) unless None."""
-    if settings.window == "NONE":
-        return coefficients, gradient
-    kind = settings.window.lower()
-    width = settings.window_width or None
-    l, _ = sh.degree_order(settings.lmax)
-    if kind != "min_ringing":
-        factors = np.broadcast_to(sh.window_factors(settings.lmax, kind, width)[l], (len(coefficients), len(l)))
-    else:
-        factors = np.array([
-            sh.window_factors(settings.lmax, kind, strength=sh.min_ringing_strength(probe))[l]
-            for probe in coefficients
-        ])
-    coefficients = coefficients * factors[:, :, None]
-    if gradient is not None:
-        gradient = gradient * factors[:, None, :, None]
+    (n, K, 3) and, with the same factors, its gradient (n, 3, K, 3) unless None
+    (``sh.window_probes``; min-ringing keeps each probe's radiance non-negative)."""
+    coefficients, gradient, _ = sh.window_probes(coefficients, gradient, settings.window,
+                                                 settings.window_width or None, nonnegative="radiance")
     return coefficients, gradient

@@ -900,21 +900,12 @@ class AutoPlan:
         settings = self.settings
         if settings.window == "NONE":
             return coefficients, gradients
-        kind, width = settings.window.lower(), settings.window_width or None
-        l, _ = sh.degree_order(order)
-        if kind == "min_ringing":  # the strength is solved per probe
-            factors = np.empty((len(coefficients), len(l)))
-            for number, probe in enumerate(coefficients):
-                strength = sh.min_ringing_strength(probe, "irradiance")
-                factors[number] = sh.window_factors(order, kind, strength=strength)[l]
-        else:
-            factors = np.broadcast_to(sh.window_factors(order, kind, width)[l], (len(coefficients), len(l)))
-        windowed = coefficients * factors[:, :, None]
+        # Min-ringing keeps the irradiance non-negative here (docs/quality.md, "Window").
+        windowed, gradients, factors = sh.window_probes(coefficients, gradients, settings.window,
+                                                        settings.window_width or None, nonnegative="irradiance")
         worst = int(np.argmin(factors[:, -1])) if len(factors) else 0
         cost = window_cost(coefficients[worst], windowed[worst])
         self.report["window"] = {"kind": settings.window, **{k: float(v) for k, v in cost.items()}}
         self.report["modelled"].append(f"{settings.window} window: irradiance minimum {cost['min_after']:.3g}, "
                                        f"peak lowered by {100.0 * cost['peak_loss']:.2f}%")
-        if gradients is not None:
-            gradients = gradients * factors[:, None, :, None]
         return windowed, gradients

@@ -3,10 +3,12 @@
 from dataclasses import asdict, dataclass, field, fields
 
 from .errors import BakeError
+from .lamps import STORAGE_MODES
+from .sh.filtering import WINDOW_KINDS as FILTER_WINDOWS
 
 GRADIENT_MODES = ("NONE", "ANALYTIC", "FINITE_DIFFERENCE")
-WINDOW_KINDS = ("NONE", "HANNING", "LANCZOS", "MIN_RINGING")
-LAMP_MODES = ("AUTO", "BAKED", "ON_THE_FLY")
+WINDOW_KINDS = tuple(kind.upper() for kind in FILTER_WINDOWS)  # sh.filtering's windows, as settings spell them
+LAMP_MODES = ("AUTO",) + STORAGE_MODES  # AUTO: lamps.default_mode, then lamps.limit_on_the_fly
 QUALITY_MODES = ("FIXED", "AUTO")  # AUTO: docs/quality.md
 
 

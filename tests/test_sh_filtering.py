@@ -197,3 +197,27 @@ def test_min_ringing_removes_negative_irradiance(lmax):
     assert sh.minimum(radiance_safe, samples=50_000)[0] >= -1e-9
     assert sh.min_ringing_strength(light, "radiance") > strength  # radiance >= 0 is the stronger demand
     assert sh.min_ringing_strength(sh.window(light, "min_ringing", strength=strength), "irradiance") == 0.0
+
+
+def test_window_probes_solves_min_ringing_per_probe_for_the_quantity_asked(rng):
+    """Two probes, a sharp light and a constant: min-ringing gets a strength per probe, the one that
+    keeps the quantity asked for non-negative; the constant probe is left as it was."""
+    lmax = 4
+    sharp = np.repeat(sh.evaluate([0.2, 0.5, -0.8], lmax)[:, None], 3, axis=1) + 0.01 * sh.evaluate([0, 0, 1], lmax)[:, None]
+    flat = np.zeros_like(sharp)
+    flat[0] = 1.0
+    probes = np.stack([sharp, flat])
+    gradient = rng.normal(size=(2, 3) + sharp.shape)
+    for nonnegative, lowest in (("radiance", sh.minimum), ("irradiance", sh.irradiance_minimum)):
+        windowed, windowed_gradient, factors = sh.window_probes(probes, gradient, "MIN_RINGING", nonnegative=nonnegative)
+        assert np.min(lowest(windowed[0], samples=20_000)[0]) >= -1e-9 > np.min(lowest(sharp, samples=20_000)[0])
+        np.testing.assert_array_equal(windowed[1], flat)
+        np.testing.assert_array_equal(factors[1], 1.0)
+        np.testing.assert_allclose(windowed_gradient, gradient * factors[:, None, :, None], rtol=0)
+    radiance_factors = sh.window_probes(probes, None, "min_ringing", nonnegative="radiance")[2]
+    assert np.all(radiance_factors[0, 1:] < factors[0, 1:])  # radiance >= 0 is the stronger demand: more blur
+    hanning = sh.window_probes(probes, None, "hanning", width=3.0)[2]
+    l, _ = sh.degree_order(lmax)
+    np.testing.assert_allclose(hanning, np.broadcast_to(0.5 * (1 + np.cos(np.pi * l / 3.0)) * (l < 3), (2, len(l))))
+    same = sh.window_probes(probes, gradient, "none")
+    assert same[0] is probes and same[1] is gradient

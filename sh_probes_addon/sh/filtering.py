@@ -18,6 +18,7 @@ __all__ = [
     "WINDOW_KINDS",
     "window_factors",
     "window",
+    "window_probes",
     "min_ringing_strength",
     "minimum",
     "irradiance_minimum",
@@ -155,6 +156,30 @@ def window(coeffs, kind, width=None, strength=None, nonnegative="radiance"):
     if str(kind).lower() == "min_ringing" and strength is None:
         strength = min_ringing_strength(coeffs, nonnegative)
     return _scale_bands(coeffs, window_factors(_lmax_of(coeffs), kind, width, strength))
+
+
+def window_probes(coefficients, gradient, kind, width=None, nonnegative="radiance"):
+    """The de-ringing window ``kind`` (``WINDOW_KINDS``, case-insensitive) on every probe of
+    ``coefficients`` (n, K, C) and, with the same factors, on its ``gradient`` (n, 3, K, C) unless None.
+
+    Returns (windowed coefficients, windowed gradient, factors (n, K)); for 'none' the inputs
+    themselves and factors of 1. ``width`` is the hanning/lanczos width (None: lmax + 1). For
+    'min_ringing' each probe gets its own strength, the smallest that keeps its ``nonnegative``
+    quantity ('radiance' or 'irradiance', ``min_ringing_strength``) non-negative: a Fixed bake asks
+    for radiance, Auto for irradiance (docs/quality.md, "Window")."""
+    kind = str(kind).lower()
+    lmax = _lmax_of(coefficients[0]) if len(coefficients) else 0
+    l, _ = degree_order(lmax)
+    if kind == "none":
+        return coefficients, gradient, np.ones((len(coefficients), len(l)))
+    if kind == "min_ringing":
+        factors = np.array([window_factors(lmax, kind, strength=min_ringing_strength(probe, nonnegative))[l]
+                            for probe in coefficients]).reshape(len(coefficients), len(l))
+    else:
+        factors = np.broadcast_to(window_factors(lmax, kind, width)[l], (len(coefficients), len(l)))
+    if gradient is not None:
+        gradient = gradient * factors[:, None, :, None]
+    return coefficients * factors[:, :, None], gradient, factors
 
 
 def _fibonacci_sphere(count):
