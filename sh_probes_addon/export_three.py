@@ -27,6 +27,7 @@ import numpy as np
 
 from . import sh
 from .errors import SHProbesError
+from .lamps import add_shadowed_lamps
 from .validity import INVALID
 from .volume import ProbeVolume, write_atomic
 
@@ -112,11 +113,9 @@ def _with_lamps_baked(volume):
     count = sh.coeff_count(volume.lmax)
     coefficients = volume.coefficients.reshape(-1, count, 3).astype(np.float64)
     gradients = None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3).astype(np.float64)
-    for lamp, seen in zip(volume.lamps, volume.lamp_visibility.reshape(len(volume.lamps), -1)):
-        value, slope = lamp.sh_and_gradient(positions, volume.lmax)
-        coefficients += seen[:, None, None] * value
-        if gradients is not None:
-            gradients += seen[:, None, None, None] * slope
+    coefficients, gradients = add_shadowed_lamps(coefficients, gradients, volume.lamps,
+                                                 volume.lamp_visibility.reshape(len(volume.lamps), -1), positions,
+                                                 volume.lmax)
     shape = volume.resolution
     return volume.replace(coefficients=coefficients.reshape(shape + (count, 3)),
                           gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),

@@ -28,7 +28,7 @@ import numpy as np
 from . import sh
 from .sh.checks import band_limit, finite_array, unit_vectors
 
-__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "default_mode", "resolve_mode",
+__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "add_shadowed_lamps", "default_mode", "resolve_mode",
            "limit_on_the_fly"]
 
 LAMP_KINDS = ("SUN", "POINT", "SPOT", "AREA")
@@ -67,6 +67,20 @@ def limit_on_the_fly(lamps, positions, limit=AUTO_ON_THE_FLY_LIMIT):
     kept = {on_the_fly[rank] for rank in np.argsort(-strength, kind="stable")[:limit]}
     return [lamp if lamp.mode != "ON_THE_FLY" or number in kept else replace(lamp, mode="BAKED")
             for number, lamp in enumerate(lamps)]
+
+
+def add_shadowed_lamps(coefficients, gradient, lamps, visibility, positions, lmax):
+    """``coefficients`` (n, K, 3) (and ``gradient`` (n, 3, K, 3) unless None) plus the SH of every lamp
+    of ``lamps`` at ``positions`` (n, 3), each times its row of ``visibility`` (len(lamps), n): the
+    direct light a bake stores for its baked lamps, and an export that bakes on-the-fly lamps in."""
+    for lamp, seen in zip(lamps, np.asarray(visibility, dtype=np.float64)):
+        if gradient is None:
+            coefficients = coefficients + seen[:, None, None] * lamp.sh(positions, lmax)
+        else:
+            value, slope = lamp.sh_and_gradient(positions, lmax)
+            coefficients = coefficients + seen[:, None, None] * value
+            gradient = gradient + seen[:, None, None, None] * slope
+    return coefficients, gradient
 
 
 def resolve_mode(kind, lamp_mode):

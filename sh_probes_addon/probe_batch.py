@@ -12,6 +12,7 @@ import numpy as np
 
 from . import capture, sh
 from .gradients import analytic_gradient, finite_difference_gradient
+from .lamps import add_shadowed_lamps
 
 __all__ = ["CaptureLayout", "project_captures", "finite_difference_gradients", "add_baked_lamps", "apply_window"]
 
@@ -65,16 +66,10 @@ def add_baked_lamps(coefficients, gradient, lamps, visibility, positions, lmax):
     """``coefficients`` (and ``gradient`` unless None) plus the direct light of every baked lamp of
     ``lamps`` (``lamps.Lamp``) at ``positions`` (n, 3), each scaled by its row of ``visibility``
     (len(lamps), n); on-the-fly lamps add nothing (the volume keeps their visibility instead)."""
-    for lamp, seen in zip(lamps, np.asarray(visibility, dtype=np.float64)):
-        if lamp.mode == "ON_THE_FLY":
-            continue
-        if gradient is None:
-            coefficients = coefficients + seen[:, None, None] * lamp.sh(positions, lmax)
-        else:
-            value, slope = lamp.sh_and_gradient(positions, lmax)
-            coefficients = coefficients + seen[:, None, None] * value
-            gradient = gradient + seen[:, None, None, None] * slope
-    return coefficients, gradient
+    baked = [number for number, lamp in enumerate(lamps) if lamp.mode != "ON_THE_FLY"]
+    visibility = np.asarray(visibility, dtype=np.float64)
+    return add_shadowed_lamps(coefficients, gradient, [lamps[number] for number in baked], visibility[baked],
+                              positions, lmax)
 
 
 def apply_window(coefficients, gradient, settings):
