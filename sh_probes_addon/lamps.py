@@ -14,6 +14,8 @@ it in closed form. Every lamp is a uniform-radiance shape seen from the query po
   exact for every normal that sees the whole cap; one-sided, emitting towards the lamp's -Z.
   ``spread`` is taken as 180 degrees.
 
+Each kind's maths (emitter scale, SH, irradiance) is one class (``_Sun``, ``_Point``, ``_Spot``,
+``_Area``) in the ``_MODELS`` table; the caps and polygons they are built from are in ``lamp_shapes``.
 ``direct_irradiance`` evaluates a lamp's model without SH truncation: what an on-the-fly lamp adds at a
 query point. ``exact_irradiance`` does the same from an area lamp's true polygon rather than its cap,
 for tests and calibration. docs/lamps.md derives the
@@ -25,13 +27,12 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from . import sh
+from . import lamp_shapes, sh
 from .sh.checks import band_limit, finite_array, unit_vectors
 
-__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "add_shadowed_lamps", "default_mode", "resolve_mode",
-           "limit_on_the_fly"]
+__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "add_shadowed_lamps",
+           "default_mode", "resolve_mode", "limit_on_the_fly"]
 
-LAMP_KINDS = ("SUN", "POINT", "SPOT", "AREA")
 AREA_SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")
 STORAGE_MODES = ("BAKED", "ON_THE_FLY")  # a lamp's storage; the bake's lamp_mode adds AUTO (settings.LAMP_MODES)
 
@@ -90,6 +91,178 @@ def resolve_mode(kind, lamp_mode):
     if lamp_mode not in STORAGE_MODES:
         raise ValueError(f"lamp_mode must be AUTO, {' or '.join(STORAGE_MODES)}, got {lamp_mode!r}")
     return lamp_mode
+
+
+# One class per lamp kind: all of a kind's maths in one place. Each takes the Lamp it models and gives
+# ``emitter_scale`` (strength to emitter radiance, as Cycles computes it), ``unit_sh`` (SH (N, K) of the
+# kind's shape at unit emitter radiance and, if asked, its gradient (N, 3, K)) and ``unit_irradiance``
+# (the unshadowed irradiance (N,) at unit radiance; ``exact`` asks an area lamp for its true polygon).
+# A new kind is a new class here and a row of _MODELS (and a row of blender/preview_lamps.KINDS).
+
+
+class _Sun:
+    """A cap of half angle ``angle / 2`` about the lamp's +Z axis, or a Dirac when ``angle`` is 0."""
+
+    @staticmethod
+    def emitter_scale(lamp):
+        half = 0.5 * lamp.angle
+        return 1.0 / (math.pi * math.sin(half) ** 2) if (lamp.normalize and half > 0.0) else 1.0
+
+    @staticmethod
+    def unit_sh(lamp, points, lmax, gradient):
+        incident = -lamp.emission_direction  # light arrives from the lamp's +Z side
+        coefficients = sh.directional(incident, lmax) if lamp.angle == 0.0 else sh.disc(incident, 0.5 * lamp.angle, lmax)
+        count = len(points)
+        return np.broadcast_to(coefficients, (count, coefficients.size)).copy(), (
+            np.zeros((count, 3, coefficients.size)) if gradient else None)
+
+    @staticmethod
+    def unit_irradiance(lamp, points, normals, exact):
+        incident = -lamp.emission_direction
+        cosine = normals @ incident
+        if lamp.angle == 0.0:
+            return np.maximum(cosine, 0.0)
+        return lamp_shapes.cap_irradiance(cosine, np.full(len(points), 0.5 * lamp.angle))
+
+
+class _Point:
+    """A sphere of radius ``radius``; with soft falloff a disc of that radius facing the point; a Dirac
+    of intensity falling as 1/d^2 when the radius is 0."""
+
+    @staticmethod
+    def emitter_scale(lamp):
+        if not lamp.normalize:
+            return 1.0 / math.pi
+        return 1.0 / (4.0 * math.pi**2 * lamp.radius**2) if lamp.radius > 0.0 else 1.0 / (4.0 * math.pi)
+
+    @staticmethod
+    def unit_sh(lamp, points, lmax, gradient):
+        center = lamp.position
+        if lamp.radius > 0.0 and not lamp.soft_falloff:
+            coefficients, grad = sh.sphere_light(center, lamp.radius, points, lmax)
+            return coefficients, (grad if gradient else None)
+        offset = center - points
+        distance = np.linalg.norm(offset, axis=-1)
+        seen = distance > 0.0  # at the lamp's centre the direction is undefined: no light there
+        safe = np.where(seen, distance, 1.0)
+        axis = np.where(seen[:, None], offset / safe[:, None], [0.0, 0.0, 1.0])
+        axis_jacobian = -(np.eye(3) - axis[:, :, None] * axis[:, None, :]) / safe[:, None, None]
+        if lamp.radius == 0.0:
+            # A Dirac of weight 1/d^2 (intensity falloff) towards the lamp.
+            opening, opening_gradient = np.zeros(len(points)), np.zeros((len(points), 3))
+            weight, weight_gradient = 1.0 / safe**2, 2.0 * axis / safe[:, None] ** 3
+        else:
+            # Soft falloff: a disc of radius r facing the point, a cap with cos(tau) = d / sqrt(d^2 + r^2).
+            hypotenuse = np.hypot(distance, lamp.radius)
+            opening = lamp.radius**2 / (hypotenuse * (hypotenuse + distance))
+            opening_gradient = lamp.radius**2 * axis / hypotenuse[:, None] ** 3
+            weight, weight_gradient = 2.0 * np.pi * opening, 2.0 * np.pi * opening_gradient
+        derivatives = (axis_jacobian, opening_gradient, weight_gradient) if gradient else None
+        coefficients, grad = lamp_shapes.lobe_sh(axis, opening, weight, lmax, derivatives)
+        coefficients = np.where(seen[:, None], coefficients, 0.0)
+        return coefficients, (np.where(seen[:, None, None], grad, 0.0) if gradient else None)
+
+    @staticmethod
+    def unit_irradiance(lamp, points, normals, exact):
+        offset = lamp.position - points
+        distance = np.linalg.norm(offset, axis=-1)
+        cosine = np.einsum("na,na->n", normals, offset) / np.maximum(distance, 1e-300)
+        if lamp.radius == 0.0:
+            return np.where(distance > 0.0, np.maximum(cosine, 0.0) / np.maximum(distance, 1e-300) ** 2, 0.0)
+        if lamp.soft_falloff:
+            return lamp_shapes.cap_irradiance(cosine, np.arctan2(lamp.radius, distance))
+        outside = distance > lamp.radius
+        tau = np.arcsin(np.where(outside, lamp.radius / np.maximum(distance, lamp.radius), 1.0))
+        return np.where(outside, lamp_shapes.cap_irradiance(cosine, tau), np.pi)
+
+
+class _Spot(_Point):
+    """The point lamp's shape times Cycles' cone factor for the direction from its centre to the point."""
+
+    @staticmethod
+    def unit_sh(lamp, points, lmax, gradient):
+        coefficients, grad = _Point.unit_sh(lamp, points, lmax, gradient)
+        attenuation, attenuation_gradient = _Spot.factor(lamp, points)
+        if gradient:
+            grad = attenuation[:, None, None] * grad + attenuation_gradient[:, :, None] * coefficients[:, None, :]
+        return attenuation[:, None] * coefficients, grad
+
+    @staticmethod
+    def unit_irradiance(lamp, points, normals, exact):
+        return _Point.unit_irradiance(lamp, points, normals, exact) * _Spot.factor(lamp, points)[0]
+
+    @staticmethod
+    def factor(lamp, points):
+        """The cone factor and its gradient, or 1 inside a sphere light (Cycles applies no cone there)."""
+        factor, gradient = lamp.spot_attenuation(points, gradient=True)
+        if lamp.radius > 0.0 and not lamp.soft_falloff:
+            inside = np.linalg.norm(points - lamp.position, axis=-1) <= lamp.radius
+            factor, gradient = np.where(inside, 1.0, factor), np.where(inside[:, None], 0.0, gradient)
+        return factor, gradient
+
+
+class _Area:
+    """A uniform cap about the emitter's vector irradiance with the emitter's solid angle, one-sided
+    towards the lamp's -Z; ``exact`` irradiance integrates the true polygon instead."""
+
+    @staticmethod
+    def emitter_scale(lamp):
+        area = lamp.emitter_area()
+        if area == 0.0:
+            return 0.0
+        return 1.0 / (math.pi * area) if lamp.normalize else 1.0 / math.pi
+
+    @staticmethod
+    def unit_sh(lamp, points, lmax, gradient):
+        """The lamp's polygon as the uniform cap with its solid angle and vector irradiance (bands 0, 1 exact),
+        in batches of points so the per-edge Jacobians stay small."""
+        count = len(points)
+        coefficients = np.zeros((count, sh.coeff_count(lmax)))
+        grad = np.zeros((count, 3, coefficients.shape[1])) if gradient else None
+        if lamp.emitter_area() == 0.0:
+            return coefficients, grad
+        polygon = lamp.emitter_polygon()
+        lit = np.flatnonzero(_Area.lit(lamp, points))
+        for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
+            rows = lit[start:start + _AREA_POINTS_AT_ONCE]
+            cap, cap_gradient = lamp_shapes.polygon_cap_sh(polygon, points[rows], lmax, gradient)
+            coefficients[rows] = cap
+            if gradient:
+                grad[rows] = cap_gradient
+        return coefficients, grad
+
+    @staticmethod
+    def unit_irradiance(lamp, points, normals, exact):
+        out = np.zeros(len(points))
+        if lamp.emitter_area() == 0.0:
+            return out
+        if exact:
+            polygon = lamp.emitter_polygon(_ROUND_VERTICES_EXACT)
+            for number in np.flatnonzero(_Area.lit(lamp, points)):
+                clipped = lamp_shapes.clip_to_hemisphere(polygon - points[number], normals[number])
+                if len(clipped) >= 3:
+                    vector, _ = lamp_shapes.vector_irradiance(clipped, np.zeros((1, 3)), jacobian=False)
+                    out[number] = max(float(vector[0] @ normals[number]), 0.0)
+            return out
+        polygon = lamp.emitter_polygon()
+        lit = np.flatnonzero(_Area.lit(lamp, points))
+        for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
+            rows = lit[start:start + _AREA_POINTS_AT_ONCE]
+            vector, _ = lamp_shapes.vector_irradiance(polygon, points[rows], jacobian=False)
+            length = np.linalg.norm(vector, axis=-1)
+            axis = vector / np.maximum(length, 1e-300)[:, None]
+            tau = np.arcsin(np.sqrt(np.clip(length / np.pi, 0.0, 1.0)))
+            out[rows] = lamp_shapes.cap_irradiance(np.einsum("na,na->n", normals[rows], axis), tau)
+        return out
+
+    @staticmethod
+    def lit(lamp, points):
+        """(N,) bool: points strictly on the emitting (-Z) side of an AREA lamp's plane."""
+        return (points - lamp.position) @ lamp.emission_direction > 0.0
+
+
+_MODELS = {"SUN": _Sun, "POINT": _Point, "SPOT": _Spot, "AREA": _Area}
+LAMP_KINDS = tuple(_MODELS)
 
 
 def _identity():
@@ -212,17 +385,7 @@ class Lamp:
         AREA: 1 / (pi A) with A the emitter's area in world units (object scale included).
         With ``normalize`` off Cycles skips the division by the area: 1/pi for point, spot and area, 1 for sun.
         """
-        if self.kind == "SUN":
-            half = 0.5 * self.angle
-            return 1.0 / (math.pi * math.sin(half) ** 2) if (self.normalize and half > 0.0) else 1.0
-        if self.kind in ("POINT", "SPOT"):
-            if not self.normalize:
-                return 1.0 / math.pi
-            return 1.0 / (4.0 * math.pi**2 * self.radius**2) if self.radius > 0.0 else 1.0 / (4.0 * math.pi)
-        area = self.emitter_area()
-        if area == 0.0:
-            return 0.0
-        return 1.0 / (math.pi * area) if self.normalize else 1.0 / math.pi
+        return _MODELS[self.kind].emitter_scale(self)
 
     def emitter_area(self):
         """World-space area of an AREA lamp's emitter (m^2), object scale included."""
@@ -249,7 +412,7 @@ class Lamp:
             local = 0.5 * scale * np.stack([width * np.cos(phi), height * np.sin(phi)], axis=-1)
         else:
             local = 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * [width, height]
-        # Counter-clockwise about the lamp's +Z, the orientation _vector_irradiance needs for points on the
+        # Counter-clockwise about the lamp's +Z, the orientation lamp_shapes.vector_irradiance needs for points on the
         # lit (-Z) side; mirrored object axes flip the lit side with respect to x and y, so reverse then.
         handed = np.dot(np.cross(matrix[:3, 0], matrix[:3, 1]), matrix[:3, 2])
         if handed < 0.0:
@@ -274,101 +437,22 @@ class Lamp:
 
     def sh(self, points, lmax):
         """Unshadowed incident radiance SH of the lamp at ``points`` (N, 3): (N, K, 3) float64, K = (lmax+1)^2."""
-        unit, _ = self._unit_sh(_points(points), band_limit("lmax", lmax), gradient=False)
+        unit, _ = _MODELS[self.kind].unit_sh(self, _points(points), band_limit("lmax", lmax), gradient=False)
         return unit[:, :, None] * self._colour_scale()
 
     def sh_gradient(self, points, lmax):
         """Closed-form d sh / d point: (N, 3, K, 3) float64, [n, a, k, c] = d coeff[k, c] / d x_a (per metre)."""
-        _, gradient = self._unit_sh(_points(points), band_limit("lmax", lmax), gradient=True)
+        _, gradient = _MODELS[self.kind].unit_sh(self, _points(points), band_limit("lmax", lmax), gradient=True)
         return gradient[..., None] * self._colour_scale()
 
     def sh_and_gradient(self, points, lmax):
         """(sh (N, K, 3), sh_gradient (N, 3, K, 3)) computed together."""
-        unit, gradient = self._unit_sh(_points(points), band_limit("lmax", lmax), gradient=True)
+        unit, gradient = _MODELS[self.kind].unit_sh(self, _points(points), band_limit("lmax", lmax), gradient=True)
         scale = self._colour_scale()
         return unit[:, :, None] * scale, gradient[..., None] * scale
 
     def _colour_scale(self):
         return self.strength * self.emitter_scale()
-
-    def _unit_sh(self, points, lmax, gradient):
-        """SH (N, K) of the lamp's shape at unit emitter radiance (spot cone included) and, if asked,
-        its gradient (N, 3, K)."""
-        if self.kind == "SUN":
-            coefficients = self._sun_unit_sh(lmax)
-            count = len(points)
-            return np.broadcast_to(coefficients, (count, coefficients.size)).copy(), (
-                np.zeros((count, 3, coefficients.size)) if gradient else None)
-        if self.kind == "AREA":
-            return self._area_unit_sh(points, lmax, gradient)
-        coefficients, grad = self._sphere_unit_sh(points, lmax, gradient)
-        if self.kind == "SPOT":
-            attenuation, attenuation_gradient = self._spot_factor(points)
-            if gradient:
-                grad = attenuation[:, None, None] * grad + attenuation_gradient[:, :, None] * coefficients[:, None, :]
-            coefficients = attenuation[:, None] * coefficients
-        return coefficients, (grad if gradient else None)
-
-    def _sun_unit_sh(self, lmax):
-        incident = -self.emission_direction  # light arrives from the lamp's +Z side
-        if self.angle == 0.0:
-            return sh.directional(incident, lmax)
-        return sh.disc(incident, 0.5 * self.angle, lmax)
-
-    def _sphere_unit_sh(self, points, lmax, gradient):
-        center = self.position
-        if self.radius > 0.0 and not self.soft_falloff:
-            return sh.sphere_light(center, self.radius, points, lmax)
-        offset = center - points
-        distance = np.linalg.norm(offset, axis=-1)
-        seen = distance > 0.0  # at the lamp's centre the direction is undefined: no light there
-        safe = np.where(seen, distance, 1.0)
-        axis = np.where(seen[:, None], offset / safe[:, None], [0.0, 0.0, 1.0])
-        axis_jacobian = -(np.eye(3) - axis[:, :, None] * axis[:, None, :]) / safe[:, None, None]
-        if self.radius == 0.0:
-            # A Dirac of weight 1/d^2 (intensity falloff) towards the lamp.
-            opening, opening_gradient = np.zeros(len(points)), np.zeros((len(points), 3))
-            weight, weight_gradient = 1.0 / safe**2, 2.0 * axis / safe[:, None] ** 3
-        else:
-            # Soft falloff: a disc of radius r facing the point, a cap with cos(tau) = d / sqrt(d^2 + r^2).
-            hypotenuse = np.hypot(distance, self.radius)
-            opening = self.radius**2 / (hypotenuse * (hypotenuse + distance))
-            opening_gradient = self.radius**2 * axis / hypotenuse[:, None] ** 3
-            weight, weight_gradient = 2.0 * np.pi * opening, 2.0 * np.pi * opening_gradient
-        derivatives = (axis_jacobian, opening_gradient, weight_gradient) if gradient else None
-        coefficients, grad = _lobe_sh(axis, opening, weight, lmax, derivatives)
-        coefficients = np.where(seen[:, None], coefficients, 0.0)
-        return coefficients, (np.where(seen[:, None, None], grad, 0.0) if gradient else None)
-
-    def _area_unit_sh(self, points, lmax, gradient):
-        """The lamp's polygon as the uniform cap with its solid angle and vector irradiance (bands 0, 1 exact),
-        in batches of points so the per-edge Jacobians stay small."""
-        count = len(points)
-        coefficients = np.zeros((count, sh.coeff_count(lmax)))
-        grad = np.zeros((count, 3, coefficients.shape[1])) if gradient else None
-        if self.emitter_area() == 0.0:
-            return coefficients, grad
-        polygon = self.emitter_polygon()
-        lit = np.flatnonzero(self._area_lit(points))
-        for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
-            rows = lit[start:start + _AREA_POINTS_AT_ONCE]
-            cap, cap_gradient = _polygon_cap_sh(polygon, points[rows], lmax, gradient)
-            coefficients[rows] = cap
-            if gradient:
-                grad[rows] = cap_gradient
-        return coefficients, grad
-
-    def _area_lit(self, points):
-        """(N,) bool: points strictly on the emitting (-Z) side of an AREA lamp's plane."""
-        return (points - self.position) @ self.emission_direction > 0.0
-
-    def _spot_factor(self, points):
-        """The cone factor and its gradient, or 1 inside a sphere light (Cycles applies no cone there)."""
-        factor, gradient = self.spot_attenuation(points, gradient=True)
-        if self.radius > 0.0 and not self.soft_falloff:
-            inside = np.linalg.norm(points - self.position, axis=-1) <= self.radius
-            factor, gradient = np.where(inside, 1.0, factor), np.where(inside[:, None], 0.0, gradient)
-        return factor, gradient
 
     def spot_attenuation(self, points, gradient=False):
         """Cycles' spot cone factor (N,) for the direction from the lamp to each point, and (gradient=True)
@@ -402,7 +486,7 @@ class Lamp:
         polygon (Lambert's formula after clipping it to the normal's hemisphere; disk and ellipse as
         1024-gons). SPOT uses the cone factor of the direction to its centre, like ``sh``.
         """
-        return self._unshadowed_irradiance(points, normals, self._area_exact_unit_irradiance)
+        return self._unshadowed_irradiance(points, normals, exact=True)
 
     def direct_irradiance(self, points, normals):
         """Unshadowed direct irradiance (N, 3) as ``ProbeVolume.irradiance`` adds an on-the-fly lamp: the
@@ -413,65 +497,15 @@ class Lamp:
         irradiance V with pi sin^2(tau) = |V|, exact for every normal that sees the whole emitter (E = n . V)
         and evaluated for all points at once (``exact_irradiance`` clips the polygon point by point).
         """
-        return self._unshadowed_irradiance(points, normals, self._area_cap_unit_irradiance)
+        return self._unshadowed_irradiance(points, normals, exact=False)
 
-    def _unshadowed_irradiance(self, points, normals, area_unit_irradiance):
+    def _unshadowed_irradiance(self, points, normals, exact):
         points = _points(points)
         normals = unit_vectors("normals", normals)
         if normals.shape != points.shape:
             raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
-        return self._unit_irradiance(points, normals, area_unit_irradiance)[:, None] * self._colour_scale()
-
-    def _unit_irradiance(self, points, normals, area_unit_irradiance):
-        if self.kind == "SUN":
-            incident = -self.emission_direction
-            cosine = normals @ incident
-            if self.angle == 0.0:
-                return np.maximum(cosine, 0.0)
-            return _cap_irradiance(cosine, np.full(len(points), 0.5 * self.angle))
-        if self.kind == "AREA":
-            return area_unit_irradiance(points, normals)
-        offset = self.position - points
-        distance = np.linalg.norm(offset, axis=-1)
-        cosine = np.einsum("na,na->n", normals, offset) / np.maximum(distance, 1e-300)
-        if self.radius == 0.0:
-            value = np.where(distance > 0.0, np.maximum(cosine, 0.0) / np.maximum(distance, 1e-300) ** 2, 0.0)
-        elif self.soft_falloff:
-            value = _cap_irradiance(cosine, np.arctan2(self.radius, distance))
-        else:
-            outside = distance > self.radius
-            tau = np.arcsin(np.where(outside, self.radius / np.maximum(distance, self.radius), 1.0))
-            value = np.where(outside, _cap_irradiance(cosine, tau), np.pi)
-        if self.kind == "SPOT":
-            value = value * self._spot_factor(points)[0]
-        return value
-
-    def _area_cap_unit_irradiance(self, points, normals):
-        out = np.zeros(len(points))
-        if self.emitter_area() == 0.0:
-            return out
-        polygon = self.emitter_polygon()
-        lit = np.flatnonzero(self._area_lit(points))
-        for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
-            rows = lit[start:start + _AREA_POINTS_AT_ONCE]
-            vector, _ = _vector_irradiance(polygon, points[rows], jacobian=False)
-            length = np.linalg.norm(vector, axis=-1)
-            axis = vector / np.maximum(length, 1e-300)[:, None]
-            tau = np.arcsin(np.sqrt(np.clip(length / np.pi, 0.0, 1.0)))
-            out[rows] = _cap_irradiance(np.einsum("na,na->n", normals[rows], axis), tau)
-        return out
-
-    def _area_exact_unit_irradiance(self, points, normals):
-        out = np.zeros(len(points))
-        if self.emitter_area() == 0.0:
-            return out
-        polygon = self.emitter_polygon(_ROUND_VERTICES_EXACT)
-        for number in np.flatnonzero(self._area_lit(points)):
-            clipped = _clip_to_hemisphere(polygon - points[number], normals[number])
-            if len(clipped) >= 3:
-                vector, _ = _vector_irradiance(clipped, np.zeros((1, 3)), jacobian=False)
-                out[number] = max(float(vector[0] @ normals[number]), 0.0)
-        return out
+        unit = _MODELS[self.kind].unit_irradiance(self, points, normals, exact)
+        return unit[:, None] * self._colour_scale()
 
 
 # Helpers -----------------------------------------------------------------------------------------------
@@ -484,144 +518,3 @@ def _points(points):
     return array
 
 
-def _polygon_cap_sh(polygon, points, lmax, gradient):
-    """SH (N, K) of the cap standing in for a unit-radiance polygon (M, 3) seen from points (N, 3) in front of
-    it, and its gradient (N, 3, K) if asked: about the vector irradiance V, with the polygon's solid angle
-    Omega as weight and the opening o = 2 (1 - |V| / Omega) that makes band 1 equal |V| Y_1m(V / |V|)."""
-    vector, vector_jacobian = _vector_irradiance(polygon, points, jacobian=gradient)
-    solid_angle, solid_angle_gradient = _solid_angle(polygon, points, gradient=gradient)
-    solid_angle = np.maximum(solid_angle, 1e-300)
-    length = np.linalg.norm(vector, axis=-1)
-    safe_length = np.maximum(length, 1e-300)
-    axis = vector / safe_length[:, None]
-    opening = np.clip(2.0 * (1.0 - length / solid_angle), 0.0, 2.0)
-    derivatives = None
-    if gradient:
-        length_gradient = np.einsum("na,nab->nb", axis, vector_jacobian)
-        axis_jacobian = (vector_jacobian - axis[:, :, None] * length_gradient[:, None, :]) / safe_length[:, None, None]
-        opening_gradient = 2.0 * (length[:, None] * solid_angle_gradient
-                                  - solid_angle[:, None] * length_gradient) / solid_angle[:, None] ** 2
-        derivatives = (axis_jacobian, opening_gradient, solid_angle_gradient)
-    return _lobe_sh(axis, opening, solid_angle, lmax, derivatives)
-
-
-def _lobe_sh(axis, opening, weight, lmax, derivatives=None):
-    """SH (N, K) of uniform caps scaled to total weight ``weight`` (N,), and their gradient (N, 3, K) when
-    ``derivatives`` = (d axis (N, 3, 3) [n, i, b], d opening (N, 3), d weight (N, 3)) with respect to the point.
-
-    A cap about unit ``axis`` (N, 3) with opening o = 1 - cos(tau) (N,) and weight W (its solid angle
-    2 pi o for unit radiance) has c_lm = W m_l(o) Y_lm(axis), m_l the mean of the Legendre P_l over
-    [1 - o, 1], so o = 0 is a Dirac of weight W without any division by the opening;
-    d m_l / d o = (P_l(1 - o) - m_l) / o.
-    """
-    band, _ = sh.degree_order(lmax)
-    bands = np.arange(lmax + 1)
-    normalisation = 2.0 * np.pi * np.sqrt((2.0 * bands + 1.0) / (4.0 * np.pi))  # 2 pi K_l0
-    opening = np.maximum(opening, 1e-200)  # m_l -> 1 as o -> 0; 1e-200 keeps disc_zonal out of underflow
-    tau = 2.0 * np.arcsin(np.sqrt(0.5 * opening))
-    mean = sh.disc_zonal(tau, lmax) / (normalisation * opening[:, None])  # (N, lmax+1)
-    basis = sh.evaluate(axis, lmax)
-    profile = weight[:, None] * mean[:, band]
-    coefficients = profile * basis
-    if derivatives is None:
-        return coefficients, None
-    axis_jacobian, opening_gradient, weight_gradient = derivatives
-    rim = np.stack([np.sin(tau), np.zeros_like(tau), np.cos(tau)], axis=-1)
-    legendre = sh.evaluate(rim, lmax)[:, [sh.index(l, 0) for l in bands]] * (2.0 * np.pi / normalisation)  # P_l
-    mean_slope = (legendre - mean) / opening[:, None]
-    surface = sh.evaluate_gradient(axis, lmax)  # (N, K, 3)
-    profile_gradient = (weight_gradient[:, :, None] * mean[:, None, band]
-                        + (weight[:, None] * opening_gradient)[:, :, None] * mean_slope[:, None, band])
-    gradient = profile_gradient * basis[:, None, :]
-    gradient += np.einsum("nki,nib->nbk", surface, axis_jacobian) * profile[:, None, :]
-    return coefficients, gradient
-
-
-def _solid_angle(polygon, points, gradient=True):
-    """Solid angle (N,) of a planar polygon (M, 3) from points (N, 3), oriented as in ``_vector_irradiance``,
-    and (if ``gradient``) its gradient (N, 3) with respect to the point.
-
-    A fan of Van Oosterom-Strackee triangles: tan(omega / 2) = a.(b x c) / (|a||b||c| + (a.b)|c| + (a.c)|b|
-    + (b.c)|a|). The gradient is the Biot-Savart sum over the edges: (a x b)(|a| + |b|) / (|a||b|(|a||b| + a.b)).
-    """
-    a = polygon[None, :, :] - points[:, None, :]  # (N, M, 3)
-    length = np.linalg.norm(a, axis=-1)
-    first, second, third = a[:, :1], a[:, 1:-1], a[:, 2:]
-    l1, l2, l3 = length[:, :1], length[:, 1:-1], length[:, 2:]
-    numerator = np.einsum("nmi,nmi->nm", np.broadcast_to(first, second.shape), np.cross(second, third))
-    denominator = (l1 * l2 * l3 + np.einsum("nmi,nmi->nm", np.broadcast_to(first, second.shape), second) * l3
-                   + np.einsum("nmi,nmi->nm", np.broadcast_to(first, third.shape), third) * l2
-                   + np.einsum("nmi,nmi->nm", second, third) * l1)
-    solid_angle = 2.0 * np.sum(np.arctan2(numerator, denominator), axis=1)
-    if not gradient:
-        return solid_angle, None
-    b, lb = np.roll(a, -1, axis=1), np.roll(length, -1, axis=1)
-    edge = (length + lb) / (length * lb * (length * lb + np.einsum("nmi,nmi->nm", a, b)) + 1e-300)
-    gradient = np.einsum("nmi,nm->ni", np.cross(a, b), edge)
-    return solid_angle, gradient
-
-
-def _vector_irradiance(polygon, points, jacobian=True):
-    """Lambert's vector irradiance V (N, 3) of a unit-radiance planar polygon (M, 3) seen from the points
-    (N, 3), and dV/d point (N, 3, 3) [n, i, b]. The vertices must turn clockwise as the points see them
-    (counter-clockwise about the direction from the points to the polygon, right-handed), so V points
-    towards the polygon.
-
-    V = 1/2 sum_edges theta_e n_e with theta_e the angle the edge subtends and n_e the unit normal of the
-    plane through the point and the edge, so E(n) = n . V for a normal that sees the whole polygon.
-    """
-    a = polygon[None, :, :] - points[:, None, :]  # (N, M, 3)
-    b = np.roll(a, -1, axis=1)
-    cross = np.cross(a, b)
-    sine = np.linalg.norm(cross, axis=-1)  # |a||b| sin(theta)
-    cosine = np.einsum("nmi,nmi->nm", a, b)
-    theta = np.arctan2(sine, cosine)
-    safe = np.maximum(sine, 1e-300)
-    normal = cross / safe[..., None]
-    vector = 0.5 * np.einsum("nm,nmi->ni", theta, normal)
-    if not jacobian:
-        return vector, None
-    w = a - b
-    # d cross / d p = -[w]x ; d sine / d p = w x n ; d cosine / d p = -(a + b).
-    theta_gradient = (cosine[..., None] * np.cross(w, normal) + sine[..., None] * (a + b)) / (
-        sine**2 + cosine**2 + 1e-300)[..., None]
-    skew = np.zeros(w.shape + (3,))
-    skew[..., 0, 1], skew[..., 0, 2] = -w[..., 2], w[..., 1]
-    skew[..., 1, 0], skew[..., 1, 2] = w[..., 2], -w[..., 0]
-    skew[..., 2, 0], skew[..., 2, 1] = -w[..., 1], w[..., 0]
-    projector = np.eye(3) - normal[..., :, None] * normal[..., None, :]
-    normal_jacobian = -(projector @ skew) / safe[..., None, None]
-    jac = 0.5 * (np.einsum("nmi,nmb->nib", normal, theta_gradient) + np.einsum("nm,nmib->nib", theta, normal_jacobian))
-    return vector, jac
-
-
-def _clip_to_hemisphere(polygon, normal):
-    """Sutherland-Hodgman clip of a polygon (M, 3), given relative to the point, to n . x >= 0."""
-    height = polygon @ normal
-    out = []
-    count = len(polygon)
-    for i in range(count):
-        j = (i + 1) % count
-        if height[i] >= 0.0:
-            out.append(polygon[i])
-        if (height[i] >= 0.0) != (height[j] >= 0.0):
-            t = height[i] / (height[i] - height[j])
-            out.append(polygon[i] + t * (polygon[j] - polygon[i]))
-    return np.array(out).reshape(-1, 3)
-
-
-def _cap_irradiance(cosine, tau):
-    """Irradiance (N,) from a unit-radiance cap of half angle ``tau`` whose axis makes cosine ``cosine``
-    with the normal, the part below the horizon removed (Snyder 1996, exact)."""
-    cosine = np.clip(cosine, -1.0, 1.0)
-    sine = np.sqrt(np.maximum(1.0 - cosine**2, 0.0))
-    sin_tau, cos_tau = np.sin(tau), np.cos(tau)
-    full = np.pi * sin_tau**2 * cosine
-    # cos(theta) >= sin(tau): the whole cap is above the horizon; cos(theta) <= -sin(tau): all below.
-    above = cosine >= sin_tau
-    below = cosine <= -sin_tau
-    cot_tau = cos_tau / np.maximum(sin_tau, 1e-300)
-    y = np.clip(-cot_tau * cosine / np.maximum(sine, 1e-300), -1.0, 1.0)
-    root = sine * np.sqrt(1.0 - y**2)
-    partial = (cosine * np.arccos(y) - cot_tau * root) * sin_tau**2 + np.arctan2(root, cot_tau)
-    return np.where(above, full, np.where(below, 0.0, partial))

@@ -9,7 +9,8 @@ CORE_MODULES = (
     "sh_probes_addon.quality", "sh_probes_addon.environment", "sh_probes_addon.settings",
     "sh_probes_addon.errors", "sh_probes_addon.cli", "sh_probes_addon.export_three",
     "sh_probes_addon.preview_atlas", "sh_probes_addon.probe_batch", "sh_probes_addon.checkpoint",
-    "sh_probes_addon.memory",
+    "sh_probes_addon.memory", "sh_probes_addon.lamp_shapes", "sh_probes_addon.surface_error",
+    "sh_probes_addon.distributed",
 )
 
 

@@ -6,49 +6,64 @@ Functions take a NodeBuilder and sockets, and return sockets.
 
 import math
 
-__all__ = ["lamp_irradiance", "cap_irradiance", "spot_attenuation", "area_cap"]
+__all__ = ["lamp_irradiance", "KINDS", "cap_irradiance", "spot_attenuation", "area_cap"]
 
 
 def lamp_irradiance(nodes, lamp, position, normal):
     """Socket: the unshadowed irradiance of an on-the-fly ``lamp`` (a lamps.Lamp) at the shading point,
     in closed form exactly as ``Lamp.direct_irradiance`` computes it: a uniform cap (or a Dirac) about the
-    direction towards the lamp, cut by the normal's horizon."""
+    direction towards the lamp, cut by the normal's horizon; ``KINDS`` holds each kind's graph."""
     colour = tuple(float(v) for v in lamp.strength * lamp.emitter_scale())
-    if lamp.kind == "SUN":
-        incident = tuple(float(v) for v in -lamp.emission_direction)
-        cosine = nodes.vector("DOT_PRODUCT", normal, incident)
-        if lamp.angle == 0.0:
-            unit = nodes.math("MAXIMUM", cosine, 0.0)
-        else:
-            unit = cap_irradiance(nodes, cosine, math.sin(0.5 * lamp.angle) ** 2)
-    elif lamp.kind == "AREA":
-        axis, sin_sq = area_cap(nodes, lamp, position)
-        unit = cap_irradiance(nodes, nodes.vector("DOT_PRODUCT", axis, normal), sin_sq)
-        lit = nodes.math("GREATER_THAN", nodes.vector("DOT_PRODUCT", nodes.vector("SUBTRACT", position, tuple(lamp.position)),
-                                                      tuple(lamp.emission_direction)), 0.0)
-        unit = nodes.math("MULTIPLY", unit, lit)
-    else:
-        offset = nodes.vector("SUBTRACT", tuple(lamp.position), position)
-        distance_sq = nodes.vector("DOT_PRODUCT", offset, offset)
-        cosine = nodes.vector("DOT_PRODUCT", nodes.vector("NORMALIZE", offset), normal)
-        radius_sq = lamp.radius**2
-        if lamp.radius == 0.0:  # a Dirac of intensity falling as 1/d^2
-            unit = nodes.math("DIVIDE", nodes.math("MAXIMUM", cosine, 0.0), distance_sq)
-        elif lamp.soft_falloff:  # a disc facing the point: tan tau = r / d
-            unit = cap_irradiance(nodes, cosine, nodes.math("DIVIDE", radius_sq, nodes.math("ADD", distance_sq, radius_sq)))
-        else:  # a sphere: sin tau = r / d outside; inside, light from every direction (E = pi)
-            outside = nodes.math("GREATER_THAN", distance_sq, radius_sq)
-            sin_sq = nodes.math("MINIMUM", nodes.math("DIVIDE", radius_sq, distance_sq), 1.0)
-            unit = nodes.math("MULTIPLY_ADD", outside, nodes.math("SUBTRACT", cap_irradiance(nodes, cosine, sin_sq), math.pi),
-                              math.pi)
-        if lamp.kind == "SPOT":
-            unit = nodes.math("MULTIPLY", unit, spot_attenuation(nodes, lamp, position))
-    return nodes.vector("SCALE", colour, scale=unit)
+    return nodes.vector("SCALE", colour, scale=KINDS[lamp.kind](nodes, lamp, position, normal))
+
+
+def _sun_unit(nodes, lamp, position, normal):
+    """A sun's irradiance at unit radiance: a cap of half angle angle / 2, a Dirac when the angle is 0."""
+    incident = tuple(float(v) for v in -lamp.emission_direction)
+    cosine = nodes.vector("DOT_PRODUCT", normal, incident)
+    if lamp.angle == 0.0:
+        return nodes.math("MAXIMUM", cosine, 0.0)
+    return cap_irradiance(nodes, cosine, math.sin(0.5 * lamp.angle) ** 2)
+
+
+def _point_unit(nodes, lamp, position, normal):
+    """A point lamp's irradiance at unit radiance: a Dirac, a soft-falloff disc or a sphere."""
+    offset = nodes.vector("SUBTRACT", tuple(lamp.position), position)
+    distance_sq = nodes.vector("DOT_PRODUCT", offset, offset)
+    cosine = nodes.vector("DOT_PRODUCT", nodes.vector("NORMALIZE", offset), normal)
+    radius_sq = lamp.radius**2
+    if lamp.radius == 0.0:  # a Dirac of intensity falling as 1/d^2
+        return nodes.math("DIVIDE", nodes.math("MAXIMUM", cosine, 0.0), distance_sq)
+    if lamp.soft_falloff:  # a disc facing the point: tan tau = r / d
+        return cap_irradiance(nodes, cosine, nodes.math("DIVIDE", radius_sq, nodes.math("ADD", distance_sq, radius_sq)))
+    # A sphere: sin tau = r / d outside; inside, light from every direction (E = pi).
+    outside = nodes.math("GREATER_THAN", distance_sq, radius_sq)
+    sin_sq = nodes.math("MINIMUM", nodes.math("DIVIDE", radius_sq, distance_sq), 1.0)
+    return nodes.math("MULTIPLY_ADD", outside, nodes.math("SUBTRACT", cap_irradiance(nodes, cosine, sin_sq), math.pi),
+                      math.pi)
+
+
+def _spot_unit(nodes, lamp, position, normal):
+    """A spot: the point lamp's irradiance times the cone factor."""
+    return nodes.math("MULTIPLY", _point_unit(nodes, lamp, position, normal), spot_attenuation(nodes, lamp, position))
+
+
+def _area_unit(nodes, lamp, position, normal):
+    """An area lamp: the cap with its vector irradiance, on its emitting side only."""
+    axis, sin_sq = area_cap(nodes, lamp, position)
+    unit = cap_irradiance(nodes, nodes.vector("DOT_PRODUCT", axis, normal), sin_sq)
+    lit = nodes.math("GREATER_THAN", nodes.vector("DOT_PRODUCT", nodes.vector("SUBTRACT", position, tuple(lamp.position)),
+                                                  tuple(lamp.emission_direction)), 0.0)
+    return nodes.math("MULTIPLY", unit, lit)
+
+
+# Each lamp kind's graph, one function per kind as lamps._MODELS has one class per kind.
+KINDS = {"SUN": _sun_unit, "POINT": _point_unit, "SPOT": _spot_unit, "AREA": _area_unit}
 
 
 def cap_irradiance(nodes, cosine, sin_sq):
     """Irradiance of a unit-radiance cap with sin^2(tau) ``sin_sq`` whose axis makes ``cosine`` with the
-    normal, the part below the horizon removed: Snyder's closed form, as ``lamps.cap_irradiance``.
+    normal, the part below the horizon removed: Snyder's closed form, as ``lamp_shapes.cap_irradiance``.
     Divisors are floored so every branch stays finite in float32 (the branches are mixed by 0/1 factors)."""
     sin_tau = nodes.math("SQRT", sin_sq)
     cot_tau = nodes.math("DIVIDE", nodes.math("SQRT", nodes.math("SUBTRACT", 1.0, sin_sq)), nodes.math("MAXIMUM", sin_tau, 1e-12))
