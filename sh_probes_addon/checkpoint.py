@@ -210,7 +210,8 @@ class Checkpoint:
         try:
             os.makedirs(checkpoint.folder)
         except OSError as error:
-            raise BakeError(f"cannot make the checkpoint folder {checkpoint.folder}: {error.strerror or error}") from None
+            raise BakeError(f"cannot make the checkpoint folder {checkpoint.folder}: "
+                            f"{error.strerror or error}") from None
         try:
             write_atomic(path, json.dumps(manifest, indent=1, sort_keys=True).encode("utf-8"))
         except BaseException:
@@ -267,7 +268,8 @@ class Checkpoint:
             for name, (shape, dtype) in shapes.items():
                 value = archive[name]
                 if value.shape != tuple(shape) or value.dtype != np.dtype(dtype):
-                    raise ValueError(f"array {name} is {value.dtype}{value.shape}, expected {np.dtype(dtype)}{tuple(shape)}")
+                    raise ValueError(f"array {name} is {value.dtype}{value.shape}, "
+                                     f"expected {np.dtype(dtype)}{tuple(shape)}")
                 arrays[name] = value
             notes = json.loads(archive[_NOTES].tobytes().decode("utf-8"))
         if not isinstance(notes, dict) or notes.get("batch", notes.get("chunk")) != int(batch):

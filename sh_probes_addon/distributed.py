@@ -23,6 +23,7 @@ import uuid
 
 from . import partition
 from .errors import BakeError
+from .volume import ProbeVolume, write_atomic
 
 __all__ = ["add_arguments", "run_from_args", "forwarded_bake_args", "bake_distributed", "bake_part"]
 
@@ -39,7 +40,7 @@ _CLIENT_ONLY = {"out", "part", "report", "save", "dask", "dask_part_count", "das
 
 
 def _import_distributed():
-    try:
+    try:  # an optional dependency (requirements-distributed.txt), so imported only when --dask asks for it
         import distributed
     except ImportError:
         raise BakeError("--dask needs dask.distributed: pip install -r requirements-distributed.txt") from None
@@ -80,8 +81,6 @@ def run_from_args(args, progress=None):
         bake_command=shlex.split(args.dask_bake_command) if args.dask_bake_command else None,
     )
     if getattr(args, "report", None):
-        from .volume import write_atomic
-
         write_atomic(args.report, json.dumps(report, indent=2).encode())
     print(f"sh_probes: baked {report['part_count']} parts on {len(report['workers'])} workers in "
           f"{report['timings']['total']:.1f} s (merge {report['timings']['merge']:.2f} s) into {args.out}")
@@ -105,7 +104,8 @@ def forwarded_bake_args(parser, args):
     blend_path = getattr(args, positionals[0].dest)
     argv, forwarded = [], []
     for action in actions:
-        if not action.option_strings or action.dest in _CLIENT_ONLY or argparse.SUPPRESS in (action.dest, action.default):
+        client_only = action.dest in _CLIENT_ONLY or argparse.SUPPRESS in (action.dest, action.default)
+        if not action.option_strings or client_only:
             continue
         value = getattr(args, action.dest, action.default)
         if value == action.default:
@@ -150,7 +150,6 @@ def bake_distributed(blend_path, out_path, bake_args, scheduler_address, part_co
     Raises BakeError when the cluster cannot be reached or a part fails after its retries.
     """
     distributed = _import_distributed()
-    from .volume import ProbeVolume
 
     started = time.perf_counter()
     blend_path, out_path = os.path.abspath(blend_path), os.path.abspath(out_path)
@@ -226,7 +225,7 @@ def bake_part(argv, bake_command=None):
     process (with the processes it waited for), None where the OS does not report them. A non-zero
     exit raises BakeError quoting the end of the process's output, so Dask retries the part.
     """
-    from distributed import get_worker
+    from distributed import get_worker  # the optional dependency again, on a worker that has it
 
     command = list(bake_command) if bake_command else [sys.executable, "-m", "sh_probes_addon"]
     package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -19,6 +19,7 @@ from . import sh
 from .errors import SHProbesError
 from .settings import BakeSettings
 from .sh.checks import band_limit, finite_array
+from .volume import ProbeVolume, local_from_grid
 
 __all__ = [
     "MAPPING_TYPES",
@@ -129,8 +130,6 @@ def one_probe_volume(coefficients, location=(0.0, 0.0, 0.0), size=1.0, metadata=
     The probe sits at ``location`` in a box of half-width ``size``; there are no gradients (distant
     light does not change with position). ``metadata`` (dict) records where the light came from.
     """
-    from .volume import ProbeVolume, local_from_grid
-
     coefficients = finite_array("coefficients", coefficients)
     lmax = math.isqrt(coefficients.shape[0]) - 1
     if coefficients.ndim != 2 or coefficients.shape != (sh.coeff_count(lmax), 3):

@@ -8,7 +8,8 @@ import numpy as np
 
 from . import sh
 
-__all__ = ["polygon_cap_sh", "lobe_sh", "polygon_solid_angle", "vector_irradiance", "clip_to_hemisphere", "cap_irradiance"]
+__all__ = ["polygon_cap_sh", "lobe_sh", "polygon_solid_angle", "vector_irradiance", "clip_to_hemisphere",
+           "cap_irradiance"]
 
 
 def polygon_cap_sh(polygon, points, lmax, gradient):

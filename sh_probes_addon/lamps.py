@@ -111,7 +111,10 @@ class _Sun:
     @staticmethod
     def unit_sh(lamp, points, lmax, gradient):
         incident = -lamp.emission_direction  # light arrives from the lamp's +Z side
-        coefficients = sh.directional(incident, lmax) if lamp.angle == 0.0 else sh.disc(incident, 0.5 * lamp.angle, lmax)
+        if lamp.angle == 0.0:
+            coefficients = sh.directional(incident, lmax)
+        else:
+            coefficients = sh.disc(incident, 0.5 * lamp.angle, lmax)
         count = len(points)
         return np.broadcast_to(coefficients, (count, coefficients.size)).copy(), (
             np.zeros((count, 3, coefficients.size)) if gradient else None)

@@ -101,7 +101,7 @@ def resident_mb():
     except (OSError, ValueError, IndexError, AttributeError):
         pass
     try:
-        import resource
+        import resource  # Unix only
     except ImportError:
         return 0.0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

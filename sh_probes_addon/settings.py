@@ -1,6 +1,6 @@
 """Bake settings as a plain dataclass, shared by the UI properties, the CLI and the tests."""
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 from .errors import BakeError
 from .lamps import STORAGE_MODES

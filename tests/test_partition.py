@@ -7,7 +7,6 @@ import pytest
 
 from sh_probes_addon import partition, validity
 from sh_probes_addon.errors import BakeError, SHProbesError
-from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
 from sh_probes_addon.volume import ProbeVolume
 from volumes import full_volume, split_into_parts

@@ -1,7 +1,6 @@
 """The bpy-free numerics of one render batch (probe_batch), against closed forms."""
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest

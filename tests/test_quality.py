@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from sh_probes_addon import capture, environment, quality, sh
+from sh_probes_addon import auto_plan, capture, environment, quality, sh
 from sh_probes_addon.errors import BakeError
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
@@ -220,7 +220,7 @@ def test_auto_plan_captures_every_valid_probe_again_once_one_is_too_coarse():
     probe with the same cap (does not count). Both valid probes go again, at the resolution the cap's estimate
     asks; a later chunk of smooth skies alone stays at 12 px."""
     settings = BakeSettings(resolution=(5, 1, 1), quality="AUTO", tolerance=0.02, samples=32, capture_resolution=12)
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     cap, sky = cap_capture(12, 0.15)[0], np.full((144, 3), CAP_SKY)
     copies = np.stack([cap, sky, cap])
     basis = capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
@@ -337,7 +337,7 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
     """Auto on a 2x2x2 volume of distant light: order from the truncation error, no gradients (the light
     does not change), zonal about the sun, and the user's window applied last with its cost reported."""
     settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.02, window="MIN_RINGING")
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.lmax == quality.AUTO_REFERENCE_ORDER and plan.working_settings.window == "NONE"
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")  # light arrives from +Z
     plan.distant = environment.constant_environment((0.2, 0.3, 0.5), plan.working_settings.lmax)
@@ -365,14 +365,14 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
 
 def test_auto_plan_counts_valid_probes_and_refuses_split_bakes():
     settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO")
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     probes = np.stack([sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.0)]).reshape(2, 1, 1, -1, 3)
     state = np.array([0, INVALID], dtype=np.uint8).reshape(2, 1, 1)
     volume = ProbeVolume((2, 1, 1), local_from_grid((2, 1, 1)), 16, probes, probe_state=state)
     kept = plan.decide(volume)
     assert kept.lmax == plan.report["order"]["chosen"] < 8  # the bare-Dirac probe is invalid: it does not count
     with pytest.raises(BakeError, match="one part"):
-        quality.AutoPlan(BakeSettings(quality="AUTO", part=(0, 2)))
+        auto_plan.AutoPlan(BakeSettings(quality="AUTO", part=(0, 2)))
     with pytest.raises(BakeError, match="tolerance"):
         BakeSettings(quality="AUTO", tolerance=0.0)
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sh_probes_addon import environment, quality, sh, surface_error
+from sh_probes_addon import auto_plan, environment, quality, sh, surface_error
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
@@ -66,7 +66,7 @@ def test_auto_estimates_the_interpolation_error_of_a_known_field(rng):
     so at a check point x the error is |2 + clip(x) - f(x)| / f(x), whatever the normal. Auto's estimate
     is its median and max."""
     settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.02, gradient_mode="NONE")
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     world_from_grid = local_from_grid((2, 1, 1))
 
     def field(x):
@@ -132,7 +132,7 @@ def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):
     nothing (order 8 keeps a 10-degree sun to under 1%), while the point lamp's 1/d^2 falls by 10x across a
     cell and does not interpolate. Auto bakes the sun and keeps the point lamp on the fly."""
     settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.05, gradient_mode="NONE")
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.lamp_mode == "ON_THE_FLY"  # Auto decides the storage after the bake
     world_from_grid = local_from_grid((2, 2, 2))
     sky = environment.constant_environment((0.1, 0.1, 0.1), 16)

@@ -5,13 +5,12 @@ import json
 import os
 import subprocess
 import sys
-import types
 
 import numpy as np
 import OpenEXR
 import pytest
 
-from sh_probes_addon import cli, volume
+from sh_probes_addon import cli, volume, volume_file
 from sh_probes_addon.errors import ProbeFileError
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -103,11 +102,8 @@ class FakeLamp:
 
 @pytest.fixture
 def fake_lamps_module(monkeypatch):
-    """Loading resolves lamps through sh_probes_addon.lamps.Lamp; point it at FakeLamp."""
-    module = types.ModuleType("sh_probes_addon.lamps")
-    module.Lamp = FakeLamp
-    monkeypatch.setitem(sys.modules, "sh_probes_addon.lamps", module)
-    return module
+    """Loading builds lamps with volume_file.Lamp; point it at FakeLamp."""
+    monkeypatch.setattr(volume_file, "Lamp", FakeLamp)
 
 
 def full_volume(rng, resolution=(3, 2, 4), lmax=2, lamps=2):
@@ -640,7 +636,7 @@ def test_bad_files_raise_probe_file_error_naming_file_and_problem(rng, corrupt, 
 def test_absurd_dimensions_are_refused_before_reading_pixels(rng, monkeypatch):
     data = rewrite(full_volume(rng, lamps=0).to_bytes(),
                    {"shProbesResolution": np.array([4096, 4096, 1], np.int32)})
-    monkeypatch.setattr(volume, "_decode_pixels", lambda *args: pytest.fail("pixels decoded"))
+    monkeypatch.setattr(OpenEXR, "File", lambda *args, **kwargs: pytest.fail("pixels decoded"))
     with pytest.raises(ProbeFileError, match="exceeds|data window"):
         ProbeVolume.from_bytes(data, "big.exr")
 

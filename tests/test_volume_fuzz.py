@@ -9,12 +9,11 @@ Every kind of mutation must produce refusals, and a NaN or Inf anywhere in the p
 import math
 import re
 import struct
-import sys
-import types
 
 import numpy as np
 import pytest
 
+from sh_probes_addon import volume_file
 from sh_probes_addon.errors import ProbeFileError
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -46,9 +45,7 @@ class StrictFakeLamp:
 
 @pytest.fixture
 def fake_lamps_module(monkeypatch):
-    module = types.ModuleType("sh_probes_addon.lamps")
-    module.Lamp = StrictFakeLamp
-    monkeypatch.setitem(sys.modules, "sh_probes_addon.lamps", module)
+    monkeypatch.setattr(volume_file, "Lamp", StrictFakeLamp)  # the lamp model the reader builds lamps with
 
 
 def valid_files():

@@ -27,7 +27,7 @@ import uuid
 import bpy
 import numpy as np
 
-from .. import capture, memory, partition, probe_batch, quality, sh, surface_error, validity
+from .. import auto_plan, capture, memory, partition, probe_batch, quality, sh, surface_error, validity
 from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
@@ -114,7 +114,7 @@ class Bake:
             self.settings = self._settings_from_object()
         settings = self.settings
         settings.validate()
-        self.auto = quality.AutoPlan(settings) if settings.quality == "AUTO" else None
+        self.auto = auto_plan.AutoPlan(settings) if settings.quality == "AUTO" else None
         if self.auto is not None:  # Auto bakes its working settings and decides in finish()
             settings = self.settings = self.auto.working_settings
         if not hasattr(self.scene, "cycles"):
@@ -301,7 +301,7 @@ class Bake:
             return False
         resolution, capped = refined
         self.grid_rounds[-1]["capped_next"] = capped
-        self.auto = quality.AutoPlan(dataclasses.replace(requested, resolution=resolution))
+        self.auto = auto_plan.AutoPlan(dataclasses.replace(requested, resolution=resolution))
         self.auto.distant, self.auto.report["distant_light"] = auto.distant, auto.report["distant_light"]
         self.settings = self.auto.working_settings
         self._lay_out()

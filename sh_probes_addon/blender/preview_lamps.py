@@ -52,8 +52,8 @@ def _area_unit(nodes, lamp, position, normal):
     """An area lamp: the cap with its vector irradiance, on its emitting side only."""
     axis, sin_sq = area_cap(nodes, lamp, position)
     unit = cap_irradiance(nodes, nodes.vector("DOT_PRODUCT", axis, normal), sin_sq)
-    lit = nodes.math("GREATER_THAN", nodes.vector("DOT_PRODUCT", nodes.vector("SUBTRACT", position, tuple(lamp.position)),
-                                                  tuple(lamp.emission_direction)), 0.0)
+    offset = nodes.vector("SUBTRACT", position, tuple(lamp.position))
+    lit = nodes.math("GREATER_THAN", nodes.vector("DOT_PRODUCT", offset, tuple(lamp.emission_direction)), 0.0)
     return nodes.math("MULTIPLY", unit, lit)
 
 
@@ -66,13 +66,17 @@ def cap_irradiance(nodes, cosine, sin_sq):
     normal, the part below the horizon removed: Snyder's closed form, as ``lamp_shapes.cap_irradiance``.
     Divisors are floored so every branch stays finite in float32 (the branches are mixed by 0/1 factors)."""
     sin_tau = nodes.math("SQRT", sin_sq)
-    cot_tau = nodes.math("DIVIDE", nodes.math("SQRT", nodes.math("SUBTRACT", 1.0, sin_sq)), nodes.math("MAXIMUM", sin_tau, 1e-12))
-    sine = nodes.math("SQRT", nodes.math("MAXIMUM", nodes.math("MULTIPLY_ADD", cosine, nodes.math("MULTIPLY", cosine, -1.0), 1.0), 0.0))
+    cot_tau = nodes.math("DIVIDE", nodes.math("SQRT", nodes.math("SUBTRACT", 1.0, sin_sq)),
+                         nodes.math("MAXIMUM", sin_tau, 1e-12))
+    sine = nodes.math("SQRT", nodes.math("MAXIMUM", nodes.math(
+        "MULTIPLY_ADD", cosine, nodes.math("MULTIPLY", cosine, -1.0), 1.0), 0.0))
     y = nodes.clamp(nodes.math("DIVIDE", nodes.math("MULTIPLY", cot_tau, nodes.math("MULTIPLY", cosine, -1.0)),
                                nodes.math("MAXIMUM", sine, 1e-12)), -1.0, 1.0)
-    root = nodes.math("MULTIPLY", sine, nodes.math("SQRT", nodes.math("MAXIMUM", nodes.math("MULTIPLY_ADD", y, nodes.math("MULTIPLY", y, -1.0), 1.0), 0.0)))
+    root = nodes.math("MULTIPLY", sine, nodes.math("SQRT", nodes.math("MAXIMUM", nodes.math(
+        "MULTIPLY_ADD", y, nodes.math("MULTIPLY", y, -1.0), 1.0), 0.0)))
     partial = nodes.math("MULTIPLY_ADD",
-                         nodes.math("SUBTRACT", nodes.math("MULTIPLY", cosine, nodes.math("ARCCOSINE", y)), nodes.math("MULTIPLY", cot_tau, root)),
+                         nodes.math("SUBTRACT", nodes.math("MULTIPLY", cosine, nodes.math("ARCCOSINE", y)),
+                                    nodes.math("MULTIPLY", cot_tau, root)),
                          sin_sq, nodes.math("ARCTAN2", root, cot_tau))
     full = nodes.math("MULTIPLY", nodes.math("MULTIPLY", sin_sq, cosine), math.pi)
     above = nodes.math("GREATER_THAN", cosine, sin_tau)  # the whole cap above the horizon

@@ -81,7 +81,8 @@ def add_arguments(parser):
     light.add_argument("--indirect-only", action="store_true",
                        help="leave the lamps' direct light out (for engines that add it themselves)")
     light.add_argument("--lamp-mode", choices=sorted(LAMP_MODE_CHOICES),
-                       help="store lamps baked into the SH, on the fly, or auto (on the fly; beyond 8 the weakest baked)")
+                       help="store lamps baked into the SH, on the fly, or auto "
+                            "(on the fly; beyond 8 the weakest baked)")
     light.add_argument("--shadow-rays", type=int, metavar="N", help="shadow rays per probe and soft lamp")
     light.add_argument("--window", choices=sorted(WINDOW_CHOICES), help="de-ringing window on the baked SH")
     light.add_argument("--window-width", type=float, metavar="W", help="window width in bands (0: order + 1)")

@@ -2,6 +2,11 @@
 
 import os
 
+from ..errors import BakeError
+from ..partition import merge
+from ..validity import DILATED, INVALID
+from ..volume import ProbeVolume
+
 HELP = "merge the parts of a split bake (bake --part I/N) into one volume"
 
 
@@ -11,11 +16,6 @@ def add_arguments(parser):
 
 
 def run(args):
-    from ..partition import merge
-    from ..errors import BakeError
-    from ..validity import DILATED, INVALID
-    from ..volume import ProbeVolume
-
     out = os.path.abspath(args.out)
     if any(os.path.abspath(part) == out for part in args.parts):
         raise BakeError(f"--out {args.out} is one of the parts; write the merged volume elsewhere")

@@ -1,0 +1,476 @@
+"""Auto quality for one bake, bpy-free: ``AutoPlan`` makes the decisions (capture, samples, order,
+gradients, zonal model, lamp storage, window, surface error) from ``quality``'s estimates and leaves
+them as data in its report; ``auto_sentences`` alone writes the report's sentences from that data.
+docs/quality.md explains every decision.
+"""
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from . import sh, surface_error, validity
+from .capture import COPIES, noise_estimate, project
+from .errors import BakeError
+from .quality import (
+    AUTO_MAX_ORDER, AUTO_REFERENCE_ORDER, GRID_PROBES_FACTOR, GRID_ROUNDS_MAX, LAMP_BAKE_SLACK,
+    MAX_CAPTURE_RESOLUTION, MAX_RESOLUTION_FACTOR, MAX_SAMPLE_FACTOR, NOISE_AIM, TRUNCATION_FLOOR,
+    TRUNCATION_MARGIN, choose_order, error_budget, gradient_decision, irradiance_noise_gain, neighbour_errors,
+    resolution_bound, resolution_cap, resolution_for, sample_to_target, samples_at_resolution, shared_budget,
+    truncated, truncation_errors, truncation_targets, window_cost, zonal_fit,
+)
+from .settings import BakeSettings
+from .volume import ProbeVolume
+
+__all__ = ["CheckView", "AutoPlan", "auto_sentences"]
+
+
+class CheckView(NamedTuple):
+    """The check probes (``surface_error.CheckProbes``) as Auto compares volumes with them: the working
+    volume's on-the-fly ``lamps`` (their visibility rows in ``checks``), random ``normals`` (n, M, 3), the
+    ``truth`` there (n, M, 3) and each check probe's relative irradiance ``noise`` (n,)."""
+
+    checks: object
+    lamps: list
+    normals: np.ndarray
+    truth: np.ndarray
+    noise: np.ndarray
+
+    def errors(self, volume):
+        """Relative irradiance errors (n, M) of ``volume`` at the check points and normals."""
+        points = np.repeat(self.checks.points, self.normals.shape[1], axis=0)
+        predicted = volume.irradiance(points, self.normals.reshape(-1, 3)).reshape(self.normals.shape)
+        return surface_error.surface_errors(predicted, self.truth)
+
+
+class AutoPlan:
+    """Auto mode for one bake: what it changes before the renders and decides after them.
+
+    ``settings`` are the user's (quality 'AUTO', tolerance); ``working_settings`` those the bake
+    runs with (the reference order, analytic gradients, no window: the window comes after the order
+    is chosen). ``decide(volume)`` returns the volume Auto keeps, and ``report`` says what was
+    modelled and what was skipped, with the numbers behind each decision.
+    """
+
+    def __init__(self, settings):
+        if settings.part[1] > 1:
+            raise BakeError("Auto quality decides from the whole volume: bake it in one part, not split into parts")
+        self.settings = settings
+        self._set_budget(*error_budget(settings.tolerance))
+        values = settings.to_dict()
+        values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
+                      gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC",
+                      capture_resolution=settings.capture_resolution + settings.capture_resolution % 2,
+                      lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode)
+        self.working_settings = BakeSettings.from_dict(values)
+        self.distant = None  # set by the bake: the world's SH when the volume sees only distant light
+        self.samples_used = []  # (capture resolution, samples per copy), one entry per render
+        self.resolution_error = np.zeros(int(np.prod(settings.resolution)))  # per probe, at its final capture
+        self.captures = []  # per render batch: what choose_capture decided, with its numbers
+        self.report = {"tolerance": settings.tolerance, "modelled": [], "skipped": []}
+
+    def _set_budget(self, truncation, noise, resolution):
+        self.truncation_target, self.noise_target, self.resolution_target = truncation, noise, resolution
+        self.noise_target_l00 = noise / irradiance_noise_gain(AUTO_REFERENCE_ORDER)
+
+    def max_rays(self):
+        """Rays per copy and probe adaptive sampling may spend: MAX_SAMPLE_FACTOR x the requested
+        samples per copy at the working resolution, whatever resolution they end up at."""
+        working = self.working_settings
+        return MAX_SAMPLE_FACTOR * -(-working.samples // COPIES) * working.capture_resolution**2
+
+    def sample_to_target(self, render, first, samples, solid_angles, resolution):
+        """``sample_to_target`` for this bake's noise target, from ``samples`` (per copy) at capture
+        ``resolution`` up to ``max_rays``; records the samples each render used."""
+        ceiling = max(samples, self.max_rays() // resolution**2)
+        captured, total, _ = sample_to_target(render, first, samples, solid_angles, self.noise_target_l00, ceiling)
+        self.samples_used.append((int(resolution), total))
+        return captured
+
+    def choose_capture(self, flat, first, height, width, basis, solid_angles, valid, samples):
+        """After a render batch's first pass (``samples`` per copy, layout H x W, ``basis``): the
+        probes to capture again, the resolution and the samples per copy to capture them with.
+
+        ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. When any valid
+        probe's ``resolution_bound`` exceeds the resolution target, every valid probe goes again, at
+        the resolution the worst needs (``resolution_for``), with the rays their worst noise needs
+        (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
+        """
+        mean, copy_a, copy_b = first
+        resolution = int(height)  # a tile is R x R, a panorama R x 2R
+        if not self.captures and np.any(valid):  # the first render batch shares out the budget
+            truncation = truncation_errors(project(mean, basis))[:, AUTO_MAX_ORDER]
+            needed = float(truncation[np.asarray(valid, dtype=bool)].max())
+            self._set_budget(*shared_budget(self.settings.tolerance, needed))
+            self.report["budget"] = {"truncation_needed_first_pass": needed}
+        errors = resolution_bound(copy_a, copy_b, height, width, basis)
+        self.resolution_error[flat] = errors
+        # Every valid probe goes once any needs to: near a sub-pixel emitter the estimate of a coarse
+        # capture is itself seed-dependent, and read 2-3x under the error on sphere_light's probes just
+        # below the target; the finer capture is measured again (record_capture) and that decides.
+        valid = np.asarray(valid, dtype=bool)
+        again = valid & bool(np.any(valid & (errors > self.resolution_target)))
+        worst = float(errors[valid].max()) if np.any(valid) else 0.0
+        record = {"probes": int(len(flat)), "again": int(np.count_nonzero(again)), "error_max": worst,
+                  "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}
+        self.captures.append(record)
+        if not np.any(again):
+            return again, resolution, int(samples)
+        chosen, capped = resolution_for(worst, resolution, self.resolution_target, self.settings.capture_resolution)
+        if chosen == resolution:  # the cap is the resolution already: more pixels are not allowed
+            record["capped"] = True
+            return np.zeros_like(again), resolution, int(samples)
+        noise = float(noise_estimate(copy_a[again], copy_b[again], solid_angles).max())
+        spread = samples_at_resolution(noise, samples, resolution, chosen, self.noise_target_l00,
+                                       self.max_rays())
+        record.update(resolution=chosen, capped=capped, samples_per_copy=spread, noise_max=noise)
+        return again, chosen, spread
+
+    def record_capture(self, flat, copy_a, copy_b, height, width, basis):
+        """The resolution errors of probes captured again (``flat``), measured at their new capture."""
+        errors = resolution_bound(copy_a, copy_b, height, width, basis)
+        self.resolution_error[flat] = errors
+        record = self.captures[-1]
+        record["error_max_after"] = max(record.get("error_max_after", 0.0), float(errors.max()))
+
+    def progress_state(self, captures_from=0, samples_from=0):
+        """What a render batch left in this plan for the later ones and ``decide``, JSON-ready, for a
+        checkpoint: the error budget, and the ``captures`` and ``samples_used`` entries from the given
+        positions on (those the batch added; ``resolution_error`` is kept per probe by the caller)."""
+        return {"budget": [float(self.truncation_target), float(self.noise_target), float(self.resolution_target)],
+                "budget_report": self.report.get("budget"), "captures": self.captures[captures_from:],
+                "samples_used": [[int(resolution), int(total)]
+                                 for resolution, total in self.samples_used[samples_from:]]}
+
+    def progress_counts(self):
+        """The positions ``progress_state`` takes to give only what the next batch adds."""
+        return len(self.captures), len(self.samples_used)
+
+    def restore_progress_state(self, state):
+        """Take up a ``progress_state`` of the next resumed render batch, in batch order."""
+        self._set_budget(*state["budget"])
+        if state["budget_report"] is not None:
+            self.report["budget"] = state["budget_report"]
+        self.captures.extend(state["captures"])
+        self.samples_used.extend(tuple(entry) for entry in state["samples_used"])
+
+    def distant_light(self, positions, lamps, with_gradient):
+        """Coefficients (n, K, 3) and gradients (n, 3, K, 3) or None at ``positions`` (n, 3) for a volume
+        that sees only distant light: the world's SH plus every baked lamp, unshadowed (nothing occludes)."""
+        lmax = self.working_settings.lmax
+        coefficients = np.broadcast_to(self.distant, (len(positions),) + self.distant.shape).copy()
+        gradient = np.zeros((len(positions), 3) + self.distant.shape) if with_gradient else None
+        for lamp in lamps:
+            if lamp.mode != "BAKED":
+                continue
+            value, slope = lamp.sh_and_gradient(positions, lmax)
+            coefficients += value
+            if with_gradient:
+                gradient += slope
+        return coefficients, gradient
+
+    def decide(self, volume, checks=None):
+        """The volume Auto keeps: the order, gradients and zonal model chosen from ``volume`` (baked
+        at the working settings), the user's window applied last. Fills ``report``; with ``checks``
+        (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``)."""
+        report, settings = self.report, self.settings
+        view = self.check_view(volume, checks)
+        baked = None
+        if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
+            volume, baked = self.choose_lamp_storage(volume, view)
+        shape = volume.resolution
+        flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
+        valid = volume.probe_state.reshape(-1) != validity.INVALID
+        if self.distant is None:
+            self._record_resolution(valid)
+            finest = max(self.samples_used) if self.samples_used else (settings.capture_resolution, settings.samples)
+            noise = volume.noise.reshape(-1)[valid]
+            report["samples"] = {"requested": settings.samples, "used_max": COPIES * finest[1],
+                                 "at_resolution": finest[0], "noise_target_l00": self.noise_target_l00,
+                                 "noise_max": float(noise.max()) if noise.size else 0.0}
+        report.update(truncation_target=self.truncation_target, noise_target=self.noise_target,
+                      resolution_target=self.resolution_target)
+        targets = truncation_targets(settings.tolerance, self.noise_target, self.resolution_error)
+        order, per_probe, errors = choose_order(flat, targets[:, None], mask=valid)
+        counts = np.bincount(per_probe[valid], minlength=errors.shape[-1])
+        report["order"] = {
+            "chosen": order,
+            "truncation_target_min": float(targets[valid].min()) if np.any(valid) else self.truncation_target,
+            "per_probe_histogram": {str(l): int(n) for l, n in enumerate(counts) if n},
+            "truncation_error_max": float(errors[valid, order].max()) if np.any(valid) else 0.0,
+            "truncation_error_by_order_max": [float(e) for e in (errors[valid].max(axis=0) if np.any(valid)
+                                                                 else np.zeros(errors.shape[-1]))],
+        }
+        count = sh.coeff_count(order)
+        coefficients = flat[:, :count]
+
+        gradients = None
+        if volume.gradients is not None:
+            grid_gradients = volume.gradients[..., :count, :].astype(np.float64)
+            constant, taylor = neighbour_errors(coefficients.reshape(shape + (count, 3)), grid_gradients,
+                                                volume.world_from_grid, valid.reshape(shape))
+            keep, reason = gradient_decision(constant, taylor, error_budget(settings.tolerance)[0])
+            report["gradients"] = {"kept": keep, "reason": reason,
+                                   "neighbour_error_constant_median":
+                                       float(np.median(constant)) if constant.size else 0.0,
+                                   "neighbour_error_taylor_median": float(np.median(taylor)) if taylor.size else 0.0}
+            if keep:
+                gradients = grid_gradients.reshape(-1, 3, count, 3)
+
+        axis, zonal, residual = zonal_fit(coefficients)
+        # The zonal model may use what truncation left of the model budget (the two add in quadrature).
+        combined = np.hypot(residual, errors[:, order])
+        zonal_ok = bool(np.all(combined[valid] <= targets[valid])) if np.any(valid) else False
+        report["zonal"] = {"zonal": zonal_ok, "residual_max": float(residual[valid].max()) if np.any(valid) else 0.0}
+        if zonal_ok:
+            shared = bool(np.all(np.abs(axis[valid] @ axis[valid][0]) >= 1.0 - 1e-6))
+            report["zonal"]["shared_axis"] = axis[valid][0].tolist() if shared else None
+            coefficients = zonal
+
+        coefficients, gradients = self._window(coefficients, gradients)
+        kept_settings = dict(settings.to_dict(), lmax=order,
+                             gradient_mode=self.working_settings.gradient_mode if gradients is not None else "NONE")
+        kept = ProbeVolume(
+            shape, volume.world_from_grid, order, coefficients.reshape(shape + (count, 3)),
+            gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
+            backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, noise=volume.noise,
+            lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
+        )
+        self.check_surfaces(kept, view, baked)
+        self._write_sentences()
+        return kept.replace(metadata=dict(volume.metadata, auto=report))
+
+    def report_grid(self, rounds, requested):
+        """The report's ``grid`` section (and its sentences): the ``requested`` resolution and every grid
+        baked (``rounds``: resolution and surface-error median each), the last one kept."""
+        chosen = tuple(rounds[-1]["resolution"])
+        self.report["grid"] = {"requested": list(requested), "chosen": list(chosen), "rounds": rounds}
+        self._write_sentences()
+
+    def _write_sentences(self):
+        modelled, skipped = auto_sentences(self.report, self.settings, distant_only=self.distant is not None)
+        self.report["modelled"][:], self.report["skipped"][:] = modelled, skipped
+
+    def check_view(self, volume, checks):
+        """What the check probes ``checks`` see (``CheckView``) for ``volume``, baked at the working settings
+        with its on-the-fly lamps: CHECK_NORMALS random normals per check probe and the irradiance there
+        (the check's SH plus every on-the-fly lamp at the point itself); None without check probes."""
+        if checks is None or len(checks.points) == 0:
+            return None
+        rng = np.random.default_rng(self.settings.seed)
+        count = len(checks.points)
+        normals = surface_error.random_normals(count * surface_error.CHECK_NORMALS, rng).reshape(count, -1, 3)
+        truth = surface_error.check_irradiance(checks.coefficients, volume.lamps, checks.visibility, checks.points,
+                                               normals)
+        noise = irradiance_noise_gain(AUTO_REFERENCE_ORDER) * np.asarray(checks.noise, dtype=np.float64)
+        return CheckView(checks, list(volume.lamps), normals, truth, noise)
+
+    def choose_lamp_storage(self, volume, view):
+        """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
+        instead unless keeping it on the fly lowers the surface-error median at the check probes (``view``)
+        by more than LAMP_BAKE_SLACK of the tolerance (a baked lamp costs the preview nothing). Both are
+        compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in order. Returns
+        (volume, baked (lamps,) bool); fills the report's ``lamps``."""
+        lamps = list(volume.lamps)
+        positions = volume.probe_positions().reshape(-1, 3)
+        shape, count = volume.resolution, sh.coeff_count(volume.lmax)
+        remaining = list(range(len(lamps)))  # the lamps of ``volume`` still on the fly, as numbers in ``lamps``
+        entries = []
+        current = float(np.median(view.errors(truncated(volume, AUTO_MAX_ORDER))))
+        for number, lamp in enumerate(lamps):
+            row = remaining.index(number)
+            seen = volume.lamp_visibility[row].reshape(-1).astype(np.float64)
+            coefficients = volume.coefficients.reshape(-1, count, 3).astype(np.float64)
+            gradients = None
+            if volume.gradients is None:
+                coefficients = coefficients + seen[:, None, None] * lamp.sh(positions, volume.lmax)
+            else:
+                value, slope = lamp.sh_and_gradient(positions, volume.lmax)
+                coefficients = coefficients + seen[:, None, None] * value
+                gradients = (volume.gradients.reshape(-1, 3, count, 3) + seen[:, None, None, None] * slope
+                             ).reshape(shape + (3, count, 3))
+            rest = [other for other in range(len(remaining)) if other != row]
+            trial = volume.replace(coefficients=coefficients.reshape(shape + (count, 3)), gradients=gradients,
+                                   lamps=[volume.lamps[other] for other in rest],
+                                   lamp_visibility=volume.lamp_visibility[rest] if rest else None)
+            error = float(np.median(view.errors(truncated(trial, AUTO_MAX_ORDER))))
+            choice = error <= current + LAMP_BAKE_SLACK * self.settings.tolerance
+            entries.append({"name": lamp.name, "kind": lamp.kind, "mode": "BAKED" if choice else "ON_THE_FLY",
+                            "surface_median_baked": error, "surface_median_on_the_fly": current})
+            if choice:
+                remaining.remove(number)
+                volume, current = trial, error
+        self.report["lamps"] = entries
+        baked = np.ones(len(lamps), dtype=bool)
+        baked[remaining] = False
+        return volume, baked
+
+    def check_surfaces(self, volume, view, baked=None):
+        """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of
+        ``view`` (``CheckView``, or None when the bake captured none), the check probes' own noise taken
+        out (docs/quality.md); ``baked`` marks the view's lamps baked into ``volume``'s SH."""
+        if view is None:
+            self.report["surface"] = None
+            return
+        checks = view.checks
+        errors = view.errors(volume)
+        estimate = surface_error.surface_estimate(errors, view.noise)
+        # The part a probe at the check point itself would have (the volume's order): what no grid removes.
+        baked = np.zeros(len(view.lamps), dtype=bool) if baked is None else baked
+        own = checks.coefficients.copy()
+        for lamp, seen in zip(np.array(view.lamps, dtype=object)[baked], checks.visibility[baked]):
+            own = own + seen[:, None, None] * lamp.sh(checks.points, int(round(math.sqrt(own.shape[1]))) - 1)
+        at_probe = surface_error.surface_errors(surface_error.check_irradiance(
+            own[:, :sh.coeff_count(volume.lmax)], volume.lamps, checks.visibility[~baked], checks.points,
+            view.normals), view.truth)
+        estimate["at_probe_median"] = float(np.median(at_probe))
+        estimate["interpolation_median"] = float(np.median(np.sqrt(np.maximum(0.0, errors**2 - at_probe**2
+                                                                               - view.noise[:, None] ** 2))))
+        margin = surface_error.surface_margin(volume.world_from_grid, volume.resolution)
+        estimate.update(margin=margin, normals_per_point=surface_error.CHECK_NORMALS,
+                        met=estimate["median"] <= self.settings.tolerance)
+        self.report["surface"] = estimate
+
+    def _record_resolution(self, valid):
+        """The report's ``resolution`` section, from ``captures``."""
+        requested, working = self.settings.capture_resolution, self.working_settings.capture_resolution
+        errors = self.resolution_error[valid]
+        again = [record for record in self.captures if record["again"]]
+        chosen = max((record["resolution"] for record in again), default=working)
+        section = {"requested": requested, "working": working, "chosen_max": chosen,
+                   "target": self.resolution_target, "probes_again": sum(record["again"] for record in again),
+                   "error_max_first": max((record["error_max"] for record in self.captures), default=0.0),
+                   "error_max": float(errors.max()) if errors.size else 0.0, "chunks": self.captures}
+        self.report["resolution"] = section
+
+    def _window(self, coefficients, gradients):
+        """The user's window on the chosen order; records what it cost the probe that lost the most peak."""
+        settings = self.settings
+        if settings.window == "NONE":
+            return coefficients, gradients
+        # Min-ringing keeps the irradiance non-negative here (docs/quality.md, "Window").
+        windowed, gradients, factors = sh.window_probes(coefficients, gradients, settings.window,
+                                                        settings.window_width or None, nonnegative="irradiance")
+        worst = int(np.argmin(factors[:, -1])) if len(factors) else 0
+        cost = window_cost(coefficients[worst], windowed[worst])
+        self.report["window"] = {"kind": settings.window, **{k: float(v) for k, v in cost.items()}}
+        return windowed, gradients
+
+
+def auto_sentences(report, settings, distant_only=False):
+    """The report's ``modelled`` and ``skipped`` sentences, written from its data sections alone: what
+    ``AutoPlan`` decided (lamps, resolution, samples, budget, order, gradients, zonal, window, surface,
+    grid), for the user's ``settings``; ``distant_only`` when the volume saw only distant light and
+    nothing was rendered. Returns (modelled, skipped), in the order the decisions are taken."""
+    modelled, skipped = [], []
+    tolerance = settings.tolerance
+    for entry in report.get("lamps", []):
+        modelled.append(
+            f"lamp {entry['name']!r} ({entry['kind']}) {entry['mode'].lower().replace('_', ' ')}: surface-error "
+            f"median at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} baked, "
+            f"{entry['surface_median_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more "
+            f"than {LAMP_BAKE_SLACK:g} x the tolerance)")
+    if distant_only:
+        modelled.append("distant light only (world and unshadowed lamps), projected analytically")
+        skipped.append("rendering: the volume sees no geometry, so nothing occludes or bounces light")
+    if "resolution" in report:
+        _resolution_sentences(report["resolution"], modelled, skipped)
+    if "samples" in report:
+        samples = report["samples"]
+        modelled.append(f"adaptive sampling: up to {samples['used_max']} samples per direction at capture "
+                        f"{samples['at_resolution']} to reach relative L00 noise {samples['noise_target_l00']:.3g}")
+        if samples["noise_max"] > samples["noise_target_l00"]:
+            skipped.append(
+                f"part of the noise target: {MAX_SAMPLE_FACTOR}x the requested rays left relative L00 noise "
+                f"{samples['noise_max']:.3g}; raise Samples to reach {samples['noise_target_l00']:.3g}")
+    if "budget" in report:
+        modelled.append(
+            f"error budget: truncation {report['truncation_target']:.3g} (order {AUTO_MAX_ORDER} leaves "
+            f"{report['budget']['truncation_needed_first_pass']:.3g} on the first pass; truncation keeps "
+            f"{TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the tolerance), noise and resolution "
+            f"{report['noise_target']:.3g} each")
+    order = report["order"]["chosen"]
+    needed = max((int(l) for l in report["order"]["per_probe_histogram"]), default=0)
+    if needed > order:
+        skipped.append(f"orders above {order}: the tolerance needs order {needed} "
+                       f"on some probes, above the highest supported order {AUTO_MAX_ORDER}")
+    modelled.append(f"SH order {order}: truncation error <= {report['order']['truncation_error_max']:.3g}"
+                    " (one order for the volume: the file stores a single order)")
+    if settings.gradient_mode == "FINITE_DIFFERENCE":
+        skipped.append("finite-difference renders: Auto differentiates the capture analytically "
+                       "(6 fewer renders per batch)")
+    gradients_kept = "gradients" in report and report["gradients"]["kept"]
+    if "gradients" in report:
+        (modelled if gradients_kept else skipped).append(f"gradients {report['gradients']['reason']}")
+    if report["zonal"]["zonal"]:
+        shared = report["zonal"]["shared_axis"] is not None
+        modelled.append(
+            f"zonal lighting ({'one axis' if shared else 'one axis per probe'}): {order + 1} values per channel "
+            f"instead of {sh.coeff_count(order)}; the file keeps full coefficients, set to their zonal part")
+        if gradients_kept:
+            modelled.append("zonal coefficients keep full gradients (the axis moves with position)")
+    if "window" in report:
+        window = report["window"]
+        modelled.append(f"{window['kind']} window: irradiance minimum {window['min_after']:.3g}, "
+                        f"peak lowered by {100.0 * window['peak_loss']:.2f}%")
+    surface = report.get("surface")
+    if "surface" in report:
+        _surface_sentences(surface, tolerance, modelled, skipped)
+    if "grid" in report:
+        _grid_sentences(report["grid"], surface, tolerance, modelled, skipped)
+    return modelled, skipped
+
+
+def _resolution_sentences(section, modelled, skipped):
+    requested, working, chosen = section["requested"], section["working"], section["chosen_max"]
+    target = section["target"]
+    if working != requested:
+        modelled.append(f"capture resolution {working} instead of {requested}: the resolution "
+                        "check bins pixels 2 x 2, which needs an even resolution")
+    first = (f"the first pass at capture {working} left a discretisation error up to "
+             f"{section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2, first order)")
+    if not section["probes_again"]:
+        modelled.append(f"capture resolution {working}: {first}, within the resolution target {target:.3g}")
+    else:
+        modelled.append(
+            f"capture resolution {chosen} for {section['probes_again']} probes: {first}, above the resolution "
+            f"target {target:.3g}, and error ~ 1 / R asks for {chosen}; measured again there: "
+            f"{section['error_max']:.3g}; the samples were spread over the finer pixels "
+            "(noise follows rays, not pixels)")
+    if any(record["capped"] for record in section["chunks"]) and section["error_max"] > target:
+        skipped.append(
+            f"capture resolutions above {resolution_cap(requested)} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
+            f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "
+            f"the resolution target {target:.3g}, and the order takes less of the tolerance")
+
+
+def _surface_sentences(estimate, tolerance, modelled, skipped):
+    if estimate is None:
+        skipped.append("the surface-error estimate: no check probe could be placed at least the margin from geometry")
+        return
+    sentence = (f"surface error (relative irradiance at {estimate['points']} check probes at random points >= "
+                f"{estimate['margin']:.3g} m from geometry, {estimate['normals_per_point']} random normals each, "
+                f"interpolation included): median {estimate['median']:.3g}, p90 {estimate['p90']:.3g}, max "
+                f"{estimate['max']:.3g}; a probe at each point would leave {estimate['at_probe_median']:.3g}, "
+                f"interpolation adds {estimate['interpolation_median']:.3g} (medians)")
+    if estimate["met"]:
+        modelled.append(f"{sentence}; within the tolerance {tolerance:g}")
+    else:
+        skipped.append(f"the tolerance {tolerance:g} at surfaces: {sentence}")
+
+
+def _grid_sentences(grid, surface, tolerance, modelled, skipped):
+    if surface is not None and not surface["met"]:
+        skipped.append(
+            f"a finer grid: a probe at each check point would leave {surface['at_probe_median']:.3g} by itself "
+            "(order, noise, capture), which no grid removes" if surface["at_probe_median"] >= NOISE_AIM * tolerance
+            else f"finer grids: at most {GRID_ROUNDS_MAX} refinements and {GRID_PROBES_FACTOR}x the requested probes")
+    rounds = grid["rounds"]
+    if len(rounds) == 1:
+        return
+    history = ", ".join(f"{'x'.join(map(str, entry['resolution']))}: {entry['surface_median']:.3g}"
+                        for entry in rounds)
+    modelled.append(
+        f"probe grid {'x'.join(map(str, grid['chosen']))} instead of {'x'.join(map(str, grid['requested']))}: the "
+        f"surface error missed the tolerance, so the spacing shrank along the axes whose neighbours disagree most "
+        f"(surface-error median per grid: {history})")
