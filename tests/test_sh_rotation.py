@@ -64,7 +64,7 @@ def test_recurrence_reproduces_explicit_band2(rng):
     # The Ivanic-Ruedenberg step from band 1 must give the independently built band 2.
     for R in named_rotations(rng).values():
         blocks = sh.rotation_blocks(2, R)
-        from_recurrence = rotation_module._recurrence_block(blocks[1], blocks[1], 2)
+        from_recurrence = rotation_module.recurrence_block(blocks[1], blocks[1], 2)
         np.testing.assert_allclose(from_recurrence, blocks[2], rtol=0, atol=1e-14)
 
 

@@ -102,7 +102,7 @@ def _recurrence_tables(l):
     return sources, rows, coefficients
 
 
-def _recurrence_block(band1, previous, l):
+def recurrence_block(band1, previous, l):
     """Band ``l`` (>= 2) from band 1 and band l - 1 by the Ivanic-Ruedenberg recurrence."""
     # P[i][a, m'] for |m'| < l is R1[i, 0] * previous[a, m']; the two edge columns mix the
     # first and last columns of the previous band with R1[i, +1] and R1[i, -1].
@@ -133,7 +133,7 @@ def rotation_blocks(lmax, R):
     if lmax >= 2:
         blocks.append(_band2_block(rotation))
     for l in range(3, lmax + 1):
-        blocks.append(_recurrence_block(blocks[1], blocks[-1], l))
+        blocks.append(recurrence_block(blocks[1], blocks[-1], l))
     return blocks
 
 
