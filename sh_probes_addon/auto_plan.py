@@ -12,6 +12,7 @@ import numpy as np
 from . import sh, surface_error, validity
 from .capture import COPIES, noise_estimate, project
 from .errors import BakeError
+from .lamps import add_shadowed_lamps
 from .quality import (
     AUTO_MAX_ORDER, AUTO_REFERENCE_ORDER, GRID_PROBES_FACTOR, GRID_ROUNDS_MAX, LAMP_BAKE_SLACK,
     MAX_CAPTURE_RESOLUTION, MAX_RESOLUTION_FACTOR, MAX_SAMPLE_FACTOR, NOISE_AIM, TRUNCATION_FLOOR,
@@ -280,15 +281,11 @@ class AutoPlan:
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
             seen = volume.lamp_visibility[row].reshape(-1).astype(np.float64)
-            coefficients = volume.coefficients.reshape(-1, count, 3).astype(np.float64)
-            gradients = None
-            if volume.gradients is None:
-                coefficients = coefficients + seen[:, None, None] * lamp.sh(positions, volume.lmax)
-            else:
-                value, slope = lamp.sh_and_gradient(positions, volume.lmax)
-                coefficients = coefficients + seen[:, None, None] * value
-                gradients = (volume.gradients.reshape(-1, 3, count, 3) + seen[:, None, None, None] * slope
-                             ).reshape(shape + (3, count, 3))
+            coefficients, gradients = add_shadowed_lamps(
+                volume.coefficients.reshape(-1, count, 3).astype(np.float64),
+                None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3),
+                [lamp], seen[None], positions, volume.lmax)
+            gradients = None if gradients is None else gradients.reshape(shape + (3, count, 3))
             rest = [other for other in range(len(remaining)) if other != row]
             trial = volume.replace(coefficients=coefficients.reshape(shape + (count, 3)), gradients=gradients,
                                    lamps=[volume.lamps[other] for other in rest],
