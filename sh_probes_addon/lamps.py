@@ -105,6 +105,7 @@ class _Sun:
 
     @staticmethod
     def emitter_scale(lamp):
+        """1 / (pi sin^2(angle/2)); 1 with ``normalize`` off or a Dirac sun."""
         half = 0.5 * lamp.angle
         return 1.0 / (math.pi * math.sin(half) ** 2) if (lamp.normalize and half > 0.0) else 1.0
 
@@ -134,6 +135,7 @@ class _Point:
 
     @staticmethod
     def emitter_scale(lamp):
+        """1 / (4 pi^2 r^2), or 1 / (4 pi) when r = 0; 1 / pi with ``normalize`` off."""
         if not lamp.normalize:
             return 1.0 / math.pi
         return 1.0 / (4.0 * math.pi**2 * lamp.radius**2) if lamp.radius > 0.0 else 1.0 / (4.0 * math.pi)
@@ -210,6 +212,8 @@ class _Area:
 
     @staticmethod
     def emitter_scale(lamp):
+        """1 / (pi A), A the emitter's area in world units (object scale included); 1 / pi with
+        ``normalize`` off."""
         area = lamp.emitter_area()
         if area == 0.0:
             return 0.0
@@ -382,12 +386,8 @@ class Lamp:
 
     def emitter_scale(self):
         """The scalar factor from ``strength`` to the emitter's radiance (its intensity for a point or spot
-        of radius 0, its irradiance at normal incidence for a sun of angle 0), as Cycles computes it.
-
-        SUN: 1 / (pi sin^2(angle/2)); POINT/SPOT: 1 / (4 pi^2 r^2), or 1 / (4 pi) when r = 0;
-        AREA: 1 / (pi A) with A the emitter's area in world units (object scale included).
-        With ``normalize`` off Cycles skips the division by the area: 1/pi for point, spot and area, 1 for sun.
-        """
+        of radius 0, its irradiance at normal incidence for a sun of angle 0), as Cycles computes it
+        (each kind's formula: its class's ``emitter_scale``)."""
         return _MODELS[self.kind].emitter_scale(self)
 
     def emitter_area(self):
