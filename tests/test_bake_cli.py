@@ -105,7 +105,7 @@ def test_every_setting_has_a_flag():
             "--dilation-radius", "3", "--seed", "11", "--memory-budget", "64", "--probes-per-render", "7",
             "--quality", "auto", "--tolerance", "0.05"]
     args = cli.build_parser().parse_args(argv)
-    settings = bake._settings(None, args, bake.parse_part("1/4"), BakeSettings)
+    settings = bake.settings_from_args(None, args, bake.parse_part("1/4"), BakeSettings)
     assert settings == BakeSettings(
         resolution=(3, 2, 1), lmax=3, samples=9, capture_resolution=6, gradient_mode="FINITE_DIFFERENCE",
         fd_step=0.2, include_lamps=False, lamp_mode="ON_THE_FLY", shadow_rays=5, window="MIN_RINGING",

@@ -506,5 +506,5 @@ def test_cli_quality_flags_reach_the_settings(blender):
     bake_command.add_arguments(parser)
     args = parser.parse_args(["scene.blend", "--out", "v.exr", "--bounds", "0", "0", "0", "1", "1", "1",
                               "--quality", "auto", "--tolerance", "0.02"])
-    settings = bake_command._settings(None, args, None, BakeSettings)
+    settings = bake_command.settings_from_args(None, args, None, BakeSettings)
     assert settings.quality == "AUTO" and settings.tolerance == 0.02

@@ -201,7 +201,7 @@ def run(args):
     try:
         scene = _scene(bpy, args.scene)
         volume_object = _volume_object(bpy, scene, args, blend)
-        settings = _settings(volume_object, args, part, BakeSettings)
+        settings = settings_from_args(volume_object, args, part, BakeSettings)
         too_costly = capture.cost_warning(settings)
         if too_costly and not args.force:
             raise SHProbesError(f"{too_costly}; lower the resolution or samples, or add --force")
@@ -379,7 +379,7 @@ def _volume_object(bpy, scene, args, blend):
     return volumes[0]
 
 
-def _settings(volume_object, args, part, settings_class):
+def settings_from_args(volume_object, args, part, settings_class):
     """The volume's own settings (defaults for a --bounds box) with the command line's overrides."""
     from ..blender.props import bake_settings_from_object
 
