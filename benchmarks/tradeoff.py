@@ -41,7 +41,7 @@ import numpy as np
 
 import common  # first: puts the repository on sys.path
 from sh_probes_addon.capture import LUMINANCE
-from sh_probes_addon.volume import PROBE_INVALID
+from sh_probes_addon.validity import INVALID
 
 # What needs bpy (benchmarks.scenes, blender/, eevee_compare) is imported where it is used: the tests
 # import this module's pure helpers without bpy.
@@ -350,7 +350,7 @@ class SceneBench:
         from sh_probes_truth.plane import plane_truth
 
         positions = volume.probe_positions().reshape(-1, 3)
-        kept = (volume.probe_state.reshape(-1) != PROBE_INVALID) & scenes.clear_of_meshes(self.scene, positions)
+        kept = (volume.probe_state.reshape(-1) != INVALID) & scenes.clear_of_meshes(self.scene, positions)
         self.probe_points = positions[kept]
         self.probe_normal_sets = probe_normals(len(self.probe_points), np.random.default_rng(seed))
         count = self.probe_normal_sets.shape[1]

@@ -1,6 +1,6 @@
-"""Capture maths, bpy-free: the equal-area tile mapping, image layout, render-chunk size and seeds,
+"""Capture maths, bpy-free: the equal-area tile mapping, image layout, render-batch size and seeds,
 projection, the per-probe noise estimate and the geometry pass's decoding. docs/capture.md explains
-every choice here; chunks.py owns the partition of render chunks between machines.
+every choice here; partition.py owns the render batches and their split into parts between machines.
 
 A probe's capture is a tile of R x R pixels, rows top to bottom. Pixel (row a, column b) covers
 u in [2b/R - 1, 2(b+1)/R - 1] (rightwards) and v in [1 - 2(a+1)/R, 1 - 2a/R] (upwards) of the square
@@ -9,7 +9,7 @@ centre, -Z at its four corners, the equator on the diamond |u| + |v| = 1. Every 
 exactly 4 pi / R^2 steradians, so a pixel's value (Cycles averages uniform positions inside the pixel
 with a one-pixel box filter) is the mean radiance over its solid angle.
 
-A render chunk's image holds ``COPIES`` tiles per probe: copy c of probe t is tile c * n + t, tiles
+A render batch's image holds ``COPIES`` tiles per probe: copy c of probe t is tile c * n + t, tiles
 laid out row-major on a near-square grid. The copies see the same directions with independent
 samples; their mean is the radiance and their difference the noise estimate.
 """
@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from .sh import coeff_count, evaluate
-from .sh._validate import band_limit, finite_array, unit_vectors
+from .sh.checks import band_limit, finite_array, unit_vectors
 
 __all__ = [
     "COPIES",
@@ -29,6 +29,7 @@ __all__ = [
     "BYTES_PER_CAPTURE_PIXEL",
     "GAUSS_ORDER",
     "LUMINANCE",
+    "checked_capture_resolution",
     "square_to_sphere",
     "sphere_to_square",
     "tile_coordinates",
@@ -45,7 +46,7 @@ __all__ = [
     "COST_LIMIT_MB",
     "bake_cost",
     "cost_warning",
-    "chunk_seed",
+    "render_seed",
     "grid_indices",
     "grid_positions",
     "smallest_cell_size",
@@ -109,7 +110,7 @@ def sphere_to_square(directions):
 
 def tile_coordinates(resolution):
     """Pixel-centre square coordinates (u, v), each (R, R) indexed [row, column], rows top to bottom."""
-    resolution = _resolution(resolution)
+    resolution = checked_capture_resolution(resolution)
     centres = (2.0 * np.arange(resolution) + 1.0) / resolution - 1.0
     u, v = np.meshgrid(centres, -centres)
     return u, v
@@ -123,7 +124,7 @@ def tile_directions(resolution):
 
 def pixel_solid_angle(resolution):
     """Solid angle of every tile pixel, 4 pi / R^2 steradians."""
-    return 4.0 * np.pi / _resolution(resolution) ** 2
+    return 4.0 * np.pi / checked_capture_resolution(resolution) ** 2
 
 
 def _gauss_nodes():
@@ -169,7 +170,7 @@ def pixel_basis(resolution, lmax):
     Gauss-Legendre nodes each; for even R the map is smooth on every triangle, so a constant tile
     projects to c_00 = sqrt(4 pi) L and the other coefficients vanish to rounding.
     """
-    return _pixel_basis(_resolution(resolution), band_limit("lmax", lmax))
+    return _pixel_basis(checked_capture_resolution(resolution), band_limit("lmax", lmax))
 
 
 @functools.lru_cache(maxsize=16)
@@ -235,17 +236,17 @@ def project(radiance, basis):
     return np.einsum("pk,npc->nkc", basis, radiance, optimize=True)
 
 
-# Render chunks -----------------------------------------------------------------------------------
+# Render batches ----------------------------------------------------------------------------------
 
 
 def probes_per_render(capture_resolution, probes_per_render=0, memory_budget_mb=1024):
-    """Probes in one render chunk: ``probes_per_render`` when > 0, else as many as the memory budget
+    """Probes in one render batch: ``probes_per_render`` when > 0, else as many as the memory budget
     allows at BYTES_PER_CAPTURE_PIXEL per pixel (COPIES tiles of R^2 pixels each), capped at
     MAX_PROBES_PER_RENDER. Depends on nothing else, so every machine cuts a bake the same way."""
     if probes_per_render > 0:
         return int(probes_per_render)
     pixels = max(1, int(memory_budget_mb)) * 2**20 // BYTES_PER_CAPTURE_PIXEL
-    return max(1, min(MAX_PROBES_PER_RENDER, pixels // (COPIES * _resolution(capture_resolution) ** 2)))
+    return max(1, min(MAX_PROBES_PER_RENDER, pixels // (COPIES * checked_capture_resolution(capture_resolution) ** 2)))
 
 
 # A bake past either limit needs confirmation (--force on the CLI): hours of Cycles time or more
@@ -255,12 +256,12 @@ COST_LIMIT_MB = 8192
 
 
 def bake_cost(resolution, capture_resolution, samples, finite_difference, per_render):
-    """Rough cost of a bake: {'probes', 'rays' (camera rays rendered), 'peak_mb' (one chunk's images)}.
+    """Rough cost of a bake: {'probes', 'rays' (camera rays rendered), 'peak_mb' (one batch's images)}.
 
     Rays count the radiance capture (samples rounded up to COPIES), the geometry pass and, for
     finite-difference gradients, the six shifted captures. A 64-sample probe at 16 px is ~16k rays."""
     probes = int(np.prod(resolution))
-    pixels = _resolution(capture_resolution) ** 2
+    pixels = checked_capture_resolution(capture_resolution) ** 2
     radiance_renders = 7 if finite_difference else 1
     rays = probes * pixels * COPIES * (-(-int(samples) // COPIES) * radiance_renders + GEOMETRY_SAMPLES)
     peak = min(probes, per_render) * COPIES * pixels * BYTES_PER_CAPTURE_PIXEL / 2**20
@@ -278,9 +279,10 @@ def cost_warning(settings):
             f"for {cost['probes']} probes")
 
 
-def chunk_seed(seed, chunk_index):
-    """Cycles seed of a render chunk, from the bake seed and the chunk's index only (never the part)."""
-    return (int(seed) + 1_000_003 * int(chunk_index)) % 2**31
+def render_seed(seed, number):
+    """Cycles seed of render ``number``, from the bake seed and that number only (never the part): a
+    render batch's index, or a number derived from it for the renders a batch adds."""
+    return (int(seed) + 1_000_003 * int(number)) % 2**31
 
 
 # Grid geometry -----------------------------------------------------------------------------------
@@ -412,7 +414,8 @@ def lamp_capture_bounces(max_bounces):
     max_bounces = int(max_bounces)
     return max_bounces - 1 if max_bounces > 0 else None
 
-def _resolution(resolution):
+def checked_capture_resolution(resolution):
+    """A capture tile's side in pixels as an int >= 2; ValueError otherwise."""
     if isinstance(resolution, bool) or int(resolution) != resolution or resolution < 2:
         raise ValueError(f"resolution must be an integer >= 2, got {resolution!r}")
     return int(resolution)

@@ -12,6 +12,7 @@ import numpy as np
 
 from . import capture, sh
 from .gradients import analytic_gradient, finite_difference_gradient
+from .lamps import add_shadowed_lamps
 
 __all__ = ["CaptureLayout", "project_captures", "finite_difference_gradients", "add_baked_lamps", "apply_window"]
 
@@ -65,34 +66,16 @@ def add_baked_lamps(coefficients, gradient, lamps, visibility, positions, lmax):
     """``coefficients`` (and ``gradient`` unless None) plus the direct light of every baked lamp of
     ``lamps`` (``lamps.Lamp``) at ``positions`` (n, 3), each scaled by its row of ``visibility``
     (len(lamps), n); on-the-fly lamps add nothing (the volume keeps their visibility instead)."""
-    for lamp, seen in zip(lamps, np.asarray(visibility, dtype=np.float64)):
-        if lamp.mode == "ON_THE_FLY":
-            continue
-        if gradient is None:
-            coefficients = coefficients + seen[:, None, None] * lamp.sh(positions, lmax)
-        else:
-            value, slope = lamp.sh_and_gradient(positions, lmax)
-            coefficients = coefficients + seen[:, None, None] * value
-            gradient = gradient + seen[:, None, None, None] * slope
-    return coefficients, gradient
+    baked = [number for number, lamp in enumerate(lamps) if lamp.mode != "ON_THE_FLY"]
+    visibility = np.asarray(visibility, dtype=np.float64)
+    return add_shadowed_lamps(coefficients, gradient, [lamps[number] for number in baked], visibility[baked],
+                              positions, lmax)
 
 
 def apply_window(coefficients, gradient, settings):
     """The ``settings``' de-ringing window (``window``, ``window_width``) on every probe's SH
-    (n, K, 3) and, with the same factors, its gradient (n, 3, K, 3) unless None."""
-    if settings.window == "NONE":
-        return coefficients, gradient
-    kind = settings.window.lower()
-    width = settings.window_width or None
-    l, _ = sh.degree_order(settings.lmax)
-    if kind != "min_ringing":
-        factors = np.broadcast_to(sh.window_factors(settings.lmax, kind, width)[l], (len(coefficients), len(l)))
-    else:
-        factors = np.array([
-            sh.window_factors(settings.lmax, kind, strength=sh.min_ringing_strength(probe))[l]
-            for probe in coefficients
-        ])
-    coefficients = coefficients * factors[:, :, None]
-    if gradient is not None:
-        gradient = gradient * factors[:, None, :, None]
+    (n, K, 3) and, with the same factors, its gradient (n, 3, K, 3) unless None
+    (``sh.window_probes``; min-ringing keeps each probe's radiance non-negative)."""
+    coefficients, gradient, _ = sh.window_probes(coefficients, gradient, settings.window,
+                                                 settings.window_width or None, nonnegative="radiance")
     return coefficients, gradient

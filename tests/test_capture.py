@@ -1,4 +1,4 @@
-"""bpy-free capture maths: the equal-area tile map, pixel integrals, layout, chunks, noise, survey."""
+"""bpy-free capture maths: the equal-area tile map, pixel integrals, layout, render batches, noise, survey."""
 
 import math
 
@@ -36,8 +36,10 @@ def test_every_pixel_has_the_same_solid_angle():
             u0, v1 = 2.0 * column / resolution - 1.0, 1.0 - 2.0 * row / resolution
             side = 2.0 / resolution
             # The pixel's boundary, counter-clockwise in (u, v), finely sampled: edges map to curves.
-            u = np.concatenate([u0 + side * edge, np.full(steps, u0 + side), u0 + side * (1 - edge), np.full(steps, u0)])
-            v = np.concatenate([np.full(steps, v1 - side), v1 - side + side * edge, np.full(steps, v1), v1 - side * edge])
+            u = np.concatenate([u0 + side * edge, np.full(steps, u0 + side), u0 + side * (1 - edge),
+                                np.full(steps, u0)])
+            v = np.concatenate([np.full(steps, v1 - side), v1 - side + side * edge, np.full(steps, v1),
+                                v1 - side * edge])
             areas.append(_spherical_polygon_area(capture.square_to_sphere(u, v)))
     np.testing.assert_allclose(areas, 4.0 * np.pi / resolution**2, rtol=2e-4)
     assert math.isclose(capture.pixel_solid_angle(resolution) * resolution**2, 4.0 * np.pi, rel_tol=1e-15)
@@ -110,7 +112,8 @@ def test_panorama_basis_is_the_exact_pixel_integral():
     # A linear function z: each pixel row's integral of Y_10 has the closed form
     # sqrt(3 / 4 pi) * (2 pi / W) * (sin^2(theta_1) - sin^2(theta_0)) / 2.
     edges = np.pi * np.arange(height + 1) / height
-    ring = math.sqrt(3.0 / (4.0 * np.pi)) * (2.0 * np.pi / width) * 0.5 * (np.sin(edges[1:]) ** 2 - np.sin(edges[:-1]) ** 2)
+    ring = (math.sqrt(3.0 / (4.0 * np.pi)) * (2.0 * np.pi / width) * 0.5
+            * (np.sin(edges[1:]) ** 2 - np.sin(edges[:-1]) ** 2))
     np.testing.assert_allclose(basis[:, 2].reshape(height, width), np.repeat(ring[:, None], width, axis=1), atol=1e-6)
 
 
@@ -152,10 +155,10 @@ def test_probes_per_render_depends_only_on_its_arguments():
     assert capture.probes_per_render(128, 0, 1) == 1
 
 
-def test_chunk_seeds_are_distinct_and_valid():
-    seeds = {capture.chunk_seed(5, index) for index in range(10000)}
+def test_render_seeds_are_distinct_and_valid():
+    seeds = {capture.render_seed(5, index) for index in range(10000)}
     assert len(seeds) == 10000 and all(0 <= seed < 2**31 for seed in seeds)
-    assert capture.chunk_seed(5, 3) == capture.chunk_seed(5, 3) != capture.chunk_seed(6, 3)
+    assert capture.render_seed(5, 3) == capture.render_seed(5, 3) != capture.render_seed(6, 3)
 
 
 def test_grid_positions_match_the_volume():

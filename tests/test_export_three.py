@@ -15,8 +15,14 @@ import pytest
 
 from sh_probes_addon import cli, sh
 from sh_probes_addon.errors import SHProbesError
-from sh_probes_addon.export_three import (THREE_FROM_BLENDER, export_three, load_three, prepare_volume, to_three,
-                                          truncation_error)
+from sh_probes_addon.export_three import (
+    THREE_FROM_BLENDER,
+    export_three,
+    load_three,
+    prepare_volume,
+    to_three,
+    truncation_error,
+)
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 

@@ -218,8 +218,8 @@ def test_sphere_lamp_irradiance_is_continuous_outside_and_exact_inside():
 # The noisy field model of the step sweep (docs/quality.md, "Finite-difference step"): a probe's L00 of a
 # unit-radiance sphere light of radius 0.5 cell whose centre sits 1 cell away, 60 degrees off the
 # difference axis x. Each capture is a Monte-Carlo estimate from N uniform directions, N = the default
-# samples x capture pixels (64 x 16^2), and the +h and -h captures share their directions (the bake renders both with the same
-# seed: common random numbers), stored in float32 like the capture images. With p_A, p_B the
+# samples x capture pixels (64 x 16^2), and the +h and -h captures share their directions (the bake
+# renders both with the same seed: common random numbers), stored in float32 like the capture images. With p_A, p_B the
 # probabilities of the directions inside one cap but not the other, the central difference has
 #   mean      (f(x+h) - f(x-h)) / 2h, whose bias is about h^2 f'''(x) / 6,
 #   variance  (4 pi Y00 / 2hN)^2 N (p_A + p_B - (p_A - p_B)^2) + 2 ulp^2 / 12 / (2h)^2,

@@ -5,7 +5,11 @@ import pytest
 
 from sh_probes_addon import sh, validity
 from sh_probes_addon.gradients import (
-    DEFAULT_GRAZING_COSINE, SLOPE_BOUND, analytic_gradient, finite_difference_gradient, limit_gradients,
+    DEFAULT_GRAZING_COSINE,
+    SLOPE_BOUND,
+    analytic_gradient,
+    finite_difference_gradient,
+    limit_gradients,
     neighbour_limited_gradients,
 )
 from sh_probes_addon.volume import ProbeVolume

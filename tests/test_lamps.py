@@ -389,7 +389,8 @@ def test_irradiance_lights_the_side_facing_the_lamp(axis, sign):
     lamp = Lamp("POINT", power=100.0, radius=0.1, matrix_world=translation(*(2.0 * towards)))
     assert lamp.exact_irradiance(point, towards[None])[0, 0] > 0.0
     assert lamp.exact_irradiance(point, -towards[None])[0, 0] == 0.0
-    assert sh_irradiance(lamp, point, towards[None], 2)[0, 0] > 10 * abs(sh_irradiance(lamp, point, -towards[None], 2)[0, 0])
+    facing, away = (sh_irradiance(lamp, point, normal[None], 2)[0, 0] for normal in (towards, -towards))
+    assert facing > 10 * abs(away)
 
 
 def test_sun_shining_down_lights_upward_normals():

@@ -49,7 +49,8 @@ def _node_group_lookup(pixels, layout, name, grid):
     for corner in np.ndindex(2, 2, 2):
         x = layout.column(name) * tile_width + TILE_BORDER + lower[:, 0] + corner[0] + 0.5
         y = (lower[:, 2] + corner[2]) * tile_height + TILE_BORDER + lower[:, 1] + corner[1] + 0.5
-        texels = pixels[np.clip(np.floor(y).astype(int), 0, height - 1), np.clip(np.floor(x).astype(int), 0, width - 1), :3]
+        rows, columns = np.clip(np.floor(y).astype(int), 0, height - 1), np.clip(np.floor(x).astype(int), 0, width - 1)
+        texels = pixels[rows, columns, :3]
         weight = np.prod(np.where(np.array(corner) == 1, fraction, 1.0 - fraction), axis=1)
         value += weight[:, None] * texels
     return value
@@ -65,7 +66,8 @@ def test_atlas_holds_coefficients_offsets_gradients_and_visibility_in_bordered_s
     gradients = preview_atlas.grid_gradients(volume)
     # Per grid unit: moving one probe along grid axis a changes a coefficient by g_grid[a].
     step = volume.world_from_grid[:3, 0]
-    np.testing.assert_allclose(gradients[0, 0, 0, 0], np.einsum("a,akc->kc", step, volume.gradients[0, 0, 0]), rtol=1e-6)
+    np.testing.assert_allclose(gradients[0, 0, 0, 0], np.einsum("a,akc->kc", step, volume.gradients[0, 0, 0]),
+                               rtol=1e-6)
     for i, j, k in ((0, 0, 0), (2, 3, 1), (1, 2, 0)):
         c = volume.coefficients[i, j, k].astype(np.float64)
         half = 0.5 * gradients[i, j, k]  # ProbeVolume.sample steps half the gradient inside the lattice

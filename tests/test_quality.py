@@ -7,11 +7,12 @@ import os
 import numpy as np
 import pytest
 
-from sh_probes_addon import capture, environment, quality, sh
+from sh_probes_addon import auto_plan, capture, environment, quality, sh
 from sh_probes_addon.errors import BakeError
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
-from sh_probes_addon.volume import PROBE_INVALID, ProbeVolume, local_from_grid
+from sh_probes_addon.validity import INVALID
+from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
 SQRT_4PI = math.sqrt(4.0 * math.pi)
 SUN_DIRECTION = np.array([0.3, 0.2, 0.9]) / np.linalg.norm([0.3, 0.2, 0.9])
@@ -97,7 +98,8 @@ def test_error_budget_splits_the_tolerance_in_quadrature():
     # Truncation takes what the noise target and the measured resolution error leave: all of the model's
     # share without one, the fixed share at the resolution target, nothing once the tolerance is used up.
     targets = quality.truncation_targets(0.02, noise, [0.0, resolution, 0.5 * resolution, 0.03])
-    np.testing.assert_allclose(targets, [math.sqrt(0.02**2 - 0.01**2), truncation, math.sqrt(0.02**2 - 0.01**2 - 0.005**2), 0.0])
+    np.testing.assert_allclose(targets, [math.sqrt(0.02**2 - 0.01**2), truncation,
+                                         math.sqrt(0.02**2 - 0.01**2 - 0.005**2), 0.0])
 
 
 def test_shared_budget_gives_truncation_only_what_the_highest_order_needs():
@@ -153,7 +155,8 @@ def test_binned_pixels_are_the_half_resolution_capture(rng):
         np.testing.assert_allclose(capture.project(high, fine), capture.project(low, coarse), atol=1e-3)
         jittered = high + rng.normal(0.0, 0.1, high.shape)
         blocks = (2, shape[0], 2, shape[1], 2, 3)
-        np.testing.assert_allclose(quality.binned(jittered, 2 * shape[0], 2 * shape[1]).reshape(blocks).mean(axis=(2, 4)),
+        binned = quality.binned(jittered, 2 * shape[0], 2 * shape[1])
+        np.testing.assert_allclose(binned.reshape(blocks).mean(axis=(2, 4)),
                                    jittered.reshape(blocks).mean(axis=(2, 4)))
     with pytest.raises(ValueError, match="even"):
         quality.binned(np.zeros((1, 7 * 16, 3)), 7, 16)
@@ -197,8 +200,9 @@ def test_resolution_error_takes_the_noise_out(rng):
         noisy.append(quality.resolution_errors(a, b, resolution, resolution, basis)[0][0])
         bounds.append(quality.resolution_bound(a, b, resolution, resolution, basis)[0])
         mean = 0.5 * (a + b)
-        naive.append(quality.relative_irradiance_error(
-            capture.project(mean - quality.binned(mean, resolution, resolution), basis), capture.project(mean, basis))[0])
+        residual = mean - quality.binned(mean, resolution, resolution)
+        naive.append(quality.relative_irradiance_error(capture.project(residual, basis),
+                                                       capture.project(mean, basis))[0])
     assert 0.8 * clean**2 <= np.mean(np.square(noisy)) <= 1.45 * clean**2
     assert np.mean(np.square(naive)) > 2.2 * clean**2
     # One estimate is noisy (it falls under the noise-free value about half the time); Auto's bound adds the
@@ -219,7 +223,7 @@ def test_auto_plan_captures_every_valid_probe_again_once_one_is_too_coarse():
     probe with the same cap (does not count). Both valid probes go again, at the resolution the cap's estimate
     asks; a later chunk of smooth skies alone stays at 12 px."""
     settings = BakeSettings(resolution=(5, 1, 1), quality="AUTO", tolerance=0.02, samples=32, capture_resolution=12)
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     cap, sky = cap_capture(12, 0.15)[0], np.full((144, 3), CAP_SKY)
     copies = np.stack([cap, sky, cap])
     basis = capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
@@ -253,7 +257,8 @@ def test_irradiance_noise_gain_matches_monte_carlo_on_a_tile(rng):
     c00 = SQRT_4PI
     l00_noise = np.std(coefficients[:, 0]) / c00
     lobe = sh.cosine_lobe(lmax)[sh.degree_order(lmax)[0]]
-    irradiance_noise = np.sqrt(np.mean(np.sum(((coefficients - coefficients.mean(0)) * lobe) ** 2, axis=1))) / (math.pi * c00)
+    spread = np.sqrt(np.mean(np.sum(((coefficients - coefficients.mean(0)) * lobe) ** 2, axis=1)))
+    irradiance_noise = spread / (math.pi * c00)
     assert irradiance_noise / l00_noise == pytest.approx(quality.irradiance_noise_gain(lmax), rel=0.05)
     assert quality.irradiance_noise_gain(16) == pytest.approx(1.633, abs=1e-3)
 
@@ -336,7 +341,7 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
     """Auto on a 2x2x2 volume of distant light: order from the truncation error, no gradients (the light
     does not change), zonal about the sun, and the user's window applied last with its cost reported."""
     settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.02, window="MIN_RINGING")
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.lmax == quality.AUTO_REFERENCE_ORDER and plan.working_settings.window == "NONE"
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")  # light arrives from +Z
     plan.distant = environment.constant_environment((0.2, 0.3, 0.5), plan.working_settings.lmax)
@@ -362,16 +367,16 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
     assert kept.metadata["auto"]["order"]["chosen"] == 8
 
 
-def test_auto_plan_counts_valid_probes_and_refuses_chunked_bakes():
+def test_auto_plan_counts_valid_probes_and_refuses_split_bakes():
     settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO")
-    plan = quality.AutoPlan(settings)
+    plan = auto_plan.AutoPlan(settings)
     probes = np.stack([sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.0)]).reshape(2, 1, 1, -1, 3)
-    state = np.array([0, PROBE_INVALID], dtype=np.uint8).reshape(2, 1, 1)
+    state = np.array([0, INVALID], dtype=np.uint8).reshape(2, 1, 1)
     volume = ProbeVolume((2, 1, 1), local_from_grid((2, 1, 1)), 16, probes, probe_state=state)
     kept = plan.decide(volume)
     assert kept.lmax == plan.report["order"]["chosen"] < 8  # the bare-Dirac probe is invalid: it does not count
     with pytest.raises(BakeError, match="one part"):
-        quality.AutoPlan(BakeSettings(quality="AUTO", chunk=(0, 2)))
+        auto_plan.AutoPlan(BakeSettings(quality="AUTO", part=(0, 2)))
     with pytest.raises(BakeError, match="tolerance"):
         BakeSettings(quality="AUTO", tolerance=0.0)
 
@@ -389,7 +394,8 @@ def test_auto_bake_of_a_world_only_scene_renders_nothing(blender):
     light.energy, light.angle = 3.0, 0.0
     scene.collection.objects.link(blender.data.objects.new("sun", light))
     volume_object = scenes.volume(scene)
-    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, lamp_mode="BAKED")  # the sun's Dirac in the SH
+    # the sun's Dirac in the SH
+    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, lamp_mode="BAKED")
     result = bake_volume(scene, volume_object, settings)
     report = result.report["auto"]
     assert result.report["renders"] == 0 and result.report["rendered_rays"] == 0

@@ -194,7 +194,10 @@ def test_disc_of_half_angle_pi_is_the_whole_sphere():
 
 # --- disc_with_gradient ------------------------------------------------------------------------
 
-def soft_disc(points, center=np.array([0.2, 0.1, -0.3]), radius=0.5):
+SOFT_DISC_CENTER = np.array([0.2, 0.1, -0.3])
+
+
+def soft_disc(points, center=SOFT_DISC_CENTER, radius=0.5):
     """A cap facing each point with tan(tau) = r/d, with its axis and half-angle derivatives."""
     offset = center - points
     d = np.linalg.norm(offset, axis=-1)

@@ -5,13 +5,12 @@ import json
 import os
 import subprocess
 import sys
-import types
 
 import numpy as np
 import OpenEXR
 import pytest
 
-from sh_probes_addon import cli, volume
+from sh_probes_addon import cli, volume, volume_file
 from sh_probes_addon.errors import ProbeFileError
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -103,11 +102,8 @@ class FakeLamp:
 
 @pytest.fixture
 def fake_lamps_module(monkeypatch):
-    """Loading resolves lamps through sh_probes_addon.lamps.Lamp; point it at FakeLamp."""
-    module = types.ModuleType("sh_probes_addon.lamps")
-    module.Lamp = FakeLamp
-    monkeypatch.setitem(sys.modules, "sh_probes_addon.lamps", module)
-    return module
+    """Loading builds lamps with volume_file.Lamp; point it at FakeLamp."""
+    monkeypatch.setattr(volume_file, "Lamp", FakeLamp)
 
 
 def full_volume(rng, resolution=(3, 2, 4), lmax=2, lamps=2):
@@ -341,13 +337,13 @@ def test_extreme_scales_stay_exact(rng, scale):
     np.testing.assert_allclose(vol.sample(points), truth, atol=1e-6 * np.abs(truth).max())
 
 
-def test_chunked_evaluation_is_bit_identical(rng, monkeypatch):
+def test_evaluation_in_slices_is_bit_identical(rng, monkeypatch):
     vol = full_volume(rng, lamps=1)
     points = rng.normal(size=(50, 3)) * 3.0
     normals = rng.normal(size=(50, 3))
     whole = vol.sample(points), vol.irradiance(points, normals)
-    monkeypatch.setattr(volume, "_CHUNK_BYTES", 1)  # one point per chunk
-    assert len(vol._chunks(50)) == 50
+    monkeypatch.setattr(volume, "QUERY_BYTES", 1)  # one point per slice
+    assert len(volume.query_slices(50, vol.lmax)) == 50
     np.testing.assert_array_equal(vol.sample(points), whole[0])
     np.testing.assert_array_equal(vol.irradiance(points, normals), whole[1])
 
@@ -366,8 +362,8 @@ def test_memory_stays_bounded_for_many_points(rng):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    unchunked = 50000 * count * 3 * 8 * 4  # just four (N, K, 3) float64 temporaries
-    assert peak < unchunked / 2, (peak, unchunked)
+    unsliced = 50000 * count * 3 * 8 * 4  # just four (N, K, 3) float64 temporaries
+    assert peak < unsliced / 2, (peak, unsliced)
 
 
 def test_query_shapes(rng):
@@ -640,7 +636,7 @@ def test_bad_files_raise_probe_file_error_naming_file_and_problem(rng, corrupt, 
 def test_absurd_dimensions_are_refused_before_reading_pixels(rng, monkeypatch):
     data = rewrite(full_volume(rng, lamps=0).to_bytes(),
                    {"shProbesResolution": np.array([4096, 4096, 1], np.int32)})
-    monkeypatch.setattr(volume, "_decode_pixels", lambda *args: pytest.fail("pixels decoded"))
+    monkeypatch.setattr(OpenEXR, "File", lambda *args, **kwargs: pytest.fail("pixels decoded"))
     with pytest.raises(ProbeFileError, match="exceeds|data window"):
         ProbeVolume.from_bytes(data, "big.exr")
 

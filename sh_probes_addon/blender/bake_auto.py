@@ -1,4 +1,4 @@
-"""Auto's rounds of a bake (``quality.AutoPlan``, docs/quality.md): what ``blender.bake.Bake`` does more
+"""Auto's rounds of a bake (``auto_plan.AutoPlan``, docs/quality.md): what ``blender.bake.Bake`` does more
 when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and works on its state:
 
 - ``auto_captures``: after a render chunk's first pass, captures again at a finer resolution where the
@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from .. import capture, probe_batch, quality, sh, surface_error, validity
+from .. import auto_plan, capture, probe_batch, quality, sh, surface_error, validity
 
 __all__ = ["AutoRounds"]
 
@@ -53,7 +53,7 @@ class AutoRounds:
             return False
         resolution, capped = refined
         self.grid_rounds[-1]["capped_next"] = capped
-        self.auto = quality.AutoPlan(dataclasses.replace(requested, resolution=resolution))
+        self.auto = auto_plan.AutoPlan(dataclasses.replace(requested, resolution=resolution))
         self.auto.distant, self.auto.report["distant_light"] = auto.distant, auto.report["distant_light"]
         self.settings = self.auto.working_settings
         self.lay_out()
@@ -87,7 +87,7 @@ class AutoRounds:
         try:
             for part, start in enumerate(range(0, len(numbers), per_render)):
                 chosen = numbers[start : start + per_render]
-                part_seed = capture.chunk_seed(seed, 1 + part)
+                part_seed = capture.render_seed(seed, 1 + part)
                 fine_survey = renderer.survey(positions[chosen], part_seed)
                 captured = auto.sample_to_target(
                     lambda count, number: renderer.radiance(positions[chosen], part_seed + number, count),
@@ -105,10 +105,10 @@ class AutoRounds:
         probe; the on-the-fly lamps' visibility there comes from shadow rays. An empty set when none fits."""
         settings, auto = self.settings, self.auto
         total = int(np.prod(settings.resolution))
-        rng = np.random.default_rng(capture.chunk_seed(settings.seed, len(self.render_chunks)))
+        rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_chunks)))
         candidates = surface_error.check_positions(
             self.world_from_grid, settings.resolution, surface_error.CHECK_CANDIDATES * surface_error.CHECK_PROBES, rng)
-        seed = capture.chunk_seed(settings.seed, len(self.render_chunks) + 1)
+        seed = capture.render_seed(settings.seed, len(self.render_chunks) + 1)
         if auto.distant is not None:  # nothing to render, nothing to keep clear of
             positions = candidates[:surface_error.CHECK_PROBES]
             coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included

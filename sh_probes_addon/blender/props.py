@@ -26,12 +26,13 @@ from bpy.props import (
 
 from ..errors import ProbeFileError
 from ..settings import BakeSettings
-from ..volume import PROBE_INVALID, ProbeVolume
+from ..validity import INVALID
+from ..volume import ProbeVolume
 
 _DEFAULTS = BakeSettings()
 
-# ``chunk`` splits one bake across several CLI processes; the UI always bakes the whole volume.
-UI_EXCLUDED_SETTINGS = ("chunk",)
+# ``part`` splits one bake across several CLI processes; the UI always bakes the whole volume.
+UI_EXCLUDED_SETTINGS = ("part",)
 UI_MAX_LMAX = 8
 
 
@@ -303,7 +304,7 @@ def store_volume(obj, volume, bake_time=None):
         bake_time = volume.metadata.get("timings", {}).get("total", 0.0)
     props.bake_time = float(bake_time)
     props.probe_count = int(np.prod(volume.resolution))
-    props.invalid_probes = int(np.count_nonzero(volume.probe_state == PROBE_INVALID))
+    props.invalid_probes = int(np.count_nonzero(volume.probe_state == INVALID))
     props.mean_noise = float(np.mean(volume.noise)) if volume.noise is not None else 0.0
 
 

@@ -14,8 +14,8 @@ the poles and for any band.
 
 import numpy as np
 
-from ._validate import band_limit, unit_vectors
 from .basis import degree_order, evaluate, index
+from .checks import band_limit, unit_vectors
 
 __all__ = ["evaluate_gradient"]
 

@@ -7,8 +7,8 @@ radiance (or irradiance) afterwards. See docs/conventions.md, "Lights".
 
 import numpy as np
 
-from ._validate import band_limit, finite_array, unit_vectors
 from .basis import degree_order, evaluate, rotate_zonal
+from .checks import band_limit, finite_array, unit_vectors
 from .derivatives import evaluate_gradient
 
 __all__ = ["directional", "disc_zonal", "disc", "disc_with_gradient", "sphere_light"]
