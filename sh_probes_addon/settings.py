@@ -23,6 +23,7 @@ class BakeSettings:
     include_lamps: bool = True  # False: indirect only, for engines that add direct light themselves
     lamp_mode: str = "AUTO"  # AUTO: on the fly, the weakest baked beyond lamps.AUTO_ON_THE_FLY_LIMIT
     shadow_rays: int = 16  # rays per probe and soft lamp
+    emissive_lamps: bool = True  # flat emissive rectangles and discs as area lamps (docs/lamps.md)
     window: str = "NONE"
     window_width: float = 0.0  # 0 picks lmax + 1
     validity_threshold: float = 0.25  # back-face hit fraction over which a probe is invalid

@@ -100,6 +100,7 @@ class Bake:
         self.non_finite_pixels = 0
         self.warnings = []
         self._occluders = None
+        self.emissive_meshes = []  # meshes standing as area lamps, hidden from the capture's camera rays
         self._chunk_directory = None
         self._phase = "new"
 
@@ -359,6 +360,14 @@ class Bake:
         lamps = list(blender_lamps.collect_lamps(self._depsgraph(), self.settings.lamp_mode, notes))
         for note in notes:
             self.warn(note)
+        if self.settings.emissive_lamps:
+            from .emissive_meshes import collect_emissive_meshes
+
+            resolution = self.settings.resolution
+            probes = capture.grid_positions(self.world_from_grid, capture.grid_indices(
+                resolution, np.arange(int(np.prod(resolution)))))
+            self.emissive_meshes = collect_emissive_meshes(self._depsgraph(), probes, self.settings.lamp_mode)
+            lamps += [lamp for mesh in self.emissive_meshes for lamp in mesh.lamps]
         return lamps
 
     def _estimate_memory(self):

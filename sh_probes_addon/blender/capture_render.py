@@ -188,6 +188,8 @@ class CaptureRenderer:
             use(layer, "world_override", None)
         use(layer, "material_override", self._survey_material)
         use(layer, "use_pass_normal", True)
+        for mesh in self.bake.emissive_meshes:  # its direct light is an area lamp's; black, so nothing behind shows
+            changes.set(mesh.object, "is_holdout", not survey)
         paths = _SURVEY_LIGHT_PATHS if survey else self.light_paths
         for name in _SURVEY_LIGHT_PATHS.keys() | self.light_paths.keys():
             changes.set(scene.cycles, name, paths.get(name, changes.original(scene.cycles, name)))

@@ -1,0 +1,155 @@
+"""Where the default bake's error comes from, point by point (issue 11): the model at a point against
+the interpolation between probes, and which light makes the worst points.
+
+For a scene (the demo room or the outdoor scene of bake_accuracy.py, same 40 points and normals, same
+plane truth, cached in ``--cache``), bake at the default BakeSettings (optionally another ``--lmax``,
+``--grid`` or ``--emissive-lamps``), and print per point: the truth, the relative error of the grid,
+the share of the truth that the emissive meshes' direct light and each on-the-fly lamp make
+(unshadowed closed forms), and, for the ``--at-point`` worst points, the error of a one-probe volume
+baked exactly there at 256 spp (no interpolation at all). ``--panel-off`` turns the room's emissive
+ceiling panel off (the truth is rendered again for that scene).
+
+Run: nice .venv/bin/python benchmarks/accuracy_decomposition.py --scene room [--at-point 8]
+"""
+
+import argparse
+import dataclasses
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  (puts the repository on sys.path)
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks import scenes  # noqa: E402
+from benchmarks.bake_accuracy import DEFAULT_GRIDS, query_points, relative_errors  # noqa: E402
+from sh_probes_addon.blender import demo_scene  # noqa: E402
+from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
+from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_addon.settings import BakeSettings  # noqa: E402
+
+AT_POINT_SAMPLES = 256
+AT_POINT_SIZE = 0.01  # the one-probe volume's half size (its probe sits at its centre)
+
+
+def build(name, scene, panel_off):
+    if name == "room":
+        volume = demo_scene.build_room(scene, resolution=DEFAULT_GRIDS["room"]).volume
+    else:
+        volume = scenes.build(name, scene).volume
+    if panel_off:
+        panel = bpy.data.objects["Ceiling panel"]
+        emission = next(node for node in panel.active_material.node_tree.nodes if node.type == 'EMISSION')
+        emission.inputs["Strength"].default_value = 0.0
+    return volume
+
+
+def room_panel():
+    """The demo room's ceiling panel as the area lamp of the same radiance (front side)."""
+    from sh_probes_addon.lamps import Lamp
+
+    (x, y, z), (width, height), strength = (-0.6, -0.1, 2.39), (0.9, 0.45), 6.0
+    matrix = ((1, 0, 0, x), (0, 1, 0, y), (0, 0, 1, z), (0, 0, 0, 1))
+    return Lamp(kind="AREA", shape="RECTANGLE", size=width, size_y=height, color=(1.0, 0.9, 0.75),
+                power=np.pi * width * height * strength, matrix_world=matrix, name="panel")
+
+
+def cached_truth(scene, points, normals, samples, path):
+    if path and os.path.exists(path):
+        data = np.load(path)
+        if np.array_equal(data["points"], points) and np.array_equal(data["normals"], normals):
+            return data["truth"], data["error"]
+    truth, error = plane_truth(scene, points, normals, samples=samples, pixels=4, with_error=True)
+    if path:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        np.savez(path, points=points, normals=normals, truth=truth, error=error)
+    return truth, error
+
+
+def at_point(scene, point, normal, settings):
+    """A one-probe volume baked at ``point``: its irradiance for ``normal``."""
+    obj = scenes.add_volume(scene.collection, tuple(point), (AT_POINT_SIZE,) * 3, "At point")
+    bpy.context.view_layer.update()
+    try:
+        one = dataclasses.replace(settings, resolution=(1, 1, 1), samples=AT_POINT_SAMPLES)
+        volume = bake_volume(scene, obj, one).volume
+        return volume.irradiance(point[None], normal[None])[0]
+    finally:
+        bpy.data.objects.remove(obj)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scene", default="room", choices=("room", "outdoor"))
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--truth-samples", type=int, default=4096)
+    parser.add_argument("--cache", default="out/truth_cache")
+    parser.add_argument("--panel-off", action="store_true")
+    parser.add_argument("--lmax", type=int, default=None)
+    parser.add_argument("--grid", type=int, nargs=3, default=None)
+    parser.add_argument("--at-point", type=int, default=0, help="one-probe bakes at this many worst points")
+    parser.add_argument("--no-grid", action="store_true", help="skip the grid bake (then --points or the first points)")
+    parser.add_argument("--points", type=int, nargs="*", default=None, help="one-probe bakes at these points")
+    parser.add_argument("--extra", nargs="*", default=[], help="BakeSettings overrides key=value")
+    args = parser.parse_args(argv)
+
+    scene = common.fresh_scene()
+    volume_object = build(args.scene, scene, args.panel_off)
+    points, normals = query_points(scene, volume_object, np.random.default_rng(args.seed))
+    tag = f"{args.scene}{'_panel_off' if args.panel_off else ''}_{args.seed}_{args.truth_samples}"
+    truth, truth_error = cached_truth(scene, points, normals, args.truth_samples,
+                                      args.cache and os.path.join(args.cache, tag + ".npz"))
+    noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)
+
+    settings = BakeSettings(resolution=tuple(args.grid or DEFAULT_GRIDS[args.scene]))
+    if args.lmax is not None:
+        settings = dataclasses.replace(settings, lmax=args.lmax)
+    for item in args.extra:
+        key, value = item.split("=")
+        current = getattr(settings, key)
+        settings = dataclasses.replace(settings, **{key: type(current)(value) if not isinstance(current, bool)
+                                                    else value == "True"})
+    print(f"{args.scene}{' (panel off)' if args.panel_off else ''}: {settings}", flush=True)
+    errors = np.zeros(len(points))
+    if not args.no_grid:
+        timing = common.Timing()
+        baked = timing.run(bake_volume, scene, volume_object, settings).volume
+        estimate = baked.irradiance(points, normals)
+        errors = relative_errors(estimate, truth)
+        shares = {lamp.name: np.linalg.norm(lamp.direct_irradiance(points, normals), axis=1)
+                  / np.linalg.norm(truth, axis=1) for lamp in baked.lamps}
+        if args.scene == "room" and not args.panel_off:
+            shares["panel"] = np.linalg.norm(room_panel().exact_irradiance(points, normals), axis=1) / np.linalg.norm(
+                truth, axis=1)
+        print(f"grid bake {timing.wall:.1f} s wall, {timing.cpu:.1f} s CPU; median {100 * np.median(errors):.2f} %, "
+              f"p90 {100 * np.percentile(errors, 90):.2f} %, max {100 * errors.max():.2f} %; truth noise median "
+              f"{100 * np.median(noise):.2f} %", flush=True)
+        signed = (estimate.sum(axis=1) - truth.sum(axis=1)) / truth.sum(axis=1)
+        order = np.argsort(-errors)
+        names = list(shares)
+        print("point | x y z | normal | truth lum | error | signed | truth noise | " + " | ".join(
+            f"{name} share" for name in names))
+        for number in order:
+            print(f"{number} | {np.round(points[number], 2).tolist()} | {np.round(normals[number], 2).tolist()} | "
+                  f"{truth[number].mean():.4f} | {100 * errors[number]:.2f} % | {100 * signed[number]:+.2f} % | "
+                  f"{100 * noise[number]:.2f} % | "
+                  + " | ".join(f"{100 * shares[name][number]:.1f} %" for name in names), flush=True)
+    if args.at_point or args.points:
+        order = np.argsort(-errors)[:args.at_point] if not args.no_grid else np.arange(args.at_point)
+        if args.points:
+            order = args.points
+        at = []
+        for number in order:
+            estimate = at_point(scene, points[number], normals[number], settings)
+            error = float(relative_errors(estimate[None], truth[number][None])[0])
+            at.append(error)
+            print(f"at point {number}: one-probe error {100 * error:.2f} % (grid {100 * errors[number]:.2f} %), "
+                  f"signed {100 * (estimate.sum() - truth[number].sum()) / truth[number].sum():+.2f} %", flush=True)
+        print(f"one-probe at {len(at)} points, {AT_POINT_SAMPLES} spp, order {settings.lmax}: median "
+              f"{100 * np.median(at):.2f} %, max {100 * np.max(at):.2f} %")
+
+
+if __name__ == "__main__":
+    main()
