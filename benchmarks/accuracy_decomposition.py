@@ -31,6 +31,7 @@ from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
 from sh_probes_addon.settings import BakeSettings  # noqa: E402
 
 AT_POINT_SAMPLES = 256
+EXACT_VISIBILITY_RAYS = 256
 AT_POINT_SIZE = 0.01  # the one-probe volume's half size (its probe sits at its centre)
 
 
@@ -66,6 +67,19 @@ def cached_truth(scene, points, normals, samples, path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         np.savez(path, points=points, normals=normals, truth=truth, error=error)
     return truth, error
+
+
+def exact_visibility_errors(scene, volume, points, normals, truth):
+    """Relative errors when each on-the-fly lamp is evaluated with its visibility cast at the query point
+    (EXACT_VISIBILITY_RAYS rays) instead of interpolated between probes."""
+    from sh_probes_addon.blender.lamps import lamp_visibility
+
+    estimate = volume.irradiance(points, normals, include_lamps=False)
+    visibility = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
+                                 EXACT_VISIBILITY_RAYS, seed=1)
+    for lamp, seen in zip(volume.lamps, visibility):
+        estimate = estimate + seen[:, None] * lamp.direct_irradiance(points, normals)
+    return relative_errors(estimate, truth)
 
 
 def at_point(scene, point, normal, settings):
@@ -126,6 +140,10 @@ def main(argv=None):
         print(f"grid bake {timing.wall:.1f} s wall, {timing.cpu:.1f} s CPU; median {100 * np.median(errors):.2f} %, "
               f"p90 {100 * np.percentile(errors, 90):.2f} %, max {100 * errors.max():.2f} %; truth noise median "
               f"{100 * np.median(noise):.2f} %", flush=True)
+        exact = exact_visibility_errors(scene, baked, points, normals, truth)
+        print(f"with the on-the-fly lamps' visibility exact at the points (shadow rays there, not interpolated): "
+              f"median {100 * np.median(exact):.2f} %, p90 {100 * np.percentile(exact, 90):.2f} %, "
+              f"max {100 * exact.max():.2f} %", flush=True)
         signed = (estimate.sum(axis=1) - truth.sum(axis=1)) / truth.sum(axis=1)
         order = np.argsort(-errors)
         names = list(shares)

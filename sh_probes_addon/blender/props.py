@@ -133,6 +133,15 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         ),
         min=1, soft_max=256, default=_DEFAULTS.shadow_rays,
     )
+    emissive_lamps: BoolProperty(
+        name="Emissive Meshes as Lamps",
+        description=(
+            "Flat emissive rectangles and discs (a pure Emission material) become area lamps, stored like "
+            "the lamps (each on the fly costs the preview a lamp evaluation); their light on other surfaces "
+            "stays in the capture. Off: captured in the SH, blurred to its order"
+        ),
+        default=_DEFAULTS.emissive_lamps,
+    )
     window: EnumProperty(
         name="Window",
         description="De-ringing window on the SH: no runtime cost, trades ringing for blur",

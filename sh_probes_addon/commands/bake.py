@@ -27,6 +27,7 @@ GRADIENT_CHOICES = {"none": "NONE", "analytic": "ANALYTIC", "finite-difference":
 WINDOW_CHOICES = {"none": "NONE", "hanning": "HANNING", "lanczos": "LANCZOS", "min-ringing": "MIN_RINGING"}
 LAMP_MODE_CHOICES = {"auto": "AUTO", "baked": "BAKED", "on-the-fly": "ON_THE_FLY"}
 QUALITY_CHOICES = {"fixed": "FIXED", "auto": "AUTO"}
+EMISSIVE_MESH_CHOICES = {"lamps": True, "capture": False}
 CAPTURE_CHOICES = {"auto": None, "tiled": "TILED", "panorama": "PANORAMA"}
 VOLUME_NAME = "sh_probes CLI volume"
 BACKUP_SUFFIX = "1"  # SCENE.blend -> SCENE.blend1, as Blender names the previous version of a file
@@ -41,6 +42,7 @@ SETTING_FLAGS = {
     "fd_step": ("fd_step", None),
     "lamp_mode": ("lamp_mode", LAMP_MODE_CHOICES),
     "shadow_rays": ("shadow_rays", None),
+    "emissive_meshes": ("emissive_lamps", EMISSIVE_MESH_CHOICES),
     "window": ("window", WINDOW_CHOICES),
     "window_width": ("window_width", None),
     "validity_threshold": ("validity_threshold", None),
@@ -82,6 +84,9 @@ def add_arguments(parser):
     light.add_argument("--lamp-mode", choices=sorted(LAMP_MODE_CHOICES),
                        help="store lamps baked into the SH, on the fly, or auto (on the fly; beyond 8 the weakest baked)")
     light.add_argument("--shadow-rays", type=int, metavar="N", help="shadow rays per probe and soft lamp")
+    light.add_argument("--emissive-meshes", choices=sorted(EMISSIVE_MESH_CHOICES),
+                       help="flat emissive rectangles and discs: area lamps evaluated like lamps (default), or "
+                            "captured in the SH like any other surface")
     light.add_argument("--window", choices=sorted(WINDOW_CHOICES), help="de-ringing window on the baked SH")
     light.add_argument("--window-width", type=float, metavar="W", help="window width in bands (0: order + 1)")
     light.add_argument("--validity-threshold", type=float, metavar="T",
