@@ -7,7 +7,7 @@ plane truth, cached in ``--cache``), bake at the default BakeSettings (optionall
 the share of the truth that the emissive meshes' direct light and each on-the-fly lamp make
 (unshadowed closed forms), and, for the ``--at-point`` worst points, the error of a one-probe volume
 baked exactly there at 256 spp (no interpolation at all). ``--panel-off`` turns the room's emissive
-ceiling panel off (the truth is rendered again for that scene).
+ceiling panel off, ``--lamps-off`` the scene's lamps (the truth is rendered again for such a scene).
 
 Run: nice .venv/bin/python benchmarks/accuracy_decomposition.py --scene room [--at-point 8]
 """
@@ -35,7 +35,7 @@ EXACT_VISIBILITY_RAYS = 256
 AT_POINT_SIZE = 0.01  # the one-probe volume's half size (its probe sits at its centre)
 
 
-def build(name, scene, panel_off):
+def build(name, scene, panel_off, lamps_off):
     if name == "room":
         volume = demo_scene.build_room(scene, resolution=DEFAULT_GRIDS["room"]).volume
     else:
@@ -44,6 +44,10 @@ def build(name, scene, panel_off):
         panel = bpy.data.objects["Ceiling panel"]
         emission = next(node for node in panel.active_material.node_tree.nodes if node.type == 'EMISSION')
         emission.inputs["Strength"].default_value = 0.0
+    if lamps_off:  # the room lit by its sky and its panel alone
+        for obj in scene.objects:
+            if obj.type == 'LIGHT':
+                obj.hide_render = True
     return volume
 
 
@@ -96,11 +100,12 @@ def at_point(scene, point, normal, settings):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scene", default="room", choices=("room", "outdoor"))
+    parser.add_argument("--scene", default="room", choices=("room", "outdoor", "courtyard"))
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--truth-samples", type=int, default=4096)
     parser.add_argument("--cache", default="out/truth_cache")
     parser.add_argument("--panel-off", action="store_true")
+    parser.add_argument("--lamps-off", action="store_true", help="the scene's lamps off (the room: sky and panel)")
     parser.add_argument("--lmax", type=int, default=None)
     parser.add_argument("--grid", type=int, nargs=3, default=None)
     parser.add_argument("--at-point", type=int, default=0, help="one-probe bakes at this many worst points")
@@ -110,9 +115,10 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     scene = common.fresh_scene()
-    volume_object = build(args.scene, scene, args.panel_off)
+    volume_object = build(args.scene, scene, args.panel_off, args.lamps_off)
     points, normals = query_points(scene, volume_object, np.random.default_rng(args.seed))
-    tag = f"{args.scene}{'_panel_off' if args.panel_off else ''}_{args.seed}_{args.truth_samples}"
+    tag = (f"{args.scene}{'_panel_off' if args.panel_off else ''}{'_lamps_off' if args.lamps_off else ''}_"
+           f"{args.seed}_{args.truth_samples}")
     truth, truth_error = cached_truth(scene, points, normals, args.truth_samples,
                                       args.cache and os.path.join(args.cache, tag + ".npz"))
     noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)

@@ -8,8 +8,8 @@ relative error of a point is |E - E_truth| / |E_truth| over the RGB vector. Bake
 ANALYTIC and FINITE_DIFFERENCE with the default lamp storage (AUTO: every lamp on the fly here),
 then all lamps BAKED and all lamps ON_THE_FLY with analytic gradients. Target: median <= 3 % with
 gradients. The truth's own noise (standard error from its pixel spread) is printed so the error floor is
-known. A second table bakes the room and the outdoor scene (benchmarks/scenes/outdoor: sun, sky, wall
-and block) at the default BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO)
+known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdoor: sun, sky, wall
+and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO)
 on the grids DEFAULT_GRIDS, scored the same way.
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
@@ -43,7 +43,7 @@ BAKES = (  # (gradient mode, lamp mode)
     ("ANALYTIC", "BAKED"),
     ("ANALYTIC", "ON_THE_FLY"),
 )
-DEFAULT_GRIDS = {"room": (8, 7, 5), "outdoor": (6, 6, 4)}
+DEFAULT_GRIDS = {"room": (8, 7, 5), "outdoor": (6, 6, 4), "courtyard": (6, 6, 4)}
 
 
 def query_points(scene, volume, rng):

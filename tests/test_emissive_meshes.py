@@ -67,7 +67,8 @@ def test_other_shapes_are_refused(case):
 
 def test_the_lamp_gives_the_rectangles_closed_form_on_the_side_probes_face():
     half_x, half_y, radiance, height = 0.45, 0.2, np.array([6.0, 5.4, 4.5]), 0.7
-    vertices = np.array([[-half_x, -half_y, 2.0], [half_x, -half_y, 2.0], [half_x, half_y, 2.0], [-half_x, half_y, 2.0]])
+    vertices = np.array([[-half_x, -half_y, 2.0], [half_x, -half_y, 2.0], [half_x, half_y, 2.0],
+                         [-half_x, half_y, 2.0]])
     shape = emitter_shape(vertices, 4 * half_x * half_y, facing=(0.0, 0.0, -1.0))
     below = np.array([[0.0, 0.0, 2.0 - height]])
     (lamp,) = emitter_lamps(shape, radiance, "card", below, "AUTO")
@@ -99,7 +100,8 @@ def test_a_bake_next_to_an_emissive_card_matches_plane_truth_and_restores_the_sc
     scene.cycles.max_bounces = scene.cycles.diffuse_bounces = 2
     scenes.world(scene)
     scenes.quad(scene, "floor", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 6.0, scenes.material("grey", (0.5,) * 3))
-    card = scenes.quad(scene, "card", (0.0, 0.0, 1.6), (0.0, 0.0, -1.0), 0.5, scenes.material("card", emission=(8.0,) * 3))
+    card = scenes.quad(scene, "card", (0.0, 0.0, 1.6), (0.0, 0.0, -1.0), 0.5,
+                       scenes.material("card", emission=(8.0,) * 3))
     point = np.array([0.15, -0.1, 0.9])
     volume_object = scenes.volume(scene, location=tuple(point), scale=(0.01, 0.01, 0.01))
     before = scene_state.snapshot(scene)

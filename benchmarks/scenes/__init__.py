@@ -1,5 +1,6 @@
 """The benchmark scenes, built in code: ``outdoor`` (sun and sky), ``room`` (window, sun, point lamp,
-emissive panel) and ``sphere_light`` (an object next to a bright emissive sphere: the gradient case).
+emissive panel) and ``sphere_light`` (an object next to a bright emissive sphere: the gradient case), and
+``courtyard`` (sun and sky over walls and pillars; MORE_SCENES, not in the trade-off sweep's default set).
 
 Each module's ``build(scene)`` fills an empty scene and returns a ``BenchScene``. ``free_points`` draws
 held-out query points inside the volume's box that keep clear of every mesh (by world bounding box), so
@@ -15,9 +16,10 @@ import numpy as np
 from sh_probes_addon.settings import BakeSettings
 from sh_probes_addon.surface_error import random_normals  # noqa: F401  (re-exported for the benchmarks)
 
-__all__ = ["BenchScene", "SCENES", "build", "clear_of_meshes", "free_points", "random_normals", "add_volume"]
+__all__ = ["BenchScene", "SCENES", "MORE_SCENES", "build", "clear_of_meshes", "free_points", "random_normals", "add_volume"]
 
 SCENES = ("outdoor", "room", "sphere_light")
+MORE_SCENES = ("courtyard",)  # built by name (bake_accuracy.py), not in the trade-off sweep's default set
 
 
 class BenchScene(NamedTuple):
@@ -32,8 +34,8 @@ class BenchScene(NamedTuple):
 
 def build(name, scene):
     """Build the scene called ``name`` (one of SCENES) into ``scene``; returns its BenchScene."""
-    if name not in SCENES:
-        raise ValueError(f"unknown benchmark scene {name!r}; choose from {', '.join(SCENES)}")
+    if name not in SCENES + MORE_SCENES:
+        raise ValueError(f"unknown benchmark scene {name!r}; choose from {', '.join(SCENES + MORE_SCENES)}")
     module = __import__(f"{__name__}.{name}", fromlist=["build"])
     result = module.build(scene)
     bpy.context.view_layer.update()

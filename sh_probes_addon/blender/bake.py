@@ -32,7 +32,7 @@ from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
 from ..volume import ProbeVolume, local_from_grid
-from . import osl_camera
+from . import emissive_meshes, osl_camera
 from .bake_report import bake_report
 from .capture_render import LIGHT_PATH_SETTINGS, CaptureRenderer, render_view_layer
 from .scene_state import SceneChanges, snapshot
@@ -361,14 +361,8 @@ class Bake:
         for note in notes:
             self.warn(note)
         if self.settings.emissive_lamps:
-            from .emissive_meshes import collect_emissive_meshes
-
-            resolution = self.settings.resolution
-            probes = capture.grid_positions(self.world_from_grid, capture.grid_indices(
-                resolution, np.arange(int(np.prod(resolution)))))
-            self.emissive_meshes = collect_emissive_meshes(self._depsgraph(), probes, self.settings.lamp_mode)
-            lamps += [lamp for mesh in self.emissive_meshes for lamp in mesh.lamps]
-        return lamps
+            self.emissive_meshes = emissive_meshes.for_grid(self._depsgraph(), self.world_from_grid, self.settings)
+        return lamps + [lamp for mesh in self.emissive_meshes for lamp in mesh.lamps]
 
     def _estimate_memory(self):
         settings = self.settings

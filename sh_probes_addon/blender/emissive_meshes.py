@@ -11,10 +11,11 @@ surfaces stays in the capture.
 import bpy
 import numpy as np
 
+from .. import capture
 from ..emissive_meshes import emitter_lamps, emitter_shape
 from .lamps import instance_renders, render_collections, render_evaluation
 
-__all__ = ["EmissiveMesh", "collect_emissive_meshes", "emission_radiance", "MAX_VERTICES"]
+__all__ = ["EmissiveMesh", "collect_emissive_meshes", "for_grid", "emission_radiance", "MAX_VERTICES"]
 
 MAX_VERTICES = 1025  # larger meshes are not looked at (a disc of 1024 rim vertices and its centre at most)
 
@@ -105,3 +106,11 @@ def collect_emissive_meshes(depsgraph, probe_positions, lamp_mode="AUTO"):
             if lamps:
                 found.append(EmissiveMesh(obj.original, lamps))
     return [mesh for mesh in found if mesh.object.as_pointer() not in instanced]
+
+
+def for_grid(depsgraph, world_from_grid, settings):
+    """``collect_emissive_meshes`` for a bake of ``settings`` (its grid, resolution and lamp mode) whose probes
+    ``world_from_grid`` places: their lamps face the grid's probes."""
+    resolution = settings.resolution
+    every_probe = capture.grid_indices(resolution, np.arange(int(np.prod(resolution))))
+    return collect_emissive_meshes(depsgraph, capture.grid_positions(world_from_grid, every_probe), settings.lamp_mode)
