@@ -75,25 +75,34 @@ def cached_truth(scene, points, normals, samples, path):
 
 def exact_visibility_errors(scene, volume, points, normals, truth):
     """Relative errors when each on-the-fly lamp is evaluated with its visibility cast at the query point
-    (EXACT_VISIBILITY_RAYS rays) instead of interpolated between probes."""
+    (EXACT_VISIBILITY_RAYS rays) instead of interpolated between probes; and the same with the area lamps
+    evaluated by their exact clipped polygon."""
     from sh_probes_addon.blender.lamps import lamp_visibility
 
     estimate = volume.irradiance(points, normals, include_lamps=False)
     visibility = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
                                  EXACT_VISIBILITY_RAYS, seed=1)
+    exact_area = estimate
     for lamp, seen in zip(volume.lamps, visibility):
         estimate = estimate + seen[:, None] * lamp.direct_irradiance(points, normals)
-    return relative_errors(estimate, truth)
+        model = lamp.exact_irradiance if lamp.kind == "AREA" else lamp.direct_irradiance
+        exact_area = exact_area + seen[:, None] * model(points, normals)
+    return relative_errors(estimate, truth), relative_errors(exact_area, truth)
 
 
 def at_point(scene, point, normal, settings):
-    """A one-probe volume baked at ``point``: its irradiance for ``normal``."""
+    """A one-probe volume baked at ``point``: its irradiance for ``normal``, and the same with its area lamps
+    evaluated by their exact clipped polygon (``Lamp.exact_irradiance``) instead of the on-the-fly cap."""
     obj = scenes.add_volume(scene.collection, tuple(point), (AT_POINT_SIZE,) * 3, "At point")
     bpy.context.view_layer.update()
     try:
         one = dataclasses.replace(settings, resolution=(1, 1, 1), samples=AT_POINT_SAMPLES)
         volume = bake_volume(scene, obj, one).volume
-        return volume.irradiance(point[None], normal[None])[0]
+        exact_area = volume.irradiance(point[None], normal[None], include_lamps=False)[0]
+        for lamp, seen in zip(volume.lamps, volume.lamp_visibility.reshape(len(volume.lamps))):
+            model = lamp.exact_irradiance if lamp.kind == "AREA" else lamp.direct_irradiance
+            exact_area = exact_area + seen * model(point[None], normal[None])[0]
+        return volume.irradiance(point[None], normal[None])[0], exact_area
     finally:
         bpy.data.objects.remove(obj)
 
@@ -146,10 +155,11 @@ def main(argv=None):
         print(f"grid bake {timing.wall:.1f} s wall, {timing.cpu:.1f} s CPU; median {100 * np.median(errors):.2f} %, "
               f"p90 {100 * np.percentile(errors, 90):.2f} %, max {100 * errors.max():.2f} %; truth noise median "
               f"{100 * np.median(noise):.2f} %", flush=True)
-        exact = exact_visibility_errors(scene, baked, points, normals, truth)
-        print(f"with the on-the-fly lamps' visibility exact at the points (shadow rays there, not interpolated): "
-              f"median {100 * np.median(exact):.2f} %, p90 {100 * np.percentile(exact, 90):.2f} %, "
-              f"max {100 * exact.max():.2f} %", flush=True)
+        for label, exact in zip(("", " and area lamps exact"),
+                                exact_visibility_errors(scene, baked, points, normals, truth)):
+            print(f"with the on-the-fly lamps' visibility exact at the points (shadow rays there, not interpolated)"
+                  f"{label}: median {100 * np.median(exact):.2f} %, p90 {100 * np.percentile(exact, 90):.2f} %, "
+                  f"max {100 * exact.max():.2f} %", flush=True)
         signed = (estimate.sum(axis=1) - truth.sum(axis=1)) / truth.sum(axis=1)
         order = np.argsort(-errors)
         names = list(shares)
@@ -166,13 +176,16 @@ def main(argv=None):
             order = args.points
         at = []
         for number in order:
-            estimate = at_point(scene, points[number], normals[number], settings)
+            estimate, exact_area = at_point(scene, points[number], normals[number], settings)
             error = float(relative_errors(estimate[None], truth[number][None])[0])
-            at.append(error)
+            at.append((error, float(relative_errors(exact_area[None], truth[number][None])[0])))
             print(f"at point {number}: one-probe error {100 * error:.2f} % (grid {100 * errors[number]:.2f} %), "
-                  f"signed {100 * (estimate.sum() - truth[number].sum()) / truth[number].sum():+.2f} %", flush=True)
+                  f"signed {100 * (estimate.sum() - truth[number].sum()) / truth[number].sum():+.2f} %; "
+                  f"area lamps exact {100 * at[-1][1]:.2f} %", flush=True)
+        at = np.array(at)
         print(f"one-probe at {len(at)} points, {AT_POINT_SAMPLES} spp, order {settings.lmax}: median "
-              f"{100 * np.median(at):.2f} %, max {100 * np.max(at):.2f} %")
+              f"{100 * np.median(at[:, 0]):.2f} %, max {100 * np.max(at[:, 0]):.2f} %; with area lamps exact: median "
+              f"{100 * np.median(at[:, 1]):.2f} %, max {100 * np.max(at[:, 1]):.2f} %")
 
 
 if __name__ == "__main__":

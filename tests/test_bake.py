@@ -145,7 +145,7 @@ def test_orientation_scene_maps_every_axis(orientation):
 
     scene, volume = orientation
     result = _bake(scene, volume, resolution=(1, 1, 1), lmax=1, samples=8, capture_resolution=16,
-                   gradient_mode="NONE")
+                   gradient_mode="NONE", emissive_lamps=False)  # the emitters in the capture, not lamps
     band1 = result.volume.coefficients.reshape(4, 3)[[3, 1, 2]]  # rows x, y, z; columns r, g, b
     expected = np.zeros((3, 3))
     for axis, color in scenes.ORIENTATION.items():
@@ -156,7 +156,8 @@ def test_orientation_scene_maps_every_axis(orientation):
 
 def test_panorama_fallback_agrees_with_the_tiled_capture(orientation):
     scene, volume = orientation
-    settings = dict(resolution=(1, 1, 1), lmax=2, samples=64, capture_resolution=32, gradient_mode="NONE")
+    settings = dict(resolution=(1, 1, 1), lmax=2, samples=64, capture_resolution=32, gradient_mode="NONE",
+                    emissive_lamps=False)
     tiled = _bake(scene, volume, **settings)
     panorama = _bake(scene, volume, capture_path="PANORAMA", **settings)
     assert (tiled.report["capture_path"], panorama.report["capture_path"]) == ("TILED", "PANORAMA")

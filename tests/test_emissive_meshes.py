@@ -85,7 +85,8 @@ def test_the_lamp_gives_the_rectangles_closed_form_on_the_side_probes_face():
 
 
 @pytest.mark.render
-def test_a_bake_next_to_an_emissive_card_matches_plane_truth_and_restores_the_scene(blender):
+@pytest.mark.parametrize("capture_path", ["TILED", "PANORAMA"])
+def test_a_bake_next_to_an_emissive_card_matches_plane_truth_and_restores_the_scene(blender, capture_path):
     """A bright card over a grey floor in a black world: facing the card a surface receives its direct
     light (the area lamp) and a little floor bounce; facing the floor only the bounce (the capture).
     Without the holdout the card would be counted twice (+90 % facing up); without the lamp, once less."""
@@ -106,7 +107,8 @@ def test_a_bake_next_to_an_emissive_card_matches_plane_truth_and_restores_the_sc
     volume_object = scenes.volume(scene, location=tuple(point), scale=(0.01, 0.01, 0.01))
     before = scene_state.snapshot(scene)
     settings = BakeSettings(resolution=(1, 1, 1), lmax=2, samples=64, capture_resolution=16, gradient_mode="NONE")
-    result = bake_volume(scene, volume_object, settings)
+    result = bake_volume(scene, volume_object, settings, capture_path=capture_path)
+    assert result.report["capture_path"] == capture_path
     assert scene_state.differences(before, scene_state.snapshot(scene)) == []
     assert card.is_holdout is False
     assert [lamp["name"] for lamp in result.report["lamps"]] == ["card (front)"]

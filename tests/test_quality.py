@@ -408,7 +408,8 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     from sh_probes_addon.blender.bake import bake_volume
 
     scene, volume_object = card_scene(blender)
-    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, samples=64, capture_resolution=8)
+    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, samples=64, capture_resolution=8,
+                            emissive_lamps=False)  # the card in the capture: its edges are what Auto resolves
     result = bake_volume(scene, volume_object, settings)
     report = result.report["auto"]
     assert result.report["renders"] >= 2 and "geometry ('floor')" in report["distant_light"]
@@ -442,7 +443,8 @@ def test_auto_bake_that_refines_its_grid_resumes_the_first_grid_from_the_checkpo
     from sh_probes_addon.blender.bake import bake_volume
 
     scene, volume_object = card_scene(blender)
-    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, samples=16, capture_resolution=8)
+    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.05, samples=16, capture_resolution=8,
+                            emissive_lamps=False)  # the card in the capture: its edges are what Auto resolves
     folder = tmp_path / "checkpoint"
     truth = bake_volume(scene, volume_object, settings, checkpoint_folder=str(folder))
     assert len(truth.report["auto"]["grid"]["rounds"]) > 1 and int(np.prod(truth.volume.resolution)) > 2
