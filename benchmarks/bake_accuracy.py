@@ -6,11 +6,13 @@ every lamp, each with a uniform random normal. For each bake the irradiance the 
 (``ProbeVolume.irradiance``, with gradients when the bake has them) is compared with the truth: the
 relative error of a point is |E - E_truth| / |E_truth| over the RGB vector. Bakes: gradients NONE,
 ANALYTIC and FINITE_DIFFERENCE with the default lamp storage (AUTO: every lamp on the fly here),
-then all lamps BAKED and all lamps ON_THE_FLY with analytic gradients. Target: median <= 3 % with
+then all lamps BAKED and all lamps ON_THE_FLY with analytic gradients, and the default with the emissive
+ceiling panel left in the capture (``emissive_lamps`` off) instead of an area lamp. Target: median <= 3 % with
 gradients. The truth's own noise (standard error from its pixel spread) is printed so the error floor is
 known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdoor: sun, sky, wall
-and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO)
-on the grids DEFAULT_GRIDS, scored the same way.
+and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default
+BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO, emissive meshes as area
+lamps) on the grids DEFAULT_GRIDS, scored the same way.
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
 """
@@ -36,12 +38,13 @@ from sh_probes_addon.settings import BakeSettings  # noqa: E402
 POINTS = 40
 MARGIN = 0.15  # metres from any mesh's bounding box and any lamp
 TARGET_MEDIAN = 0.03
-BAKES = (  # (gradient mode, lamp mode)
-    ("NONE", "AUTO"),
-    ("ANALYTIC", "AUTO"),
-    ("FINITE_DIFFERENCE", "AUTO"),
-    ("ANALYTIC", "BAKED"),
-    ("ANALYTIC", "ON_THE_FLY"),
+BAKES = (  # (gradient mode, lamp mode, emissive meshes as lamps)
+    ("NONE", "AUTO", True),
+    ("ANALYTIC", "AUTO", True),
+    ("FINITE_DIFFERENCE", "AUTO", True),
+    ("ANALYTIC", "BAKED", True),
+    ("ANALYTIC", "ON_THE_FLY", True),
+    ("ANALYTIC", "AUTO", False),
 )
 DEFAULT_GRIDS = {"room": (8, 7, 5), "outdoor": (6, 6, 4), "courtyard": (6, 6, 4)}
 
@@ -84,15 +87,16 @@ def main(argv=None):
     truth_noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)
 
     rows = []
-    for gradient_mode, lamp_mode in BAKES:
-        settings = dataclasses.replace(room.settings, gradient_mode=gradient_mode, lamp_mode=lamp_mode)
+    for gradient_mode, lamp_mode, emissive_lamps in BAKES:
+        settings = dataclasses.replace(room.settings, gradient_mode=gradient_mode, lamp_mode=lamp_mode,
+                                       emissive_lamps=emissive_lamps)
         timing = common.Timing()
         volume = timing.run(bake_volume, scene, room.volume, settings).volume
         estimate = volume.irradiance(points, normals, use_gradients=gradient_mode != "NONE")
         errors = relative_errors(estimate, truth)
         median = float(np.median(errors))
-        rows.append((gradient_mode, lamp_mode, f"{100 * median:.2f} %", f"{100 * np.percentile(errors, 90):.2f} %",
-                     f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s",
+        rows.append((gradient_mode, lamp_mode, "area lamp" if emissive_lamps else "captured", f"{100 * median:.2f} %",
+                     f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s",
                      common.verdict(median <= TARGET_MEDIAN) if gradient_mode != "NONE" else "-"))
 
     print(f"Demo room, {'x'.join(map(str, grid))} probes, SH order {room.settings.lmax}, {samples} samples per "
@@ -101,7 +105,7 @@ def main(argv=None):
     print(f"Truth: plane_truth, {truth_samples} samples x 16 pixels per point, {truth_time.wall:.1f} s; its own "
           f"relative standard error: median {100 * np.median(truth_noise):.2f} %, "
           f"max {100 * truth_noise.max():.2f} %.\n")
-    headers = ("gradients", "lamps", "median error", "p90 error", "max error", "bake wall",
+    headers = ("gradients", "lamps", "ceiling panel", "median error", "p90 error", "max error", "bake wall",
                f"median <= {100 * TARGET_MEDIAN:g} %")
     print(common.markdown_table(headers, rows))
     if not args.skip_defaults:
@@ -124,12 +128,14 @@ def defaults_table(args, truth_samples):
         baked = timing.run(bake_volume, scene, volume, BakeSettings(resolution=grid)).volume
         errors = relative_errors(baked.irradiance(points, normals), truth)
         rows.append((name, "x".join(map(str, grid)), f"{100 * np.median(errors):.2f} %",
-                     f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s"))
+                     f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s",
+                     f"{timing.cpu:.1f} s"))
     defaults = BakeSettings()
     print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, capture {defaults.capture_resolution}, "
           f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}), {POINTS} random points per scene "
           f"(seed {args.seed}), truth {truth_samples} samples x 16 pixels.\n")
-    print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "bake wall"), rows))
+    print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "bake wall", "bake CPU"),
+                                rows))
 
 
 if __name__ == "__main__":
