@@ -100,7 +100,9 @@ def errors_by_mode(scene, built, settings, truth_samples, rng):
     truth = plane_truth(scene, points, normals, samples=truth_samples, pixels=4)
     found = {}
     for mode in ("BAKED", "ON_THE_FLY"):
-        volume = bake_volume(scene, built.volume, dataclasses.replace(settings, lamp_mode=mode)).volume
+        # The room's emissive panel stays in the capture: only the lamp under test changes its storage.
+        volume = bake_volume(scene, built.volume, dataclasses.replace(settings, lamp_mode=mode,
+                                                                      emissive_lamps=False)).volume
         estimate = volume.irradiance(points, normals)
         magnitude = np.linalg.norm(truth, axis=1)
         found[mode] = np.linalg.norm(estimate - truth, axis=1) / np.maximum(magnitude, FLOOR_SHARE * np.median(magnitude))
@@ -152,7 +154,8 @@ def render_seconds(scene, engine, repeats):
 
 def preview_cost(args):
     scene, built = room_with(LOCAL_LAMPS[0])
-    settings = dataclasses.replace(built.settings, lamp_mode="ON_THE_FLY", samples=8, capture_resolution=8)
+    settings = dataclasses.replace(built.settings, lamp_mode="ON_THE_FLY", samples=8, capture_resolution=8,
+                                   emissive_lamps=False)  # the panel no lamp: the lamp count is the table's
     volume = bake_volume(scene, built.volume, settings).volume
     for obj in [obj for obj in scene.objects if obj.type == 'LIGHT']:
         bpy.data.objects.remove(obj)  # the preview's lamps alone light the previewed plane
