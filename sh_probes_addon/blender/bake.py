@@ -34,8 +34,8 @@ from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
 from ..volume import ProbeVolume, local_from_grid
+from . import emissive_meshes, osl_camera
 from . import lamps as blender_lamps
-from . import osl_camera
 from .bake_auto import AutoRounds
 from .bake_report import bake_report
 from .capture_render import LIGHT_PATH_SETTINGS, CaptureRenderer, render_view_layer
@@ -104,6 +104,7 @@ class Bake(AutoRounds):
         self.non_finite_pixels = 0
         self.warnings = []
         self._occluders = None
+        self.emissive_meshes = []  # meshes standing as area lamps, hidden from the capture's camera rays
         self._chunk_directory = None
         self._phase = "new"
 
@@ -317,7 +318,9 @@ class Bake(AutoRounds):
         lamps = list(blender_lamps.collect_lamps(self._depsgraph(), self.settings.lamp_mode, notes))
         for note in notes:
             self.warn(note)
-        return lamps
+        if self.settings.emissive_lamps:
+            self.emissive_meshes = emissive_meshes.for_grid(self._depsgraph(), self.world_from_grid, self.settings)
+        return lamps + [lamp for mesh in self.emissive_meshes for lamp in mesh.lamps]
 
     def estimate_memory(self):
         settings = self.settings
