@@ -27,7 +27,7 @@ from benchmarks import scenes  # noqa: E402
 from benchmarks.bake_accuracy import DEFAULT_GRIDS, query_points, relative_errors  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_addon.blender.truth import plane_truth  # noqa: E402
+from sh_probes_truth.plane import plane_truth  # noqa: E402
 from sh_probes_addon.settings import BakeSettings  # noqa: E402
 
 AT_POINT_SAMPLES = 256

@@ -238,7 +238,7 @@ def test_sigterm_mid_bake_writes_no_output_and_keeps_the_checkpoint(scene_copy, 
         lines = []
         for line in process.stderr:
             lines.append(line)
-            if "rendered chunk 2/64" in line:
+            if "rendered batch 2/64" in line:
                 process.send_signal(signal.SIGTERM)
                 break
         lines.extend(process.stderr)
@@ -246,7 +246,7 @@ def test_sigterm_mid_bake_writes_no_output_and_keeps_the_checkpoint(scene_copy, 
     finally:
         if process.poll() is None:
             process.kill()
-    assert any("rendered chunk 2/64" in line for line in lines), "".join(lines)
+    assert any("rendered batch 2/64" in line for line in lines), "".join(lines)
     assert process.returncode != 0
     assert lines[-1].startswith("sh_probes: error: bake cancelled"), "".join(lines[-3:])
     assert "Traceback" not in "".join(lines)
@@ -307,7 +307,7 @@ def test_sigterm_inside_blenders_own_python_is_raised_at_the_next_progress_repor
          {"cancel": cancel, "signal": signal, "sys": sys})  # returns: no exception inside Blender's code
     assert cancel.requested
     with pytest.raises(KeyboardInterrupt):
-        cancel.progress(0.5, "rendered chunk 3/64")
-    assert "rendered chunk 3/64" not in capsys.readouterr().err
+        cancel.progress(0.5, "rendered batch 3/64")
+    assert "rendered batch 3/64" not in capsys.readouterr().err
     with pytest.raises(KeyboardInterrupt):  # anywhere outside Blender's own scripts: at once
         command.SigtermCancel(blender).handle(signal.SIGTERM, sys._getframe())

@@ -90,12 +90,11 @@ def test_a_bake_next_to_an_emissive_card_matches_plane_truth_and_restores_the_sc
     """A bright card over a grey floor in a black world: facing the card a surface receives its direct
     light (the area lamp) and a little floor bounce; facing the floor only the bounce (the capture).
     Without the holdout the card would be counted twice (+90 % facing up); without the lamp, once less."""
-    from sh_probes_addon.blender.truth import plane_truth
-
     import scenes
     from sh_probes_addon.blender import scene_state
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.settings import BakeSettings
+    from sh_probes_truth.plane import plane_truth
 
     scene = blender.context.scene
     scene.render.image_settings.linear_colorspace_settings.name = 'sRGB'  # a value restore can repeat

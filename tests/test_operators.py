@@ -247,7 +247,7 @@ class FakeBake:
         if self.steps == self.fail_step:
             raise BakeError("render failed in chunk 2")
         self.fraction = self.steps / self.chunks
-        self.progress(self.fraction, f"rendered chunk {self.steps}/{self.chunks}")
+        self.progress(self.fraction, f"rendered batch {self.steps}/{self.chunks}")
         return self.steps == self.chunks
 
     def finish(self):
@@ -514,7 +514,7 @@ def test_modal_bake_steps_once_per_tick_then_stores(addon, fake_bake):
     updates = [entry[1] for entry in context.window_manager.progress if entry[0] == "update"]
     assert updates == pytest.approx([1 / 3, 2 / 3, 1.0])
     assert context.window_manager.progress[0][0] == "begin" and context.window_manager.progress[-1] == ("end",)
-    assert "rendered chunk 1/3" in context.workspace.status[0] and context.workspace.status[-1] is None
+    assert "rendered batch 1/3" in context.workspace.status[0] and context.workspace.status[-1] is None
     assert context.window_manager.timers == [] and not bpy.context.scene.sh_probes.bake_running
     assert props.stored_volume(obj).resolution == (2, 2, 2) and obj.sh_probes.bake_time == pytest.approx(4.25)
     assert operator.reports[-1][0] == 'INFO' and "8 probes" in operator.reports[-1][1]

@@ -71,7 +71,7 @@ def _assert_same_volume(found, truth):
     assert drop(found.metadata) == drop(truth.metadata)
 
 
-def _kill_after(argv, chunk, what="rendered chunk"):
+def _kill_after(argv, chunk, what="rendered batch"):
     """Run the CLI ``argv``, SIGKILL it once it reports render chunk ``chunk`` done; its stderr lines."""
     process = subprocess.Popen([sys.executable, "-m", "sh_probes_addon", *map(str, argv)], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -173,7 +173,7 @@ def test_a_bake_whose_one_chunk_cannot_fit_the_memory_budget_is_refused_before_r
     assert result.returncode == 1, result.stderr
     assert lines[-1] == ("sh_probes: error: one render batch of 1 probe(s) needs about 2 MB, over the memory budget "
                          "of 1 MB; lower the capture resolution or the probes per render, or raise the budget")
-    assert "rendered chunk" not in result.stderr and os.listdir(tmp_path) == []
+    assert "rendered batch" not in result.stderr and os.listdir(tmp_path) == []
 
 
 @pytest.mark.render

@@ -2,18 +2,18 @@
 
 Each ``step`` bakes one render batch (``partition.render_batches``): it applies the capture settings
 through ``scene_state.SceneChanges``, renders (``capture_render.CaptureRenderer``) a geometry pass
-(hit distance, normal, back faces) and the radiance capture of the chunk's probes, moves probes out
+(hit distance, normal, back faces) and the radiance capture of the batch's probes, moves probes out
 of geometry where it can, renders the finite-difference shifts when asked, and restores the scene
-before it returns, whatever happens. Between steps the scene is exactly the user's. The chunk's
-numerics (projection, gradients, baked lamps, windowing: ``probe_batch``) run per chunk too, so memory
-stays bounded by one chunk; ``finish`` assembles the ProbeVolume, runs the neighbour steps (dilation)
+before it returns, whatever happens. Between steps the scene is exactly the user's. The batch's
+numerics (projection, gradients, baked lamps, windowing: ``probe_batch``) run per batch too, so memory
+stays bounded by one batch; ``finish`` assembles the ProbeVolume, runs the neighbour steps (dilation)
 of a single-machine bake and writes the report (``bake_report``). docs/capture.md describes the passes.
 
 Under Auto quality the steps also run Auto's rounds (``bake_auto.AutoRounds``, a base of ``Bake``): finer
 captures, check probes, finer grids.
 
-Given a checkpoint folder, every finished chunk's share of the arrays goes to disk (``checkpoint``)
-before its progress line, and ``resume`` takes matching chunks back instead of rendering them; the
+Given a checkpoint folder, every finished batch's share of the arrays goes to disk (``checkpoint``)
+before its progress line, and ``resume`` takes matching batches back instead of rendering them; the
 peak memory is estimated (``memory``) before the first render. docs/reliability.md has both.
 """
 
@@ -76,12 +76,12 @@ class Bake(AutoRounds):
     """One bake of ``volume_object`` in ``scene``; see the module docstring and the contracts.
 
     ``settings`` None reads them from the volume (``props.bake_settings_from_object``).
-    ``progress(fraction, message)`` is called after every chunk. ``capture_path`` forces 'TILED'
+    ``progress(fraction, message)`` is called after every batch. ``capture_path`` forces 'TILED'
     (the OSL camera) or 'PANORAMA' (one equirect render per probe); None picks by device.
-    ``checkpoint_folder`` keeps every finished render chunk there (``checkpoint.Checkpoint``);
-    ``resume`` takes up the chunks of a matching checkpoint found there (a mismatched one raises
+    ``checkpoint_folder`` keeps every finished render batch there (``checkpoint.Checkpoint``);
+    ``resume`` takes up the batches of a matching checkpoint found there (a mismatched one raises
     BakeError unless ``discard_mismatch``). ``enforce_memory_budget`` refuses in ``start`` a bake
-    whose one render chunk is estimated over ``settings.memory_budget_mb`` (``memory``).
+    whose one render batch is estimated over ``settings.memory_budget_mb`` (``memory``).
     """
 
     def __init__(self, scene, volume_object, settings=None, progress=None, capture_path=None,
@@ -105,7 +105,7 @@ class Bake(AutoRounds):
         self.warnings = []
         self._occluders = None
         self.emissive_meshes = []  # meshes standing as area lamps, hidden from the capture's camera rays
-        self._chunk_directory = None
+        self._batch_directory = None
         self._phase = "new"
 
     # Public API ----------------------------------------------------------------------------------
@@ -160,15 +160,15 @@ class Bake(AutoRounds):
         if self.checkpoint_folder is not None:
             self._open_checkpoint()
         taken = set(self.resumed)
-        self.pending = [chunk for chunk in self.pending if chunk not in taken]
+        self.pending = [batch for batch in self.pending if batch not in taken]
         self.done = len(self.resumed)
         self._phase = "running"
         resumed = f", {len(self.resumed)} resumed from the checkpoint" if self.resumed else ""
         self.report_progress(f"baking {int(np.prod(settings.resolution))} probes in {len(self.todo)} render "
-                             f"chunk(s){resumed}; {self.memory.describe()}")
+                             f"batch(es){resumed}; {self.memory.describe()}")
 
     def lay_out(self):
-        """The grid of ``settings.resolution`` in the volume object's box, its capture layout and render chunks."""
+        """The grid of ``settings.resolution`` in the volume object's box, its capture layout and render batches."""
         settings, obj = self.settings, self.volume_object
         self.world_from_grid = volume_transform(obj, settings.resolution)
         linear = self.world_from_grid[:3, :3]
@@ -180,12 +180,12 @@ class Bake(AutoRounds):
         self.fd_step = settings.fd_step * self.cell_size
         self.probes_per_render = capture.probes_per_render(
             settings.capture_resolution, settings.probes_per_render, settings.memory_budget_mb)
-        self.render_chunks = partition.render_batches(settings.resolution, self.probes_per_render)
+        self.render_batches = partition.render_batches(settings.resolution, self.probes_per_render)
         index, count = settings.part
         self.todo = partition.part_render_batches(settings.resolution, self.probes_per_render, index, count)
 
     def allocate(self):
-        """Empty per-probe arrays for the grid and no chunk done."""
+        """Empty per-probe arrays for the grid and no batch done."""
         settings = self.settings
         total = int(np.prod(settings.resolution))
         count = sh.coeff_count(settings.lmax)
@@ -202,42 +202,42 @@ class Bake(AutoRounds):
         self.pending = list(self.todo)
 
     def step(self):
-        """Bake the next render chunk; True once every chunk of this bake is done."""
+        """Bake the next render batch; True once every batch of this bake is done."""
         if self._phase == "stepped":
             return True
         if self._phase != "running":
             raise BakeError("step() needs a started bake that has not finished or been cancelled")
         try:
             if self.pending:
-                chunk = self.pending[0]
+                batch = self.pending[0]
                 before = self._counters()
-                self._bake_chunk(chunk)
+                self._bake_batch(batch)
                 if self.checkpoint is not None and not self.grid_rounds:  # it holds the first grid only
-                    self._write_checkpoint(chunk, before)
+                    self._write_checkpoint(batch, before)
                 self.pending.pop(0)
                 self.done += 1
-                self.report_progress(f"rendered chunk {self.done}/{len(self.todo)}")
+                self.report_progress(f"rendered batch {self.done}/{len(self.todo)}")
             if self.done == len(self.todo):
-                if self.auto is not None and self.refine_grid():  # a finer grid's chunks come next
+                if self.auto is not None and self.refine_grid():  # a finer grid's batches come next
                     return False
                 self._phase = "stepped"
         except BaseException:
             self._phase = "failed"
             # A Ctrl-C or SIGTERM can land inside a renderer's own cleanup, or just after its folder was
             # made; removed here, where no second interrupt is pending.
-            shutil.rmtree(self._chunk_directory, ignore_errors=True)
+            shutil.rmtree(self._batch_directory, ignore_errors=True)
             raise
         return self._phase == "stepped"
 
     def finish(self):
-        """Assemble the ProbeVolume (dilation for a whole bake, part metadata for a chunk) and the report."""
+        """Assemble the ProbeVolume (dilation for a whole bake, part metadata for a part) and the report."""
         while self._phase == "running":
             self.step()
         if self._phase != "stepped":
-            raise BakeError("finish() needs a bake whose chunks have all been rendered")
+            raise BakeError("finish() needs a bake whose batches have all been rendered")
         volume = self.kept if self.kept is not None else self.assemble()
         report = bake_report(self, volume)
-        if self.settings.part[1] == 1:  # a part keeps no run-dependent data, so a re-run chunk writes the same bytes
+        if self.settings.part[1] == 1:  # a part keeps no run-dependent data, so a re-run part writes the same bytes
             volume.metadata["timings"] = report["timings"]
         self._phase = "finished"
         self.fraction = 1.0
@@ -245,7 +245,7 @@ class Bake(AutoRounds):
         return BakeResult(volume, report, self.checkpoint)
 
     def assemble(self):
-        """The ProbeVolume of the chunks baked so far (dilated for a whole bake, part metadata for a chunk)."""
+        """The ProbeVolume of the batches baked so far (dilated for a whole bake, part metadata for a part)."""
         settings = self.settings
         resolution = tuple(settings.resolution)
         index, count = settings.part
@@ -330,32 +330,32 @@ class Bake(AutoRounds):
             sh.coeff_count(settings.lmax), self.gradients is not None, len(self.lamps), len(self.on_the_fly),
             settings.shadow_rays, self.probes_per_render, self.layout.width * self.layout.height)
 
-    # Checkpoint: every finished render chunk's share of the bake's arrays and counters.
+    # Checkpoint: every finished render batch's share of the bake's arrays and counters.
 
     def _open_checkpoint(self):
         manifest = bake_manifest(
             self.scene_hash, self.world_from_grid, self.settings.to_dict(), bpy.app.version_string,
-            self.capture_path, self.probes_per_render, len(self.render_chunks), self.light_paths,
+            self.capture_path, self.probes_per_render, len(self.render_batches), self.light_paths,
             [lamp.to_dict() for lamp in self.lamps])
         self.checkpoint = Checkpoint.open(self.checkpoint_folder, manifest, self.resume, self.discard_mismatch)
         if not self.resume:
             return
-        for chunk in self.todo:
-            found = self.checkpoint.read_batch(chunk, self._chunk_shapes(chunk))
+        for batch in self.todo:
+            found = self.checkpoint.read_batch(batch, self._batch_shapes(batch))
             if found is None:
-                if self.auto is not None:  # Auto's first chunk sets the budget of the later ones: resume a prefix
+                if self.auto is not None:  # Auto's first batch sets the budget of the later ones: resume a prefix
                     break
                 continue
-            self._apply_chunk(chunk, *found)
-            self.resumed.append(chunk)
-        for chunk, reason in self.checkpoint.rejected:
-            self.warn(f"checkpoint file of render chunk {chunk} was not used ({reason}); it was rendered again")
+            self._apply_batch(batch, *found)
+            self.resumed.append(batch)
+        for batch, reason in self.checkpoint.rejected:
+            self.warn(f"checkpoint file of render batch {batch} was not used ({reason}); it was rendered again")
 
     def _counters(self):
         auto = self.auto.progress_counts() if self.auto is not None else None
         return self.invalid_found, self.relocated, self.non_finite_pixels, len(self.warnings), auto
 
-    def _chunk_arrays(self, flat):
+    def _batch_arrays(self, flat):
         arrays = {"coefficients": self.coefficients[flat], "noise": self.noise[flat],
                   "backface_fraction": self.backface_fraction[flat], "probe_state": self.probe_state[flat],
                   "lamp_visibility": self.lamp_visibility[:, flat]}
@@ -365,19 +365,19 @@ class Bake(AutoRounds):
             arrays["resolution_error"] = self.auto.resolution_error[flat]
         return arrays
 
-    def _chunk_shapes(self, chunk):
-        arrays = self._chunk_arrays(self.render_chunks[chunk])
+    def _batch_shapes(self, batch):
+        arrays = self._batch_arrays(self.render_batches[batch])
         return {name: (value.shape, value.dtype) for name, value in arrays.items()}
 
-    def _write_checkpoint(self, chunk, before):
+    def _write_checkpoint(self, batch, before):
         invalid, relocated, non_finite, warnings, auto = before
         notes = {"invalid_found": self.invalid_found - invalid, "relocated": self.relocated - relocated,
                  "non_finite_pixels": self.non_finite_pixels - non_finite, "warnings": self.warnings[warnings:],
                  "auto": self.auto.progress_state(*auto) if self.auto is not None else None}
-        self.checkpoint.write_batch(chunk, self._chunk_arrays(self.render_chunks[chunk]), notes)
+        self.checkpoint.write_batch(batch, self._batch_arrays(self.render_batches[batch]), notes)
 
-    def _apply_chunk(self, chunk, arrays, notes):
-        flat = self.render_chunks[chunk]
+    def _apply_batch(self, batch, arrays, notes):
+        flat = self.render_batches[batch]
         self.coefficients[flat] = arrays["coefficients"]
         self.noise[flat] = arrays["noise"]
         self.backface_fraction[flat] = arrays["backface_fraction"]
@@ -406,7 +406,7 @@ class Bake(AutoRounds):
         when the block ends, however it ends."""
         changes = SceneChanges()
         # Named before it exists, so that step() can remove it whenever an interrupt lands.
-        directory = self._chunk_directory = os.path.join(tempfile.gettempdir(), f"{prefix}{uuid.uuid4().hex}")
+        directory = self._batch_directory = os.path.join(tempfile.gettempdir(), f"{prefix}{uuid.uuid4().hex}")
         os.mkdir(directory, 0o700)
         started = time.perf_counter()
         try:
@@ -419,11 +419,11 @@ class Bake(AutoRounds):
                 self.warn(problem)
             shutil.rmtree(directory, ignore_errors=True)
 
-    def _bake_chunk(self, chunk_index):
+    def _bake_batch(self, batch_index):
         settings, layout = self.settings, self.layout
-        flat = self.render_chunks[chunk_index]
+        flat = self.render_batches[batch_index]
         positions = capture.grid_positions(self.world_from_grid, capture.grid_indices(settings.resolution, flat))
-        seed = capture.render_seed(settings.seed, chunk_index)
+        seed = capture.render_seed(settings.seed, batch_index)
         if self.auto is not None and self.auto.distant is not None:  # distant light only: nothing to render
             coefficients, gradient = self.auto.distant_light(positions, self.lamps, self.gradients is not None)
             self.coefficients[flat] = coefficients
@@ -492,7 +492,7 @@ class Bake(AutoRounds):
         if not self.lamps:
             return np.ones((0, len(positions)))
         depsgraph = self._depsgraph()
-        if self._occluders is None:  # built once, shared by every chunk's shadow rays
+        if self._occluders is None:  # built once, shared by every batch's shadow rays
             self._occluders = blender_lamps.Occluders(self.scene, depsgraph)
         return np.asarray(blender_lamps.lamp_visibility(
             self.scene, depsgraph, self.lamps, positions, self.settings.shadow_rays, self.settings.seed,

@@ -1,7 +1,7 @@
 """Auto's rounds of a bake (``auto_plan.AutoPlan``, docs/quality.md): what ``blender.bake.Bake`` does more
 when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and works on its state:
 
-- ``auto_captures``: after a render chunk's first pass, captures again at a finer resolution where the
+- ``auto_captures``: after a render batch's first pass, captures again at a finer resolution where the
   first is too coarse, and samples every group to the noise target;
 - ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto measures the error at
   surfaces once a grid is done;
@@ -26,10 +26,10 @@ class AutoRounds:
     """Auto's steps of a ``Bake`` (its base class); see the module docstring."""
 
     def refine_grid(self):
-        """Auto after a grid's last chunk: its check probes, the volume it keeps (``kept``) and the surface
+        """Auto after a grid's last batch: its check probes, the volume it keeps (``kept``) and the surface
         error there; when that misses the tolerance and ``quality.refined_grid`` allows a finer grid, a
-        new AutoPlan for that grid and its chunks laid out (True), else False. The checkpoint keeps the
-        first grid's chunks only (``step``), so a resume takes those up and refines again from them."""
+        new AutoPlan for that grid and its batches laid out (True), else False. The checkpoint keeps the
+        first grid's batches only (``step``), so a resume takes those up and refines again from them."""
         auto = self.auto
         checks = self.bake_checks()
         volume = self.assemble()
@@ -64,7 +64,7 @@ class AutoRounds:
         return True
 
     def auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
-        """Auto's captures of a render chunk after its first pass ``first``: [(probe numbers, layout,
+        """Auto's captures of a render batch after its first pass ``first``: [(probe numbers, layout,
         survey, (mean, copy_a, copy_b))]. When any valid probe's capture is too coarse
         (``AutoPlan.choose_capture``), every valid probe is captured again at the finer resolution, in
         renders sized for it by the memory budget, with their own geometry pass; every group is then
@@ -105,10 +105,10 @@ class AutoRounds:
         probe; the on-the-fly lamps' visibility there comes from shadow rays. An empty set when none fits."""
         settings, auto = self.settings, self.auto
         total = int(np.prod(settings.resolution))
-        rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_chunks)))
+        rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_batches)))
         candidates = surface_error.check_positions(
             self.world_from_grid, settings.resolution, surface_error.CHECK_CANDIDATES * surface_error.CHECK_PROBES, rng)
-        seed = capture.render_seed(settings.seed, len(self.render_chunks) + 1)
+        seed = capture.render_seed(settings.seed, len(self.render_batches) + 1)
         if auto.distant is not None:  # nothing to render, nothing to keep clear of
             positions = candidates[:surface_error.CHECK_PROBES]
             coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included

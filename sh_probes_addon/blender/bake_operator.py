@@ -2,7 +2,7 @@
 
 From a script, or without a window (``bpy.ops.sh_probes.bake()``, background mode), the bake runs
 synchronously through ``bake.bake_volume``. Invoked from the UI it is modal: one ``Bake.step()``
-(one render chunk) per timer tick, progress in the status bar and the panel, Esc cancels. Either
+(one render batch) per timer tick, progress in the status bar and the panel, Esc cancels. Either
 way the result and its statistics go into the volume through ``props.store_volume``, and the
 scene's ``bake_running`` flag refuses a second bake meanwhile. An undo, redo or file load during a
 modal bake cancels it first, so the bake never works on datablocks that undo has replaced.
@@ -10,7 +10,7 @@ modal bake cancels it first, so the bake never works on datablocks that undo has
 A bake whose estimated cost is over ``capture``'s limits asks for confirmation in the UI (then
 runs modally) and is refused from a script unless ``force=True``, as the CLI needs ``--force``.
 
-In a saved file every finished render chunk is kept in a checkpoint folder beside the .blend
+In a saved file every finished render batch is kept in a checkpoint folder beside the .blend
 (``checkpoint.volume_checkpoint_folder``) until the result is stored, so a bake killed with Blender
 (crash, kill, power loss) continues with *Resume Bake* (``resume=True``), which the panel offers
 when a checkpoint there matches the volume (``resumable_checkpoint``). A plain bake discards it.
@@ -26,7 +26,7 @@ from ..errors import SHProbesError
 from . import bake, props
 from .operators import poll_active_volume
 
-TICK_SECONDS = 0.01  # a chunk renders for much longer; the tick only hands control back to the UI
+TICK_SECONDS = 0.01  # a batch renders for much longer; the tick only hands control back to the UI
 
 _running_operator = None  # the modal bake in progress, for the undo/load handlers
 

@@ -19,9 +19,9 @@ def bake_report(bake, volume):
     seconds = dict(bake.timer.seconds)
     seconds["total"] = time.perf_counter() - bake.started
     index, count = settings.part
-    baked = int(sum(len(bake.render_chunks[c]) for c in bake.todo))
+    baked = int(sum(len(bake.render_batches[c]) for c in bake.todo))
     states = volume.probe_state
-    noise = bake.noise[np.concatenate([bake.render_chunks[c] for c in bake.todo])] if bake.todo else np.zeros(0)
+    noise = bake.noise[np.concatenate([bake.render_batches[c] for c in bake.todo])] if bake.todo else np.zeros(0)
     return {
         "timings": {key: round(value, 6) for key, value in seconds.items()},
         "probes": {
@@ -49,7 +49,7 @@ def bake_report(bake, volume):
         "geometry_samples_per_direction": capture.COPIES * capture.GEOMETRY_SAMPLES,
         "chunks": {
             "probes_per_render": bake.probes_per_render,
-            "render_chunks": len(bake.render_chunks),
+            "render_chunks": len(bake.render_batches),
             "part": [index, count],
             "baked_render_chunks": list(bake.todo),
             "resumed_render_chunks": list(bake.resumed),  # read back from a checkpoint, not rendered by this run

@@ -243,7 +243,7 @@ class Occluders:
     Geometry with at most ``merge_budget`` triangles in all is merged, in world space, into one BVH, so a
     ray costs one Python call however many objects there are; what does not fit keeps one BVH per distinct
     evaluated geometry (``BVHTree.FromObject``, built in C), placed by each instance's matrix and culled
-    per ray by its world box. Build once and reuse for every chunk of probes.
+    per ray by its world box. Build once and reuse for every batch of probes.
     """
 
     def __init__(self, scene, depsgraph, merge_budget=_MERGE_BUDGET):
@@ -419,7 +419,7 @@ def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None,
     ``points`` (P, 3) world positions; ``rays`` shadow rays per point across a soft source (a Hammersley
     set over the sun's cone, the disc of radius r facing the point, or the area lamp's surface), 1 for a
     hard source. The pattern of probe ``probe_ids[i]`` (default: its row) is a pure function of (seed, lamp
-    name, probe id), so chunks and machines agree. Lamps with ``cast_shadow`` off give 1. ``occluders``
+    name, probe id), so batches and machines agree. Lamps with ``cast_shadow`` off give 1. ``occluders``
     (an ``Occluders``) can be passed to reuse its BVHs across calls.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)

@@ -1,4 +1,4 @@
-"""The capture cameras: a Cycles custom (OSL) camera that renders every probe of a chunk as a tile of
+"""The capture cameras: a Cycles custom (OSL) camera that renders every probe of a batch as a tile of
 one image, and the built-in equirect panorama for the per-probe fallback.
 
 The OSL source comes from one fixed template filled with numbers only (probe positions, tile sizes),

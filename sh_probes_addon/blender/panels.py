@@ -61,7 +61,7 @@ def draw_bake(layout, scene_settings, obj):
         return
     row = layout.row(align=True)
     row.operator("sh_probes.bake", icon='RENDER_STILL')
-    if resumable_checkpoint(obj):  # an interrupted bake of this volume left its finished render chunks
+    if resumable_checkpoint(obj):  # an interrupted bake of this volume left its finished render batches
         row.operator("sh_probes.bake", text="Resume Bake", icon='PLAY').resume = True
 
 

@@ -195,7 +195,7 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         name="Memory Budget (MB)",
         description=(
             "Memory for one capture render. Bounds the probes per render: a larger budget renders fewer, "
-            "bigger chunks (less overhead), a smaller one lowers peak memory"
+            "bigger batches (less overhead), a smaller one lowers peak memory"
         ),
         min=16, soft_max=16384, default=_DEFAULTS.memory_budget_mb,
     )
@@ -203,7 +203,7 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         name="Probes per Render",
         description=(
             "Probes captured by one render; 0 fits as many as the memory budget allows. A fixed count "
-            "keeps the chunk layout, and so the noise, reproducible"
+            "keeps the batch layout, and so the noise, reproducible"
         ),
         min=0, default=_DEFAULTS.probes_per_render,
     )
