@@ -205,23 +205,8 @@ def _eevee(bpy):
     return engine
 
 
-def eevee_links_the_preview():
-    """False on Blender 4.5, whose EEVEE refuses a material whose node constants pass its 64 KB uniform
-    block ("Uniform block node_tree too big (70144/65536)" for these volumes: order 2, gradients and
-    on-the-fly lamps, since the exact corner lookups of docs/preview.md). A known defect, not fixed yet."""
-    import bpy
-
-    return bpy.app.version >= (5, 0, 0)
-
-
-EEVEE_4_5_UNIFORM_LIMIT = pytest.mark.xfail(
-    "not eevee_links_the_preview()", strict=True,
-    reason="Blender 4.5's EEVEE: the preview's uniform block is over 64 KB (docs/preview.md, known defect)")
-
-
 @pytest.mark.render
 @pytest.mark.slow
-@EEVEE_4_5_UNIFORM_LIMIT
 def test_eevee_preview_matches_irradiance(blender, tmp_path):
     """EEVEE shows ProbeVolume.irradiance as closely as Cycles does, up to its half-float film (2^-11)."""
     from sh_probes_addon.blender import preview
@@ -270,7 +255,6 @@ def _shadow_scene(bpy):
 
 @pytest.mark.render
 @pytest.mark.slow
-@EEVEE_4_5_UNIFORM_LIMIT
 def test_eevee_preview_matches_cycles_across_cells_and_near_a_lamp_shadow(blender, tmp_path):
     """The same preview in EEVEE and Cycles, per pixel: continuous across cell boundaries (the floor on a
     probe layer, a plane crossing cells) and near an on-the-fly lamp's shadow."""

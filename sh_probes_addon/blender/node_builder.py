@@ -2,6 +2,11 @@
 
 Sockets are looked up by identifier, never by position: Blender 5.2 stopped listing hidden sockets, so
 positions shift between versions and between a node's modes (docs/preview.md, "Cost and structure").
+
+The math nodes' unlinked inputs get ``hide_value``: EEVEE then compiles their values into the shader as
+constants. Otherwise each one is an entry of the material's uniform block (a vector 16 bytes, used or
+not, once per instance of a group), which Blender 4.5's EEVEE caps at 64 KB (docs/preview.md, "EEVEE's
+uniform block"). Cycles reads the values either way.
 """
 
 import bpy
@@ -51,47 +56,52 @@ class NodeBuilder:
         for identifier, value in values.items():
             self.feed(socket(node.inputs, identifier), value)
 
+    def compute(self, idname, values, **settings):
+        """A math node ``idname`` with its inputs fed from ``values`` (see feed_inputs) and every input left
+        unlinked, used or not, a shader constant (hide_value) rather than a uniform."""
+        node = self.node(idname, **settings)
+        self.feed_inputs(node, values)
+        for target in node.inputs:
+            if not target.is_linked:
+                target.hide_value = True
+        return node
+
     def math(self, operation, *operands):
         """Float socket: the Math node ``operation`` of 1 to 3 operands."""
-        node = self.node("ShaderNodeMath", operation=operation)
-        self.feed_inputs(node, dict(zip(_MATH_INPUTS, operands)))
+        node = self.compute("ShaderNodeMath", dict(zip(_MATH_INPUTS, operands)), operation=operation)
         return socket(node.outputs, "Value")
 
     def vector(self, operation, *operands, scale=None):
         """Socket: the Vector Math node ``operation`` of 1 to 3 vector operands (and a float ``scale``
         for SCALE); a float socket for DOT_PRODUCT, LENGTH and DISTANCE, else a vector."""
-        node = self.node("ShaderNodeVectorMath", operation=operation)
         values = dict(zip(_VECTOR_INPUTS, operands))
         if scale is not None:
             values["Scale"] = scale
-        self.feed_inputs(node, values)
+        node = self.compute("ShaderNodeVectorMath", values, operation=operation)
         return socket(node.outputs, "Value" if operation in _VECTOR_VALUE_OPERATIONS else "Vector")
 
     def combine(self, x, y, z):
-        node = self.node("ShaderNodeCombineXYZ")
-        self.feed_inputs(node, {"X": x, "Y": y, "Z": z})
+        node = self.compute("ShaderNodeCombineXYZ", {"X": x, "Y": y, "Z": z})
         return socket(node.outputs, "Vector")
 
     def separate(self, vector):
-        node = self.node("ShaderNodeSeparateXYZ")
-        self.feed_inputs(node, {"Vector": vector})
+        node = self.compute("ShaderNodeSeparateXYZ", {"Vector": vector})
         return tuple(socket(node.outputs, axis) for axis in "XYZ")
 
     def clamp(self, value, low, high):
-        node = self.node("ShaderNodeClamp")
-        self.feed_inputs(node, {"Value": value, "Min": low, "Max": high})
+        node = self.compute("ShaderNodeClamp", {"Value": value, "Min": low, "Max": high})
         return socket(node.outputs, "Result")
 
     def mix(self, a, b, factor):
         """Vector a + factor (b - a)."""
-        node = self.node("ShaderNodeMix", data_type="VECTOR", clamp_factor=False)
-        self.feed_inputs(node, {"Factor_Float": factor, "A_Vector": a, "B_Vector": b})
+        node = self.compute("ShaderNodeMix", {"Factor_Float": factor, "A_Vector": a, "B_Vector": b},
+                            data_type="VECTOR", clamp_factor=False)
         return socket(node.outputs, "Result_Vector")
 
     def texel(self, image, uv):
         """Colour of ``image``'s texel under ``uv``, unfiltered (closest texel, edges extended)."""
-        node = self.node("ShaderNodeTexImage", image=image, interpolation="Closest", extension="EXTEND")
-        self.feed_inputs(node, {"Vector": uv})
+        node = self.compute("ShaderNodeTexImage", {"Vector": uv}, image=image, interpolation="Closest",
+                            extension="EXTEND")
         return socket(node.outputs, "Color")
 
     def group(self, tree, **inputs):
