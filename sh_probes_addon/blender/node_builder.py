@@ -3,10 +3,11 @@
 Sockets are looked up by identifier, never by position: Blender 5.2 stopped listing hidden sockets, so
 positions shift between versions and between a node's modes (docs/preview.md, "Cost and structure").
 
-The math nodes' unlinked inputs get ``hide_value``: EEVEE then compiles their values into the shader as
-constants. Otherwise each one is an entry of the material's uniform block (a vector 16 bytes, used or
-not, once per instance of a group), which Blender 4.5's EEVEE caps at 64 KB (docs/preview.md, "EEVEE's
-uniform block"). Cycles reads the values either way.
+EEVEE keeps a material's node constants in one uniform block, which Blender 4.5's EEVEE caps at 64 KB
+(docs/preview.md, "EEVEE's uniform block"): every unlinked input that shows its value (a vector 16 bytes,
+used or not, once per instance of a group) and the mapping matrix of every image texture whose mapping
+was never set (96 bytes). So the nodes made here hide their unlinked inputs' values (EEVEE then compiles
+them as constants) and set their textures' mapping (an identity then costs nothing). Cycles is unaffected.
 """
 
 import bpy
@@ -102,6 +103,7 @@ class NodeBuilder:
         """Colour of ``image``'s texel under ``uv``, unfiltered (closest texel, edges extended)."""
         node = self.compute("ShaderNodeTexImage", {"Vector": uv}, image=image, interpolation="Closest",
                             extension="EXTEND")
+        node.texture_mapping.translation = (0.0, 0.0, 0.0)  # marks the mapping an identity (see above)
         return socket(node.outputs, "Color")
 
     def group(self, tree, **inputs):
