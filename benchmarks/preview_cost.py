@@ -18,18 +18,17 @@ and lamp count, with the limit.
 
 ``frames``: a plane and a smooth sphere seen from above (FRAME_SIZE pixels, FRAME_SAMPLES samples), once
 with the preview material (order 2, 5 lamps) and once with a plain white diffuse material lit by the
-world only; each frame rendered once to warm up (EEVEE compiles its shaders then), then ``--repeats``
-times: the median frame times and their ratio, per engine.
+world only; each rendered once (EEVEE compiles its shaders then; that frame's time is printed), then
+``--repeats`` times: the median frame times and their ratio, per engine.
 """
 
 import argparse
 import math
 import os
 import re
+import statistics
 import subprocess
 import sys
-
-import statistics
 import tempfile
 import time
 
@@ -64,12 +63,12 @@ def volume(lmax, lamp_count):
         return [list(row) for row in matrix]
 
     kinds = [
-        dict(kind="POINT", radius=0.15),
-        dict(kind="POINT", radius=0.2, soft_falloff=False),
-        dict(kind="SPOT", spot_size=math.radians(70.0), spot_blend=0.4),
-        dict(kind="SUN", angle=0.2),
-        dict(kind="AREA", shape="RECTANGLE", size=0.6, size_y=0.3),
-        dict(kind="AREA", shape="DISK", size=0.5),
+        {"kind": "POINT", "radius": 0.15},
+        {"kind": "POINT", "radius": 0.2, "soft_falloff": False},
+        {"kind": "SPOT", "spot_size": math.radians(70.0), "spot_blend": 0.4},
+        {"kind": "SUN", "angle": 0.2},
+        {"kind": "AREA", "shape": "RECTANGLE", "size": 0.6, "size_y": 0.3},
+        {"kind": "AREA", "shape": "DISK", "size": 0.5},
     ]
     lamps = []
     for number in range(lamp_count):
@@ -141,8 +140,8 @@ def measure_one(lmax, lamp_count):
 
 def block_size(lmax, lamp_count):
     """(block bytes, limit bytes) of the preview of an order-``lmax`` volume with ``lamp_count`` lamps."""
-    result = subprocess.run([sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count)],
-                            capture_output=True, text=True, check=False)
+    command = [sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count)]
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
     sizes = TOO_BIG.findall(result.stdout + result.stderr)
     if not sizes:
         raise SystemExit(f"order {lmax}, {lamp_count} lamps: EEVEE printed no block size\n{result.stdout[-2000:]}")
@@ -180,14 +179,13 @@ def plain_material():
 
 
 def frame_seconds(scene, engine, repeats, directory):
-    """Median seconds of ``repeats`` frames after one warm-up frame."""
-    render(scene, engine, FRAME_SIZE, FRAME_SAMPLES, directory, "warm-up")
+    """Seconds of the warm-up frame (EEVEE compiles the material's shaders then) and of ``repeats`` more."""
     seconds = []
-    for number in range(repeats):
+    for number in range(repeats + 1):
         started = time.perf_counter()
         render(scene, engine, FRAME_SIZE, FRAME_SAMPLES, directory, f"frame{number}")
         seconds.append(time.perf_counter() - started)
-    return statistics.median(seconds), seconds
+    return seconds[0], seconds[1:]
 
 
 def frames(engines, repeats):
@@ -200,15 +198,19 @@ def frames(engines, repeats):
             for obj in objects:
                 obj.data.materials.clear()
                 obj.data.materials.append(plain)
-            plain_seconds, plain_all = frame_seconds(scene, engine, repeats, directory)
+            plain_first, plain = frame_seconds(scene, engine, repeats, directory)
             preview.apply_preview(objects, volume(2, 5), "Volume")
-            preview_seconds, preview_all = frame_seconds(scene, engine, repeats, directory)
+            preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
             preview.remove_preview(objects)
-            print(f"{engine}: plain {plain_all}, preview {preview_all}", flush=True)
-            rows.append([engine, f"{plain_seconds:.2f}", f"{preview_seconds:.2f}", f"{preview_seconds / plain_seconds:.2f}"])
-    print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, median of {repeats}, "
-          f"Blender {bpy.app.version_string}")
-    print(common.markdown_table(["engine", "plain diffuse s", "preview s (order 2, 5 lamps)", "ratio"], rows))
+            print(f"{engine}: plain {plain_first:.2f}, then {plain}; preview {preview_first:.2f}, then {previewed}",
+                  flush=True)
+            plain, previewed = statistics.median(plain), statistics.median(previewed)
+            rows.append([engine, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}", f"{previewed:.2f}",
+                         f"{previewed / plain:.2f}"])
+    print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, median of {repeats} after a "
+          f"first frame, Blender {bpy.app.version_string}")
+    print(common.markdown_table(["engine", "first frame s (plain / preview)", "plain diffuse s",
+                                 "preview s (order 2, 5 lamps)", "ratio"], rows))
 
 
 def uniforms(orders, lamp_counts):

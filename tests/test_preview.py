@@ -52,7 +52,7 @@ def _field(points, lmax, rng_seed=7):
 
 def _lamps():
     def placed(location, rotation=(0.0, 0.0, 0.0)):
-        from mathutils import Euler, Matrix  # noqa: F401  (mathutils ships with bpy)
+        from mathutils import Euler, Matrix
 
         matrix = Matrix.Translation(location) @ Euler(rotation).to_matrix().to_4x4()
         return [list(row) for row in matrix]
@@ -164,7 +164,7 @@ def _relative_error(image, mask, truth):
 @pytest.mark.render
 @pytest.mark.parametrize("lmax", [2, 1])
 def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
-    from sh_probes_addon.blender import preview, preview_graph
+    from sh_probes_addon.blender import preview
 
     scene, objects = _scene(blender)
     volume = synthetic_volume(lmax)
@@ -334,7 +334,7 @@ def test_group_is_rebuilt_in_place_and_materials_come_back(blender):
 
 def test_operators_apply_and_remove_the_preview_of_the_active_volume(addon):
     bpy = addon
-    from sh_probes_addon.blender import preview, preview_graph, props
+    from sh_probes_addon.blender import preview_graph, props
 
     bpy.ops.mesh.primitive_cube_add()
     cube = bpy.context.object
