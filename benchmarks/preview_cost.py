@@ -120,16 +120,22 @@ def add_pad(material, textures):
     nodes.feed(emission.inputs["Color"], _colour_mix(nodes, diffuse, _tree_sum(nodes, colours, backfacing), backfacing))
 
 
+def top_camera(scene, width):
+    """The scene's camera: orthographic, ``width`` metres across, looking down from 10 m."""
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    camera.data.type = "ORTHO"
+    camera.data.ortho_scale = width
+    camera.location = (0.0, 0.0, 10.0)
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+
+
 def measure_one(lmax, lamp_count):
     """In this process: render the padded preview in EEVEE (4 x 4 pixels); EEVEE prints the block size."""
     scene = common.fresh_scene()
     bpy.ops.mesh.primitive_plane_add(size=2.0)
     plane = bpy.context.object
-    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    camera.data.type = "ORTHO"
-    camera.location = (0.0, 0.0, 5.0)
-    scene.collection.objects.link(camera)
-    scene.camera = camera
+    top_camera(scene, 2.0)
     scene.render.resolution_x = scene.render.resolution_y = 4
     add_pad(preview.apply_preview([plane], volume(lmax, lamp_count), "Volume"), PAD_TEXTURES)
     scene.render.engine = eevee_engine()
@@ -157,12 +163,7 @@ def frames_scene():
     bpy.ops.mesh.primitive_uv_sphere_add(segments=32, ring_count=16, radius=0.55, location=(0.35, 0.15, 0.05))
     sphere = bpy.context.object
     bpy.ops.object.shade_smooth()
-    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    camera.data.type = "ORTHO"
-    camera.data.ortho_scale = 3.2
-    camera.location = (0.0, 0.0, 10.0)
-    scene.collection.objects.link(camera)
-    scene.camera = camera
+    top_camera(scene, 3.2)
     world = bpy.data.worlds.new("Grey")
     world.color = (0.3, 0.3, 0.3)
     scene.world = world
@@ -190,14 +191,14 @@ def frame_seconds(scene, engine, repeats, directory):
 
 def frames(engines, repeats):
     scene, objects = frames_scene()
-    plain = plain_material()
+    white = plain_material()
     rows = []
     with tempfile.TemporaryDirectory(prefix="sh_probes_preview_cost_") as directory:
         for engine in engines:
             engine = eevee_engine() if engine == "EEVEE" else engine
             for obj in objects:
                 obj.data.materials.clear()
-                obj.data.materials.append(plain)
+                obj.data.materials.append(white)
             plain_first, plain = frame_seconds(scene, engine, repeats, directory)
             preview.apply_preview(objects, volume(2, 5), "Volume")
             preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
