@@ -156,8 +156,8 @@ def _lookup_group(name, image, layout):
     probes, each fetched at its texel centre with closest-texel lookups.
 
     GPU filtering is not used: EEVEE samples 'Linear' images with mipmaps and anisotropic filtering, off
-    the bilinear ramp by up to a tenth of the step between two texels, which broke the blend at cell and slice boundaries
-    (docs/preview.md, "EEVEE")."""
+    the bilinear ramp by up to a tenth of the step between two texels, which broke the blend at cell and slice
+    boundaries (docs/preview.md, "EEVEE")."""
     tree = _group_tree(name, _LOOKUP_SOCKETS)
     nodes = NodeBuilder(tree)
     group_in = nodes.node("NodeGroupInput").outputs
@@ -177,7 +177,8 @@ def _lookup_group(name, image, layout):
                 nodes.stage = 3
                 corners[di, dj, dk] = nodes.texel(image, uv)
     nodes.stage = 4
-    along_x = {(dj, dk): nodes.mix(corners[0, dj, dk], corners[1, dj, dk], fraction[0]) for dj in (0, 1) for dk in (0, 1)}
+    along_x = {(dj, dk): nodes.mix(corners[0, dj, dk], corners[1, dj, dk], fraction[0])
+               for dj in (0, 1) for dk in (0, 1)}
     nodes.stage = 5
     along_y = {dk: nodes.mix(along_x[0, dk], along_x[1, dk], fraction[1]) for dk in (0, 1)}
     nodes.stage = 6
@@ -225,7 +226,8 @@ def _build_graph(tree, volume, layout, lookup, coefficient):
     normal = nodes.vector("NORMALIZE", nodes.vector("ADD", group_in["Normal"],
                                                     nodes.vector("SCALE", geometry["Normal"], scale=unset_normal)))
     unset_position = nodes.math("GREATER_THAN", nodes.separate(group_in["Position"])[0], 0.5 * POSITION_UNSET)
-    position = nodes.vector("ADD", nodes.vector("SCALE", group_in["Position"], scale=nodes.math("SUBTRACT", 1.0, unset_position)),
+    set_position = nodes.math("SUBTRACT", 1.0, unset_position)
+    position = nodes.vector("ADD", nodes.vector("SCALE", group_in["Position"], scale=set_position),
                             nodes.vector("SCALE", geometry["Position"], scale=unset_position))
 
     # Grid coordinates: interpolation weights clamp to the outer probes, the Taylor point to the box faces
