@@ -71,6 +71,24 @@ def test_add_volume_fits_evaluated_selection(addon):
     assert [o.name for o in bpy.context.selected_objects] == [obj.name]
 
 
+def test_find_volume_takes_the_named_then_the_active_then_the_only_volume(addon):
+    bpy = addon
+    from sh_probes_addon.blender import props
+
+    scene = bpy.context.scene
+    assert props.find_volume(scene) is None and props.scene_volumes(scene) == []
+    first = add_volume(bpy)
+    plain = bpy.data.objects.new("Plain Empty", None)
+    scene.collection.objects.link(plain)
+    assert props.find_volume(scene, active=plain) == first  # the only volume
+    second = add_volume(bpy)
+    assert props.scene_volumes(scene) == [first, second]
+    assert props.find_volume(scene, active=plain) is None  # two volumes, none chosen
+    assert props.find_volume(scene, active=first) == first
+    assert props.find_volume(scene, second.name, active=first) == second
+    assert props.find_volume(scene, plain.name, active=first) is None  # named, but not a volume
+
+
 def test_add_volume_refused_outside_object_mode(addon):
     bpy = addon
     bpy.ops.mesh.primitive_cube_add()

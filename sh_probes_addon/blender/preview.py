@@ -119,17 +119,6 @@ def remove_preview(objects):
 # --- Operators -------------------------------------------------------------------------------------
 
 
-def _volume_object(context, name):
-    """The named volume, else the active object if it is a volume, else the scene's only volume."""
-    if name:
-        obj = context.scene.objects.get(name)
-        return obj if props.is_volume_object(obj) else None
-    if props.is_volume_object(context.active_object):
-        return context.active_object
-    volumes = [obj for obj in context.scene.objects if props.is_volume_object(obj)]
-    return volumes[0] if len(volumes) == 1 else None
-
-
 def _preview_targets(context):
     return [obj for obj in context.selected_objects if obj.type in MATERIAL_OBJECT_TYPES]
 
@@ -155,7 +144,8 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not poll_volume(cls, context, _volume_object(context, ""), need_bake=True):
+        if not poll_volume(cls, context, props.find_volume(context.scene, active=context.active_object),
+                           need_bake=True):
             return False
         if not _preview_targets(context):
             cls.poll_message_set("Select the objects to preview (meshes, curves, surfaces, metaballs or text)")
@@ -163,7 +153,7 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
         return True
 
     def execute(self, context):
-        volume_object = _volume_object(context, self.volume)
+        volume_object = props.find_volume(context.scene, self.volume, context.active_object)
         if volume_object is None:
             self.report({"ERROR"}, f"No SH probe volume named {self.volume!r} in this scene")
             return {"CANCELLED"}

@@ -273,6 +273,23 @@ def is_volume_object(obj):
     return obj is not None and obj.type == 'EMPTY' and obj.sh_probes.is_volume
 
 
+def scene_volumes(scene):
+    """The scene's probe volumes, in the scene's object order."""
+    return [obj for obj in scene.objects if is_volume_object(obj)]
+
+
+def find_volume(scene, name="", active=None):
+    """The probe volume to act on: the one named ``name``, else ``active`` when it is one, else the scene's
+    only volume; None when there is no such volume (or several and none chosen)."""
+    if name:
+        obj = scene.objects.get(name)
+        return obj if is_volume_object(obj) else None
+    if is_volume_object(active):
+        return active
+    volumes = scene_volumes(scene)
+    return volumes[0] if len(volumes) == 1 else None
+
+
 def ui_setting_names():
     """BakeSettings fields with an Object property, in declaration order."""
     return [field.name for field in dataclasses.fields(BakeSettings) if field.name not in UI_EXCLUDED_SETTINGS]

@@ -360,6 +360,8 @@ def _scene(bpy, name):
 
 def _volume_object(bpy, scene, args, blend):
     """The object to bake: --volume, a --bounds box (a temporary Empty, never saved), or the only volume."""
+    from ..blender.props import scene_volumes
+
     if args.bounds is not None:
         low, high = args.bounds[:3], args.bounds[3:]
         if any(b <= a for a, b in zip(low, high)):
@@ -376,7 +378,7 @@ def _volume_object(bpy, scene, args, blend):
         if obj is None or obj.type != 'EMPTY':
             raise SHProbesError(f"no probe volume (Empty) named {args.volume!r} in {blend}")
         return obj
-    volumes = [obj for obj in scene.objects if obj.type == 'EMPTY' and obj.sh_probes.is_volume]
+    volumes = scene_volumes(scene)
     if len(volumes) != 1:
         found = ", ".join(repr(obj.name) for obj in volumes) or "none"
         raise SHProbesError(f"{blend} has {len(volumes)} probe volumes ({found}): name one with --volume "
