@@ -72,7 +72,7 @@ def _assert_same_volume(found, truth):
 
 
 def _kill_after(argv, chunk, what="rendered batch"):
-    """Run the CLI ``argv``, SIGKILL it once it reports render chunk ``chunk`` done; its stderr lines."""
+    """Run the CLI ``argv``, SIGKILL it once it reports render batch ``chunk`` done; its stderr lines."""
     process = subprocess.Popen([sys.executable, "-m", "sh_probes_addon", *map(str, argv)], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     lines = []
@@ -205,7 +205,7 @@ def test_truncated_and_missing_chunk_files_are_rendered_again(scene_file, addon,
     chunks = resumed.report["chunks"]
     assert chunks["resumed_render_chunks"] == [0, 3]
     assert resumed.report["renders"] == 2 * truth.report["renders"] // CHUNKS
-    assert any("render chunk 1 was not used (checksum mismatch" in warning for warning in resumed.report["warnings"])
+    assert any("render batch 1 was not used (checksum mismatch" in warning for warning in resumed.report["warnings"])
     _assert_same_volume(resumed.volume, truth.volume)
     resumed.remove_checkpoint()
     assert not folder.exists()
