@@ -9,7 +9,7 @@ import numpy as np
 from . import sh
 
 __all__ = ["polygon_cap_sh", "lobe_sh", "polygon_solid_angle", "vector_irradiance", "clip_to_hemisphere",
-           "cap_irradiance"]
+           "clipped_polygon_irradiance", "cap_irradiance"]
 
 
 def polygon_cap_sh(polygon, points, lmax, gradient):
@@ -121,6 +121,36 @@ def vector_irradiance(polygon, points, jacobian=True):
     normal_jacobian = -(projector @ skew) / safe[..., None, None]
     jac = 0.5 * (np.einsum("nmi,nmb->nib", normal, theta_gradient) + np.einsum("nm,nmib->nib", theta, normal_jacobian))
     return vector, jac
+
+
+def clipped_polygon_irradiance(polygon, points, normals):
+    """Irradiance (N,) from a unit-radiance convex planar polygon (M, 3), oriented as in ``vector_irradiance``,
+    at points (N, 3) with unit normals (N, 3): Lambert's formula over the polygon's part above each normal's
+    horizon, exact, for all points at once and without branches.
+
+    Each edge a -> b is replaced by its part above the tangent plane: an end below the plane moves to the
+    crossing c = a + t (b - a), t = h_a / (h_a - h_b) with h = n . x (an edge wholly below shrinks to a
+    point and adds nothing). A convex polygon crosses the plane at most twice, so one horizon edge joins the
+    exit point (the c of the edge going down) to the entry point (the c of the edge coming up); both are
+    sums of c weighted by 0/1 steps, zero when nothing crosses. E = max(0, 1/2 sum_e theta_e n . n_e).
+    """
+    a = polygon[None, :, :] - points[:, None, :]  # (N, M, 3)
+    b = np.roll(a, -1, axis=1)
+    height_a = np.einsum("nmi,ni->nm", a, normals)
+    height_b = np.roll(height_a, -1, axis=1)
+    above_a, above_b = height_a >= 0.0, height_b >= 0.0
+    drop = height_a - height_b
+    t = np.clip(height_a / np.where(drop != 0.0, drop, 1.0), 0.0, 1.0)
+    crossing = a + t[..., None] * (b - a)
+    exit_point = np.einsum("nm,nmi->ni", (above_a & ~above_b).astype(np.float64), crossing)
+    entry_point = np.einsum("nm,nmi->ni", (~above_a & above_b).astype(np.float64), crossing)
+    starts = np.concatenate([np.where(above_a[..., None], a, crossing), exit_point[:, None]], axis=1)
+    ends = np.concatenate([np.where(above_b[..., None], b, crossing), entry_point[:, None]], axis=1)
+    cross = np.cross(starts, ends)
+    sine = np.linalg.norm(cross, axis=-1)
+    theta = np.arctan2(sine, np.einsum("nmi,nmi->nm", starts, ends))
+    along_normal = np.einsum("nmi,ni->nm", cross, normals) / np.maximum(sine, 1e-300)
+    return np.maximum(0.5 * np.sum(theta * along_normal, axis=1), 0.0)
 
 
 def clip_to_hemisphere(polygon, normal):

@@ -9,10 +9,11 @@ it in closed form. Every lamp is a uniform-radiance shape seen from the query po
   (the default) Cycles uses a disc of that radius facing the point instead, i.e. a cap with
   tan(half angle) = r / d rather than sin(half angle) = r / d. SPOT multiplies by Cycles' cone
   attenuation, evaluated for the direction from the lamp's centre to the point.
-- AREA: a uniform cap about the emitter's vector irradiance with the emitter's solid angle and vector
-  irradiance (SH bands 0 and 1 exact; disk and ellipse as equal-area 64-gons), so irradiance is
-  exact for every normal that sees the whole cap; one-sided, emitting towards the lamp's -Z.
-  ``spread`` is taken as 180 degrees.
+- AREA: in SH, a uniform cap about the emitter's vector irradiance with the emitter's solid angle and
+  vector irradiance (bands 0 and 1 exact; disk and ellipse as equal-area 64-gons); on the fly, a
+  rectangle's irradiance is its polygon clipped to the normal's hemisphere (exact everywhere) and a round
+  shape's the cap's (exact for every normal that sees the whole emitter); one-sided, emitting towards
+  the lamp's -Z. ``spread`` is taken as 180 degrees.
 
 Each kind's maths (emitter scale, SH, irradiance) is one class (``_Sun``, ``_Point``, ``_Spot``,
 ``_Area``) in the ``_MODELS`` table; the caps and polygons they are built from are in ``lamp_shapes``.
@@ -30,10 +31,13 @@ import numpy as np
 from . import lamp_shapes, sh
 from .sh.checks import band_limit, finite_array, unit_vectors
 
-__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "add_shadowed_lamps",
+__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "CLIPPED_AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "add_shadowed_lamps",
            "default_mode", "resolve_mode", "limit_on_the_fly"]
 
 AREA_SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")
+# The shapes whose on-the-fly irradiance is their polygon clipped to the normal's hemisphere (exact); DISK
+# and ELLIPSE keep the cap, as their clipped 64-gon would cost the preview 64 clipped edges (docs/lamps.md).
+CLIPPED_AREA_SHAPES = ("SQUARE", "RECTANGLE")
 STORAGE_MODES = ("BAKED", "ON_THE_FLY")  # a lamp's storage; the bake's lamp_mode adds AUTO (settings.LAMP_MODES)
 
 # Vertices of the polygon standing in for DISK and ELLIPSE lamps (equal area): 64 in the SH model,
@@ -208,7 +212,8 @@ class _Spot(_Point):
 
 class _Area:
     """A uniform cap about the emitter's vector irradiance with the emitter's solid angle, one-sided
-    towards the lamp's -Z; ``exact`` irradiance integrates the true polygon instead."""
+    towards the lamp's -Z, for SH; irradiance from the rectangle clipped to the normal's hemisphere (exact)
+    or, for DISK and ELLIPSE, from the cap; ``exact`` irradiance clips the true polygon point by point."""
 
     @staticmethod
     def emitter_scale(lamp):
@@ -255,6 +260,9 @@ class _Area:
         lit = np.flatnonzero(_Area.lit(lamp, points))
         for start in range(0, len(lit), _AREA_POINTS_AT_ONCE):
             rows = lit[start:start + _AREA_POINTS_AT_ONCE]
+            if lamp.shape in CLIPPED_AREA_SHAPES:
+                out[rows] = lamp_shapes.clipped_polygon_irradiance(polygon, points[rows], normals[rows])
+                continue
             vector, _ = lamp_shapes.vector_irradiance(polygon, points[rows], jacobian=False)
             length = np.linalg.norm(vector, axis=-1)
             axis = vector / np.maximum(length, 1e-300)[:, None]
@@ -496,9 +504,11 @@ class Lamp:
         lamp's model at infinite SH order, so no band truncation (at order 2 a small source is off by up to
         8% in front of it and lights surfaces facing away).
 
-        As ``exact_irradiance``, except AREA lamps: the unit-radiance cap about the emitter's vector
-        irradiance V with pi sin^2(tau) = |V|, exact for every normal that sees the whole emitter (E = n . V)
-        and evaluated for all points at once (``exact_irradiance`` clips the polygon point by point).
+        As ``exact_irradiance``, evaluated for all points at once (``exact_irradiance`` clips the polygon
+        point by point): SQUARE and RECTANGLE lamps clip their rectangle to the normal's hemisphere in closed
+        form (``lamp_shapes.clipped_polygon_irradiance``); DISK and ELLIPSE use the unit-radiance cap about
+        the emitter's vector irradiance V with pi sin^2(tau) = |V|, exact for every normal that sees the
+        whole emitter (E = n . V).
         """
         return self._unshadowed_irradiance(points, normals, exact=False)
 

@@ -277,22 +277,111 @@ def test_area_sh_irradiance_is_exact_where_the_normal_sees_the_whole_lamp(lamp):
     assert abs(sh_irradiance(lamp, point, normal, 12)[0, 0] - exact) < 5e-3 * exact
 
 
-@pytest.mark.parametrize("lamp", AREA_LAMPS, ids=lambda lamp: lamp.shape)
-def test_area_direct_irradiance_is_exact_where_the_normal_sees_the_whole_lamp(lamp):
-    """The on-the-fly model (a unit cap with the emitter's vector irradiance) is n . V wherever the whole
-    emitter is above the horizon; measured across the horizon it stays within 6.1% of the peak."""
+ROUND_LAMPS = [lamp for lamp in AREA_LAMPS if lamp.shape in ("DISK", "ELLIPSE")]
+RECTANGLE_LAMPS = [lamp for lamp in AREA_LAMPS if lamp.shape in ("SQUARE", "RECTANGLE")]
+
+
+@pytest.mark.parametrize("lamp", ROUND_LAMPS, ids=lambda lamp: lamp.shape)
+def test_round_direct_irradiance_is_exact_where_the_normal_sees_the_whole_lamp(lamp):
+    """The on-the-fly model of a round lamp (a unit cap with the emitter's vector irradiance) is n . V
+    wherever the whole emitter is above the horizon; measured across the horizon it stays within 6.1% of
+    the peak."""
     point = np.array([[0.1, -0.1, 0.0]])
     centre = lamp.position - point[0]
     towards = (centre / np.linalg.norm(centre))[None]
     exact = lamp.exact_irradiance(point, towards)[0, 0]
-    rtol = 1e-12 if lamp.shape in ("SQUARE", "RECTANGLE") else 1e-6  # round shapes: 64-gon against 1024-gon
-    assert abs(lamp.direct_irradiance(point, towards)[0, 0] - exact) <= rtol * exact
+    assert abs(lamp.direct_irradiance(point, towards)[0, 0] - exact) <= 1e-6 * exact  # 64-gon against 1024-gon
     normals = np.random.default_rng(2).normal(size=(300, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     points = np.repeat(point, len(normals), axis=0)
     direct, exact = lamp.direct_irradiance(points, normals)[:, 0], lamp.exact_irradiance(points, normals)[:, 0]
     assert np.abs(direct - exact).max() <= 0.065 * exact.max()
     assert np.all(direct >= 0.0) and np.all(direct[normals @ towards[0] < -0.9] == 0.0)
+
+
+def rectangle_corner_irradiance(width, height, distance):
+    """Irradiance at unit radiance, normal facing the rectangle, from a parallel rectangle [0, width] x
+    [0, height] at ``distance`` above the point's foot at its corner (the form-factor closed form times pi);
+    odd in width and in height, so signed sides add and subtract corners."""
+    a, b = width / distance, height / distance
+    return 0.5 * (a / math.hypot(1, a) * math.atan(b / math.hypot(1, a)) + b / math.hypot(1, b) * math.atan(a / math.hypot(1, b)))
+
+
+def rectangle_quadrature_irradiance(lamp, point, normal, count=3000):
+    """Irradiance at ``point`` for ``normal`` by the midpoint rule over the lamp's rectangle (count^2 cells),
+    the light below the horizon removed per cell."""
+    matrix = lamp.matrix
+    width, height = lamp.emitter_size
+    centres = (np.arange(count) + 0.5) / count - 0.5
+    emission = lamp.emission_direction
+    total = 0.0
+    for row in np.array_split(np.arange(count), 10):
+        x, y = np.meshgrid(centres * width, centres[row] * height, indexing="ij")
+        local = np.stack([x.ravel(), y.ravel(), np.zeros(x.size), np.ones(x.size)], axis=-1)
+        offset = local @ matrix[:3].T - point
+        distance_sq = np.einsum("mi,mi->m", offset, offset)
+        cosine_lamp = np.maximum(-(offset @ emission), 0.0) / np.sqrt(distance_sq)
+        cosine_normal = np.maximum(offset @ normal, 0.0) / np.sqrt(distance_sq)
+        total += np.sum(cosine_lamp * cosine_normal / distance_sq)
+    cell = width * height / count**2 * np.linalg.norm(np.cross(matrix[:3, 0], matrix[:3, 1]))
+    return total * cell * lamp.power / (math.pi * lamp.emitter_area())
+
+
+def test_rectangle_direct_irradiance_is_the_closed_form_where_the_normal_sees_the_whole_lamp():
+    lamp = Lamp("AREA", power=3.0, shape="RECTANGLE", size=1.2, size_y=0.7, matrix_world=translation(0.1, -0.2, 1.5))
+    feet = np.array([[0.0, 0.0], [0.5, 0.1], [1.3, -0.9], [-2.0, 0.4]])  # under the lamp and beside it
+    points = np.column_stack([feet, np.zeros(len(feet))])
+    got = lamp.direct_irradiance(points, np.tile([0.0, 0.0, 1.0], (len(feet), 1)))[:, 0]
+    x0, x1, y0, y1 = 0.1 - 0.6, 0.1 + 0.6, -0.2 - 0.35, -0.2 + 0.35
+    radiance = lamp.power / (math.pi * lamp.emitter_area())
+    expected = [radiance * (rectangle_corner_irradiance(x1 - x, y1 - y, 1.5) - rectangle_corner_irradiance(x0 - x, y1 - y, 1.5)
+                            - rectangle_corner_irradiance(x1 - x, y0 - y, 1.5) + rectangle_corner_irradiance(x0 - x, y0 - y, 1.5))
+                for x, y in feet]
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+
+
+@pytest.mark.parametrize("lamp", RECTANGLE_LAMPS, ids=lambda lamp: lamp.shape)
+def test_rectangle_direct_irradiance_across_the_horizon_matches_quadrature(lamp):
+    """A normal whose horizon cuts the emitter: the clipped rectangle against the midpoint rule, where the
+    cap (still the SH model) is off by more than 1%."""
+    point = lamp.position + 0.4 * lamp.emission_direction + np.array([0.05, -0.05, 0.0])
+    centre = lamp.position - point
+    sideways = np.cross(centre, [0.0, 1.0, 0.0])
+    normal = sideways / np.linalg.norm(sideways) - 0.3 * centre / np.linalg.norm(centre)
+    normal /= np.linalg.norm(normal)
+    expected = rectangle_quadrature_irradiance(lamp, point, normal)
+    got = lamp.direct_irradiance(point[None], normal[None])[0, 0]
+    assert abs(got - expected) < 1e-6 * expected
+    assert abs(got - lamp.exact_irradiance(point[None], normal[None])[0, 0]) < 1e-12 * expected
+    cap = sh_irradiance(lamp, point[None], normal[None], 24)[0, 0]
+    assert abs(cap - expected) > 0.01 * expected
+
+
+@pytest.mark.parametrize("lamp", RECTANGLE_LAMPS, ids=lambda lamp: lamp.shape)
+def test_rectangle_direct_irradiance_is_the_clipped_polygon_everywhere(lamp):
+    rng = np.random.default_rng(5)
+    points = np.column_stack([rng.uniform(-1.5, 1.5, 500), rng.uniform(-1.5, 1.5, 500), rng.uniform(-0.5, 1.4, 500)])
+    normals = rng.normal(size=(500, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    direct, exact = lamp.direct_irradiance(points, normals)[:, 0], lamp.exact_irradiance(points, normals)[:, 0]
+    assert np.count_nonzero(exact) > 100
+    np.testing.assert_allclose(direct, exact, rtol=1e-9, atol=1e-12 * exact.max())
+
+
+def test_rectangle_direct_irradiance_at_the_horizon_edge_cases():
+    lamp = Lamp("AREA", power=1.0, shape="SQUARE", size=1.0, matrix_world=translation(0, 0, 1))
+    origin = np.zeros((1, 3))
+    half = np.array([[1.0, 1.0, 0.0]]) / math.sqrt(2.0)  # two vertices exactly on the horizon: half the square
+    expected = rectangle_quadrature_irradiance(lamp, origin[0], half[0])
+    assert abs(lamp.direct_irradiance(origin, half)[0, 0] - expected) < 1e-6 * expected
+    touching = np.array([[1.0, 1.0, -1.0]]) / math.sqrt(3.0)  # one vertex on the horizon, the rest below
+    below = np.array([[0.3, 0.0, -1.0]]) / math.hypot(0.3, 1.0)
+    assert lamp.direct_irradiance(np.vstack([origin, origin]), np.vstack([touching, below]))[:, 0].tolist() == [0, 0]
+    in_plane = np.array([[2.0, 0.0, 1.0], [0.2, 0.1, 1.0]])  # in the emitter's plane, beside and on it
+    towards = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    assert lamp.direct_irradiance(in_plane, towards)[:, 0].tolist() == [0, 0]
+    grazing = lamp.direct_irradiance(np.array([[2.0, 0.0, 1.0 - 1e-9], [2.0, 0.0, 0.5]]), towards[[0, 0]])[:, 0]
+    assert 0.0 < grazing[0] < 1e-6 * grazing[1]
 
 
 DIRECT_LAMPS = [
