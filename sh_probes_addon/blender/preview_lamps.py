@@ -6,13 +6,16 @@ Functions take a NodeBuilder and sockets, and return sockets.
 
 import math
 
-__all__ = ["lamp_irradiance", "KINDS", "cap_irradiance", "spot_attenuation", "area_cap"]
+from ..lamps import CLIPPED_AREA_SHAPES
+
+__all__ = ["lamp_irradiance", "KINDS", "cap_irradiance", "spot_attenuation", "area_cap", "clipped_polygon_irradiance"]
 
 
 def lamp_irradiance(nodes, lamp, position, normal):
     """Socket: the unshadowed irradiance of an on-the-fly ``lamp`` (a lamps.Lamp) at the shading point,
     in closed form exactly as ``Lamp.direct_irradiance`` computes it: a uniform cap (or a Dirac) about the
-    direction towards the lamp, cut by the normal's horizon; ``KINDS`` holds each kind's graph."""
+    direction towards the lamp, cut by the normal's horizon, or a rectangle clipped to it; ``KINDS`` holds
+    each kind's graph."""
     colour = tuple(float(v) for v in lamp.strength * lamp.emitter_scale())
     return nodes.vector("SCALE", colour, scale=KINDS[lamp.kind](nodes, lamp, position, normal))
 
@@ -49,9 +52,14 @@ def _spot_unit(nodes, lamp, position, normal):
 
 
 def _area_unit(nodes, lamp, position, normal):
-    """An area lamp: the cap with its vector irradiance, on its emitting side only."""
-    axis, sin_sq = area_cap(nodes, lamp, position)
-    unit = cap_irradiance(nodes, nodes.vector("DOT_PRODUCT", axis, normal), sin_sq)
+    """An area lamp, on its emitting side only: a rectangle clipped to the normal's hemisphere, a round
+    shape as the cap with its vector irradiance."""
+    if lamp.shape in CLIPPED_AREA_SHAPES:
+        polygon = [tuple(float(v) for v in vertex) for vertex in lamp.emitter_polygon()]
+        unit = clipped_polygon_irradiance(nodes, polygon, position, normal)
+    else:
+        axis, sin_sq = area_cap(nodes, lamp, position)
+        unit = cap_irradiance(nodes, nodes.vector("DOT_PRODUCT", axis, normal), sin_sq)
     offset = nodes.vector("SUBTRACT", position, tuple(lamp.position))
     lit = nodes.math("GREATER_THAN", nodes.vector("DOT_PRODUCT", offset, tuple(lamp.emission_direction)), 0.0)
     return nodes.math("MULTIPLY", unit, lit)
@@ -113,3 +121,32 @@ def area_cap(nodes, lamp, position):
         vector = term if vector is None else nodes.vector("ADD", vector, term)
     sin_sq = nodes.clamp(nodes.math("MULTIPLY", nodes.vector("LENGTH", vector), 1.0 / math.pi), 0.0, 1.0 - 1e-9)
     return nodes.vector("NORMALIZE", vector), sin_sq
+
+
+def clipped_polygon_irradiance(nodes, polygon, position, normal):
+    """Irradiance of a unit-radiance convex polygon (vertices as tuples) clipped to the normal's hemisphere,
+    branch-free as ``lamp_shapes.clipped_polygon_irradiance``: each edge's part above the tangent plane
+    (ends below it moved to the crossing by 0/1 mixes) and one horizon edge from the exit to the entry point."""
+    corners = [nodes.vector("SUBTRACT", vertex, position) for vertex in polygon]
+    heights = [nodes.vector("DOT_PRODUCT", corner, normal) for corner in corners]
+    above = [nodes.math("SUBTRACT", 1.0, nodes.math("LESS_THAN", height, 0.0)) for height in heights]
+    total, exits, entries = None, [], []
+    for i in range(len(polygon)):
+        j = (i + 1) % len(polygon)
+        # Blender's Divide gives 0 for 0 / 0: the crossing is then unused or the edge wholly below.
+        t = nodes.clamp(nodes.math("DIVIDE", heights[i], nodes.math("SUBTRACT", heights[i], heights[j])), 0.0, 1.0)
+        crossing = nodes.mix(corners[i], corners[j], t)
+        term = _edge_term(nodes, nodes.mix(crossing, corners[i], above[i]), nodes.mix(crossing, corners[j], above[j]),
+                          normal)
+        total = term if total is None else nodes.math("ADD", total, term)
+        exits.append((nodes.math("MULTIPLY", above[i], nodes.math("SUBTRACT", 1.0, above[j])), crossing))
+        entries.append((nodes.math("MULTIPLY", nodes.math("SUBTRACT", 1.0, above[i]), above[j]), crossing))
+    total = nodes.math("ADD", total, _edge_term(nodes, nodes.weighted_sum(exits), nodes.weighted_sum(entries), normal))
+    return nodes.math("MAXIMUM", nodes.math("MULTIPLY", total, 0.5), 0.0)
+
+
+def _edge_term(nodes, start, end, normal):
+    """theta n . n_e of the edge start -> end: the angle it subtends times the normal's cosine with its plane's."""
+    cross = nodes.vector("CROSS_PRODUCT", start, end)
+    angle = nodes.math("ARCTAN2", nodes.vector("LENGTH", cross), nodes.vector("DOT_PRODUCT", start, end))
+    return nodes.math("MULTIPLY", angle, nodes.vector("DOT_PRODUCT", nodes.vector("NORMALIZE", cross), normal))
