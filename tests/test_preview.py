@@ -180,7 +180,8 @@ def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
         errors[use_gradients] = _relative_error(image, mask, truth)
         _print_summary(f"Cycles vs irradiance, order {lmax}, gradients {use_gradients}",
                        _pixel_difference(image[mask], truth))
-        assert errors[use_gradients].max() < 1e-2, (use_gradients, errors[use_gradients].max())
+        # Measured max 1.2e-6; the area lamp's cap instead of its clipped rectangle would show as 1.7e-3.
+        assert errors[use_gradients].max() < 1e-4, (use_gradients, errors[use_gradients].max())
     # The gradients change the picture, so the comparison above can tell them apart.
     with_gradients = volume.irradiance(points, normals, use_gradients=True)
     without = volume.irradiance(points, normals, use_gradients=False)
