@@ -16,7 +16,6 @@ Run: nice .venv/bin/python benchmarks/area_horizon.py [--preview]
 
 import argparse
 import dataclasses
-import math
 import os
 import sys
 import tempfile

@@ -31,8 +31,8 @@ import numpy as np
 from . import lamp_shapes, sh
 from .sh.checks import band_limit, finite_array, unit_vectors
 
-__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "CLIPPED_AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT", "add_shadowed_lamps",
-           "default_mode", "resolve_mode", "limit_on_the_fly"]
+__all__ = ["Lamp", "LAMP_KINDS", "AREA_SHAPES", "CLIPPED_AREA_SHAPES", "STORAGE_MODES", "AUTO_ON_THE_FLY_LIMIT",
+           "add_shadowed_lamps", "default_mode", "resolve_mode", "limit_on_the_fly"]
 
 AREA_SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")
 # The shapes whose on-the-fly irradiance is their polygon clipped to the normal's hemisphere (exact); DISK

@@ -304,7 +304,8 @@ def rectangle_corner_irradiance(width, height, distance):
     [0, height] at ``distance`` above the point's foot at its corner (the form-factor closed form times pi);
     odd in width and in height, so signed sides add and subtract corners."""
     a, b = width / distance, height / distance
-    return 0.5 * (a / math.hypot(1, a) * math.atan(b / math.hypot(1, a)) + b / math.hypot(1, b) * math.atan(a / math.hypot(1, b)))
+    return 0.5 * (a / math.hypot(1, a) * math.atan(b / math.hypot(1, a))
+                  + b / math.hypot(1, b) * math.atan(a / math.hypot(1, b)))
 
 
 def rectangle_quadrature_irradiance(lamp, point, normal, count=3000):
@@ -334,9 +335,9 @@ def test_rectangle_direct_irradiance_is_the_closed_form_where_the_normal_sees_th
     got = lamp.direct_irradiance(points, np.tile([0.0, 0.0, 1.0], (len(feet), 1)))[:, 0]
     x0, x1, y0, y1 = 0.1 - 0.6, 0.1 + 0.6, -0.2 - 0.35, -0.2 + 0.35
     radiance = lamp.power / (math.pi * lamp.emitter_area())
-    expected = [radiance * (rectangle_corner_irradiance(x1 - x, y1 - y, 1.5) - rectangle_corner_irradiance(x0 - x, y1 - y, 1.5)
-                            - rectangle_corner_irradiance(x1 - x, y0 - y, 1.5) + rectangle_corner_irradiance(x0 - x, y0 - y, 1.5))
-                for x, y in feet]
+    corner = rectangle_corner_irradiance
+    expected = [radiance * (corner(x1 - x, y1 - y, 1.5) - corner(x0 - x, y1 - y, 1.5)
+                            - corner(x1 - x, y0 - y, 1.5) + corner(x0 - x, y0 - y, 1.5)) for x, y in feet]
     np.testing.assert_allclose(got, expected, rtol=1e-10)
 
 
