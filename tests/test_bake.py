@@ -182,7 +182,8 @@ def test_analytic_gradient_matches_finite_differences(blender):
     scenes.quad(scene, "floor", (0.0, 0.0, -1.5), (0.0, 0.0, 1.0), 3.0,
                 scenes.material("floor", emission=(0.2, 0.4, 0.8)))
     volume = scenes.volume(scene, scale=(0.3, 0.3, 0.3))
-    settings = dict(resolution=(2, 1, 1), samples=64, capture_resolution=32, fd_step=0.3)
+    settings = dict(resolution=(2, 1, 1), samples=64, capture_resolution=32, fd_step=0.3,
+                    emissive_lamps=False)  # both emitters in the capture, where the gradients are
     analytic = _bake(scene, volume, gradient_mode="ANALYTIC", **settings).volume.gradients
     finite = _bake(scene, volume, gradient_mode="FINITE_DIFFERENCE", **settings).volume.gradients
     difference = np.linalg.norm(analytic - finite) / np.linalg.norm(finite)
