@@ -18,9 +18,12 @@ def eevee_engine():
     return "BLENDER_EEVEE_NEXT" if "BLENDER_EEVEE_NEXT" in items else "BLENDER_EEVEE"
 
 
-def rendered_light_tree(light):
-    """The node tree a light renders with, or None. From 5.1 on a light always renders its tree
-    (``Light.use_nodes`` is deprecated and stays True, seen on 5.2 and 5.3); 4.5 and 5.0 only with it on."""
-    if bpy.app.version >= (5, 1, 0):
-        return light.node_tree
-    return light.node_tree if light.use_nodes else None
+def rendered_node_tree(datablock):
+    """The node tree a world, material or light renders with, or None. ``use_nodes`` is deprecated and
+    stays True from 5.0 for worlds and materials and from 5.1 for lights (seen on 5.2 and 5.3): there the
+    tree always renders; before, only with ``use_nodes`` on (4.5 renders a world's or material's plain
+    colour otherwise)."""
+    always_from = (5, 1, 0) if isinstance(datablock, bpy.types.Light) else (5, 0, 0)
+    if bpy.app.version >= always_from:
+        return datablock.node_tree
+    return datablock.node_tree if datablock.use_nodes else None

@@ -8,11 +8,11 @@ holdouts (``capture_render``), so their direct light is the lamps' alone while t
 surfaces stays in the capture.
 """
 
-import bpy
 import numpy as np
 
 from .. import capture
 from ..emissive_meshes import emitter_lamps, emitter_shape
+from . import compat
 from .lamps import instance_renders, render_collections, render_evaluation
 
 __all__ = ["EmissiveMesh", "collect_emissive_meshes", "for_grid", "emission_radiance", "MAX_VERTICES"]
@@ -31,11 +31,10 @@ class EmissiveMesh:
 def emission_radiance(material):
     """(3,) radiance of ``material`` when Cycles renders it as a pure Emission shader with unlinked colour and
     strength (nothing on the output's Volume or Displacement); None otherwise."""
-    if material is None or material.node_tree is None:
+    tree = compat.rendered_node_tree(material) if material is not None else None
+    if tree is None:
         return None
-    if bpy.app.version < (5, 0, 0) and not material.use_nodes:
-        return None  # 4.5 renders the material's diffuse colour
-    output = material.node_tree.get_output_node('CYCLES')
+    output = tree.get_output_node('CYCLES')
     if output is None or any(output.inputs[name].is_linked for name in ("Volume", "Displacement")):
         return None
     surface = output.inputs["Surface"]

@@ -27,7 +27,7 @@ import numpy as np
 from mathutils.bvhtree import BVHTree
 
 from ..lamps import Lamp, resolve_mode
-from .compat import rendered_light_tree
+from .compat import rendered_node_tree
 from .scene_state import SceneChanges, ViewLayerHide
 
 __all__ = ["collect_lamps", "lamp_visibility", "Occluders", "render_evaluation", "render_collections",
@@ -147,7 +147,7 @@ def _change(changes, owner, attribute, value):
 def _node_tint(light):
     """(RGB factor, exact) from a light's node tree: the Emission node's colour times strength when its
     inputs are unlinked (exact), else (1, 1, 1) and False. No tree: (1, 1, 1), True."""
-    tree = rendered_light_tree(light)
+    tree = rendered_node_tree(light)
     if tree is None:
         return np.ones(3), True
     output = next((node for node in tree.nodes if node.type == "OUTPUT_LIGHT" and node.is_active_output), None)

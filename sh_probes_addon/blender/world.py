@@ -23,8 +23,8 @@ from .. import environment
 from ..errors import SHProbesError
 from ..settings import BakeSettings
 from ..sh import CUBEMAP_FACES
+from . import compat, operators, props
 from . import lamps as blender_lamps
-from . import operators, props
 
 WORLD_PROBE_NAME = "World Probe"
 
@@ -90,19 +90,11 @@ def _source(socket):
     return None, None
 
 
-def _uses_nodes(world):
-    """Blender 5.0 always renders a world's node tree (``use_nodes`` is deprecated and stays True);
-    4.5 renders ``world.color`` while ``use_nodes`` is off."""
-    if bpy.app.version >= (5, 0, 0):
-        return world.node_tree is not None
-    return world.use_nodes and world.node_tree is not None
-
-
 def read_world(world):
     """The world as a WorldLight; setups that cannot be evaluated analytically raise SHProbesError."""
     if world is None:
         raise SHProbesError("the scene has no world: there is no environment to project")
-    if not _uses_nodes(world):
+    if compat.rendered_node_tree(world) is None:
         return WorldLight("CONSTANT", tuple(float(c) for c in world.color), summary="world colour (no nodes)")
     tree = world.node_tree
     output = tree.get_output_node("CYCLES")
