@@ -26,7 +26,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from . import sh, volume_file
+from . import sh, visibility_grid, volume_file
 from .errors import ProbeFileError
 from .sh.checks import band_limit, finite_array, unit_vectors
 from .validity import PROBE_STATES
@@ -128,7 +128,9 @@ class ProbeVolume:
     probe_state       uint8 (nx, ny, nz): validity.VALID, RELOCATED, DILATED or INVALID, default valid
     noise             float32 (nx, ny, nz) >= 0, relative standard error of L00; default 0 (not estimated)
     lamps             on-the-fly lamps (objects with ``direct_irradiance(points, normals)`` and ``to_dict()``)
-    lamp_visibility   float32 (n_lamps, nx, ny, nz) in [0, 1], default 1
+    lamp_visibility   float32 (n_lamps, kx nx, ky ny, kz nz) in [0, 1], default 1: each on-the-fly lamp's
+                      visibility on the grid of ``visibility_grid`` (the probes' own when the refinement is 1)
+    visibility_refinement  (kx, ky, kz) ints in [1, visibility_grid.MAX_REFINEMENT], default (1, 1, 1)
     settings, metadata  JSON-able dicts (BakeSettings.to_dict(); Blender version, scene, timings, ...)
 
     Arrays are stored as given when they already have the stored dtype, otherwise converted; inconsistent
@@ -151,6 +153,7 @@ class ProbeVolume:
         lamp_visibility=None,
         settings=None,
         metadata=None,
+        visibility_refinement=(1, 1, 1),
     ):
         self.resolution = checked_grid_resolution(resolution)
         self.lmax = band_limit("lmax", lmax)
@@ -168,7 +171,9 @@ class ProbeVolume:
         for number, lamp in enumerate(self.lamps):
             if not (callable(getattr(lamp, "direct_irradiance", None)) and callable(getattr(lamp, "to_dict", None))):
                 raise ValueError(f"lamps[{number}] must provide direct_irradiance() and to_dict()")
-        self.lamp_visibility = _fraction_field("lamp_visibility", lamp_visibility, (len(self.lamps),) + grid, 1.0)
+        self.visibility_refinement = visibility_grid.checked_refinement(visibility_refinement)
+        self.lamp_visibility = _fraction_field("lamp_visibility", lamp_visibility,
+                                               (len(self.lamps),) + self.visibility_resolution, 1.0)
         self.settings = _json_object("settings", settings)
         self.metadata = _json_object("metadata", metadata)
 
@@ -190,6 +195,18 @@ class ProbeVolume:
         """World positions of the probes, (nx, ny, nz, 3) float64."""
         indices = np.moveaxis(np.indices(self.resolution, dtype=np.float64), 0, -1)
         return indices @ self.world_from_grid[:3, :3].T + self.world_from_grid[:3, 3]
+
+    @property
+    def visibility_resolution(self):
+        """Nodes (kx nx, ky ny, kz nz) of the lamps' visibility grid."""
+        return visibility_grid.fine_resolution(self.resolution, self.visibility_refinement)
+
+    def visibility_positions(self):
+        """World positions of the visibility grid's nodes, (kx nx, ky ny, kz nz, 3) float64."""
+        fine = np.moveaxis(np.indices(self.visibility_resolution, dtype=np.float64), 0, -1)
+        k = np.asarray(self.visibility_refinement, dtype=np.float64)
+        grid = (fine - 0.5 * (k - 1.0)) / k
+        return grid @ self.world_from_grid[:3, :3].T + self.world_from_grid[:3, 3]
 
     def grid_coordinates(self, points):
         """Continuous grid coordinates (..., 3) of world points (..., 3): probe (i, j, k) sits at (i, j, k)."""
@@ -221,7 +238,7 @@ class ProbeVolume:
         E is the integral of L cos over the hemisphere (a white Lambertian surface shows E / pi): the baked
         SH through ``sh.irradiance``, plus, when ``include_lamps``, every on-the-fly lamp's irradiance at the
         point itself (``Lamp.direct_irradiance``: in closed form, not truncated to the volume's order) times
-        its trilinearly interpolated visibility. Normals need not be unit length.
+        its visibility, trilinearly interpolated on the visibility grid. Normals need not be unit length.
         """
         points = _points("points", points)
         normals = unit_vectors("normals", normals)
@@ -234,7 +251,8 @@ class ProbeVolume:
             grid = self._grid(flat_points[part])
             result[part] = sh.irradiance(self._sample_grid(grid, use_gradients), flat_normals[part])
             if lamps:
-                visibility = self._interpolate(self.lamp_visibility, grid)
+                visibility = visibility_grid.interpolate(
+                    self.lamp_visibility, visibility_grid.fine_from_grid(grid, self.visibility_refinement))
                 for lamp, seen in zip(lamps, visibility):
                     lit = lamp.direct_irradiance(flat_points[part], flat_normals[part])
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
@@ -242,22 +260,6 @@ class ProbeVolume:
 
     def _grid(self, points):
         return _transform(self.grid_from_world[:3, :3], points) + self.grid_from_world[:3, 3]
-
-    def _corners(self, grid):
-        """The 8 trilinear corners of grid coordinates (N, 3): yields (index (N, 3) int, weight (N,)).
-
-        Along an axis of one probe both corners are probe 0 and the second has weight 0.
-        """
-        last = np.asarray(self.resolution) - 1
-        clamped = np.clip(grid, 0.0, last)
-        low = np.minimum(np.floor(clamped), np.maximum(last - 1, 0)).astype(np.int64)
-        high = np.minimum(low + 1, last)
-        fraction = clamped - low
-        for corner in range(8):
-            upper = np.array([(corner >> axis) & 1 for axis in range(3)], dtype=bool)
-            index = np.where(upper, high, low)
-            weight = np.prod(np.where(upper, fraction, 1.0 - fraction), axis=1)
-            yield index, weight
 
     def _sample_grid(self, grid, use_gradients):
         count = sh.coeff_count(self.lmax)
@@ -273,7 +275,7 @@ class ProbeVolume:
             step_base = taylor_point - 0.5 * weight_point
             world_from_grid_linear = self.world_from_grid[:3, :3]
         result = np.zeros((len(grid), count, 3))
-        for index, weight in self._corners(grid):
+        for index, weight in visibility_grid.lattice_corners(grid, self.resolution):
             probe = np.ravel_multi_index(index.T, self.resolution)
             value = coefficients[probe].astype(np.float64)
             if with_gradients:
@@ -282,14 +284,6 @@ class ProbeVolume:
                 for axis in range(3):
                     value += offset[:, axis, None, None] * corner_gradients[:, axis]
             result += weight[:, None, None] * value
-        return result
-
-    def _interpolate(self, field, grid):
-        """Trilinear interpolation of per-probe scalars ``field`` (F, nx, ny, nz) at grid (N, 3): (F, N)."""
-        flat = field.reshape(len(field), -1)
-        result = np.zeros((len(field), len(grid)))
-        for index, weight in self._corners(grid):
-            result += weight * flat[:, np.ravel_multi_index(index.T, self.resolution)]
         return result
 
     # Comparison ------------------------------------------------------------------------------------
@@ -301,7 +295,7 @@ class ProbeVolume:
                 return a is None and b is None
             return a.shape == b.shape and bool(np.allclose(a, b, rtol=rtol, atol=atol))
 
-        found = [name for name in ("resolution", "lmax", "settings", "metadata")
+        found = [name for name in ("resolution", "lmax", "settings", "metadata", "visibility_refinement")
                  if getattr(self, name) != getattr(other, name)]
         found += [name for name in ("world_from_grid", "coefficients", "gradients", "backface_fraction", "noise",
                                     "lamp_visibility") if not close(getattr(self, name), getattr(other, name))]

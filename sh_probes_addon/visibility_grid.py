@@ -1,0 +1,100 @@
+"""The shadow-visibility grid of on-the-fly lamps, bpy-free: a lattice finer than the SH grid (docs/lamps.md).
+
+A volume of ``resolution`` (nx, ny, nz) probes with ``refinement`` (kx, ky, kz) stores each on-the-fly
+lamp's visibility on a grid of (kx nx, ky ny, kz nz) nodes over the same box, laid out as the probes are:
+node v along an axis of m = k n nodes sits at local s * (-1 + (2v + 1) / m), a cell centre. A probe's
+cell thus holds k^3 nodes (its "block"), and v = k u + (k - 1) / 2 in terms of probe grid coordinates u.
+Refinement 1 is the SH grid itself. Shadow rays are cheap next to a capture, so a sharper shadow edge costs
+rays, not renders; the SH stays on its grid.
+
+Node (k i + a, k j + b, k l + c) belongs to probe (i, j, l), entry (a ky + b) kz + c of its block, so
+parts, checkpoints and files carry the visibility probe by probe.
+"""
+
+import numpy as np
+
+__all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "block_offsets",
+           "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate"]
+
+MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
+
+
+def checked_refinement(refinement):
+    """``refinement`` (an int for every axis, or three ints) as a tuple of three ints in [1, MAX_REFINEMENT];
+    ValueError otherwise."""
+    values = (refinement,) * 3 if isinstance(refinement, (int, np.integer)) else refinement
+    try:
+        values = tuple(values)
+        valid = len(values) == 3 and not any(
+            isinstance(k, bool) or int(k) != k or not 1 <= k <= MAX_REFINEMENT for k in values)
+    except (TypeError, ValueError):
+        valid = False
+    if not valid:
+        raise ValueError(f"visibility refinement must be one or three integers from 1 to {MAX_REFINEMENT}, "
+                         f"got {refinement!r}")
+    return tuple(int(k) for k in values)
+
+
+def fine_resolution(resolution, refinement):
+    """Nodes (kx nx, ky ny, kz nz) of the visibility grid."""
+    return tuple(int(n) * int(k) for n, k in zip(resolution, checked_refinement(refinement)))
+
+
+def fine_from_grid(grid, refinement):
+    """Visibility-grid coordinates (..., 3) of probe grid coordinates ``grid`` (..., 3): v = k u + (k - 1) / 2."""
+    k = np.asarray(checked_refinement(refinement), dtype=np.float64)
+    return k * np.asarray(grid, dtype=np.float64) + 0.5 * (k - 1.0)
+
+
+def block_offsets(refinement):
+    """(kx ky kz, 3) float64: the nodes of a probe's block in probe grid units from the probe itself,
+    ((a + 1/2) / k - 1/2 per axis), in block order."""
+    k = checked_refinement(refinement)
+    axes = [(np.arange(count) + 0.5) / count - 0.5 for count in k]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def blocks_from_fine(field, refinement):
+    """A visibility grid ``field`` (F, kx nx, ky ny, kz nz) as blocks (F, nx, ny, nz, kx ky kz)."""
+    kx, ky, kz = checked_refinement(refinement)
+    field = np.asarray(field)
+    count, mx, my, mz = field.shape
+    split = field.reshape(count, mx // kx, kx, my // ky, ky, mz // kz, kz)
+    return split.transpose(0, 1, 3, 5, 2, 4, 6).reshape(count, mx // kx, my // ky, mz // kz, kx * ky * kz)
+
+
+def fine_from_blocks(blocks, refinement):
+    """Blocks (F, nx, ny, nz, kx ky kz) as the visibility grid (F, kx nx, ky ny, kz nz); inverse of
+    ``blocks_from_fine``."""
+    kx, ky, kz = checked_refinement(refinement)
+    blocks = np.asarray(blocks)
+    count, nx, ny, nz = blocks.shape[:4]
+    split = blocks.reshape(count, nx, ny, nz, kx, ky, kz)
+    return split.transpose(0, 1, 4, 2, 5, 3, 6).reshape(count, nx * kx, ny * ky, nz * kz)
+
+
+def lattice_corners(grid, resolution):
+    """The 8 trilinear corners of lattice coordinates ``grid`` (N, 3) on a lattice of ``resolution``
+    nodes, clamped to the outer nodes: yields (index (N, 3) int, weight (N,)). Along an axis of one node
+    both corners are node 0 and the second has weight 0."""
+    last = np.asarray(resolution) - 1
+    clamped = np.clip(grid, 0.0, last)
+    low = np.minimum(np.floor(clamped), np.maximum(last - 1, 0)).astype(np.int64)
+    high = np.minimum(low + 1, last)
+    fraction = clamped - low
+    for corner in range(8):
+        upper = np.array([(corner >> axis) & 1 for axis in range(3)], dtype=bool)
+        index = np.where(upper, high, low)
+        weight = np.prod(np.where(upper, fraction, 1.0 - fraction), axis=1)
+        yield index, weight
+
+
+def interpolate(field, grid):
+    """Trilinear interpolation of scalars ``field`` (F, mx, my, mz) at lattice coordinates ``grid`` (N, 3),
+    clamped to the outer nodes: (F, N) float64."""
+    field = np.asarray(field)
+    flat = field.reshape(len(field), -1)
+    result = np.zeros((len(field), len(grid)))
+    for index, weight in lattice_corners(grid, field.shape[1:]):
+        result += weight * flat[:, np.ravel_multi_index(index.T, field.shape[1:])]
+    return result
