@@ -2,6 +2,7 @@
 
 from dataclasses import asdict, dataclass, fields
 
+from . import visibility_grid
 from .errors import BakeError
 from .lamps import STORAGE_MODES
 from .sh.filtering import WINDOW_KINDS as FILTER_WINDOWS
@@ -25,6 +26,7 @@ class BakeSettings:
     include_lamps: bool = True  # False: indirect only, for engines that add direct light themselves
     lamp_mode: str = "AUTO"  # AUTO: on the fly, the weakest baked beyond lamps.AUTO_ON_THE_FLY_LIMIT
     shadow_rays: int = 16  # rays per probe and soft lamp
+    visibility_refinement: tuple = (1, 1, 1)  # on-the-fly lamps' visibility nodes per probe cell and axis
     emissive_lamps: bool = True  # flat emissive rectangles and discs as area lamps (docs/lamps.md)
     window: str = "NONE"
     window_width: float = 0.0  # 0 picks lmax + 1
@@ -40,6 +42,10 @@ class BakeSettings:
     def __post_init__(self):
         self.resolution = tuple(int(n) for n in self.resolution)
         self.part = tuple(int(n) for n in self.part)
+        try:
+            self.visibility_refinement = visibility_grid.checked_refinement(self.visibility_refinement)
+        except ValueError as error:
+            raise BakeError(str(error)) from None
         self.validate()
 
     def validate(self):

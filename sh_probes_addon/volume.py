@@ -251,12 +251,22 @@ class ProbeVolume:
             grid = self._grid(flat_points[part])
             result[part] = sh.irradiance(self._sample_grid(grid, use_gradients), flat_normals[part])
             if lamps:
-                visibility = visibility_grid.interpolate(
-                    self.lamp_visibility, visibility_grid.fine_from_grid(grid, self.visibility_refinement))
+                visibility = self._visibility_at_grid(grid)
                 for lamp, seen in zip(lamps, visibility):
                     lit = lamp.direct_irradiance(flat_points[part], flat_normals[part])
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
         return result.reshape(points.shape)
+
+    def visibility_at(self, points):
+        """Each on-the-fly lamp's visibility (n_lamps, ...) float64 at world ``points`` (..., 3), trilinearly
+        interpolated on the visibility grid and clamped to its outer nodes."""
+        points = _points("points", points)
+        flat = points.reshape(-1, 3)
+        return self._visibility_at_grid(self._grid(flat)).reshape((len(self.lamps),) + points.shape[:-1])
+
+    def _visibility_at_grid(self, grid):
+        return visibility_grid.interpolate(self.lamp_visibility,
+                                           visibility_grid.fine_from_grid(grid, self.visibility_refinement))
 
     def _grid(self, points):
         return _transform(self.grid_from_world[:3, :3], points) + self.grid_from_world[:3, 3]

@@ -101,7 +101,8 @@ def test_every_setting_has_a_flag():
     argv = ["bake", "s.blend", "--out", "v.exr", "--bounds", "0", "0", "0", "1", "1", "1",
             "--resolution", "3", "2", "1", "--order", "3", "--samples", "9", "--capture-resolution", "6",
             "--gradients", "finite-difference", "--fd-step", "0.2", "--indirect-only", "--lamp-mode", "on-the-fly",
-            "--shadow-rays", "5", "--emissive-meshes", "capture", "--window", "min-ringing", "--window-width", "2.5",
+            "--shadow-rays", "5", "--visibility-refinement", "2", "1", "3", "--emissive-meshes", "capture",
+            "--window", "min-ringing", "--window-width", "2.5",
             "--validity-threshold", "0.4",
             "--dilation-radius", "3", "--seed", "11", "--memory-budget", "64", "--probes-per-render", "7",
             "--quality", "auto", "--tolerance", "0.05"]
@@ -109,10 +110,12 @@ def test_every_setting_has_a_flag():
     settings = bake.settings_from_args(None, args, bake.parse_part("1/4"))
     assert settings == BakeSettings(
         resolution=(3, 2, 1), lmax=3, samples=9, capture_resolution=6, gradient_mode="FINITE_DIFFERENCE",
-        fd_step=0.2, include_lamps=False, lamp_mode="ON_THE_FLY", shadow_rays=5, emissive_lamps=False,
+        fd_step=0.2, include_lamps=False, lamp_mode="ON_THE_FLY", shadow_rays=5,
+        visibility_refinement=(2, 1, 3), emissive_lamps=False,
         window="MIN_RINGING", window_width=2.5, validity_threshold=0.4, dilation_radius=3, seed=11,
         memory_budget_mb=64, probes_per_render=7, part=(1, 4), quality="AUTO", tolerance=0.05)
-    covered = {field for field, _ in bake.SETTING_FLAGS.values()} | {"resolution", "part", "include_lamps"}
+    covered = {field for field, _ in bake.SETTING_FLAGS.values()} | {
+        "resolution", "visibility_refinement", "part", "include_lamps"}
     assert covered == set(BakeSettings().to_dict())
 
 

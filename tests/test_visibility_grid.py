@@ -63,3 +63,14 @@ def test_refinement_is_checked():
     for bad in (0, 9, (1, 2), (1.5, 1, 1), True, "2"):
         with pytest.raises(ValueError, match="visibility refinement"):
             visibility_grid.checked_refinement(bad)
+
+
+def test_visibility_at_reads_the_nodes_and_clamps_outside():
+    resolution, refinement = (2, 2, 1), (2, 2, 1)
+    volume = ProbeVolume(resolution, local_from_grid(resolution, 1.0), 0, np.zeros(resolution + (1, 3)),
+                         lamps=[Lamp("SUN", name="a"), Lamp("SUN", name="b")], visibility_refinement=refinement,
+                         lamp_visibility=np.random.default_rng(3).random((2, 4, 4, 1)))
+    nodes = volume.visibility_positions()
+    assert np.allclose(volume.visibility_at(nodes), volume.lamp_visibility, atol=1e-7)
+    far = volume.visibility_at(np.array([[5.0, -5.0, 0.0]]))
+    assert np.allclose(far[:, 0], volume.lamp_visibility[:, -1, 0, 0], atol=1e-7)

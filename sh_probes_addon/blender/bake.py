@@ -29,7 +29,7 @@ import uuid
 import bpy
 import numpy as np
 
-from .. import auto_plan, capture, memory, partition, probe_batch, sh, validity
+from .. import auto_plan, capture, memory, partition, probe_batch, sh, validity, visibility_grid
 from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
@@ -194,7 +194,9 @@ class Bake(AutoRounds):
         self.backface_fraction = np.zeros(total, dtype=np.float32)
         self.noise = np.zeros(total, dtype=np.float32)
         self.probe_state = np.zeros(total, dtype=np.uint8)
-        self.lamp_visibility = np.ones((len(self.on_the_fly), total), dtype=np.float32)
+        # (on-the-fly lamps, probes, nodes of a probe's block): visibility_grid's block layout
+        self.lamp_visibility = np.ones((len(self.on_the_fly), total, int(np.prod(settings.visibility_refinement))),
+                                       dtype=np.float32)
         self.kept = None  # Auto: the volume it keeps, decided after the grid's check probes
         self.invalid_found = 0
         self.relocated = 0
@@ -266,7 +268,10 @@ class Bake(AutoRounds):
             probe_state=self.probe_state.reshape(resolution),
             noise=self.noise.reshape(resolution),
             lamps=self.on_the_fly,
-            lamp_visibility=self.lamp_visibility.reshape((len(self.on_the_fly),) + resolution),
+            lamp_visibility=visibility_grid.fine_from_blocks(
+                self.lamp_visibility.reshape((len(self.on_the_fly),) + resolution + self.lamp_visibility.shape[-1:]),
+                settings.visibility_refinement),
+            visibility_refinement=settings.visibility_refinement,
             settings=settings.to_dict(),
             metadata=metadata,
         )
@@ -480,11 +485,36 @@ class Bake(AutoRounds):
 
     def _lamp_visibility(self, flat, positions):
         """Every lamp's visibility (len(lamps), n) at the probes ``flat`` at ``positions``, shadowed by the
-        scene; the on-the-fly lamps' rows are kept for the volume."""
+        scene; the on-the-fly lamps' visibility grid is kept for the volume: these rows themselves at
+        refinement 1, else the nodes of the probes' blocks (``node_visibility``)."""
         visibility = self.shadowed(flat, positions)
-        on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
-        self.lamp_visibility[:, flat] = visibility[on_the_fly]
+        refinement = self.settings.visibility_refinement
+        if refinement == (1, 1, 1):
+            on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
+            self.lamp_visibility[:, flat, 0] = visibility[on_the_fly]
+        else:
+            self.lamp_visibility[:, flat] = self.node_visibility(flat, refinement)
         return visibility
+
+    def node_visibility(self, flat, refinement):
+        """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
+        the blocks of probes ``flat`` (n,) for ``refinement``: at the grid's own positions (a relocated
+        probe moves its capture, not the field's nodes), shadow rays hashed by node."""
+        if not self.on_the_fly:
+            return np.ones((0, len(flat), int(np.prod(refinement))))
+        offsets = visibility_grid.block_offsets(refinement)
+        grid = capture.grid_indices(self.settings.resolution, flat)[:, None, :] + offsets
+        positions = capture.grid_positions(self.world_from_grid, grid.reshape(-1, 3))
+        # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
+        node_ids = 2 * int(np.prod(self.settings.resolution)) + (
+            np.asarray(flat)[:, None] * len(offsets) + np.arange(len(offsets))).reshape(-1)
+        depsgraph = self._depsgraph()
+        if self._occluders is None:
+            self._occluders = blender_lamps.Occluders(self.scene, depsgraph)
+        visibility = blender_lamps.lamp_visibility(
+            self.scene, depsgraph, self.on_the_fly, positions, self.settings.shadow_rays, self.settings.seed,
+            probe_ids=node_ids, occluders=self._occluders)
+        return np.asarray(visibility, dtype=np.float64).reshape(len(self.on_the_fly), len(flat), len(offsets))
 
     def shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by

@@ -16,7 +16,7 @@ SETTINGS_SECTIONS = (
     ("Grid", ("resolution", "lmax")),
     ("Capture", ("samples", "capture_resolution", "seed", "memory_budget_mb", "probes_per_render")),
     ("Gradients", ("gradient_mode", "fd_step")),
-    ("Lamps", ("include_lamps", "lamp_mode", "shadow_rays", "emissive_lamps")),
+    ("Lamps", ("include_lamps", "lamp_mode", "shadow_rays", "visibility_refinement", "emissive_lamps")),
     ("Ringing", ("window", "window_width")),
     ("Validity", ("validity_threshold", "dilation_radius")),
     ("Quality", ("quality", "tolerance")),
@@ -28,7 +28,7 @@ def setting_is_active(settings, name):
     """Whether a setting matters with the others as they are (inactive ones are drawn greyed out)."""
     if name == "fd_step":
         return settings.gradient_mode == 'FINITE_DIFFERENCE'
-    if name in ("lamp_mode", "shadow_rays", "emissive_lamps"):
+    if name in ("lamp_mode", "shadow_rays", "visibility_refinement", "emissive_lamps"):
         return settings.include_lamps
     if name == "window_width":
         return settings.window != 'NONE'

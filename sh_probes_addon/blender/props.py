@@ -145,6 +145,14 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         ),
         min=1, soft_max=256, default=_DEFAULTS.shadow_rays,
     )
+    visibility_refinement: IntVectorProperty(
+        name="Visibility Refinement",
+        description=(
+            "Shadow-visibility nodes of the on-the-fly lamps per probe cell and axis: sharper shadow edges "
+            "between probes for shadow rays only (k^3 times the rays at refinement k), no extra renders"
+        ),
+        size=3, min=1, max=8, default=_DEFAULTS.visibility_refinement,
+    )
     emissive_lamps: BoolProperty(
         name="Emissive Meshes as Lamps",
         description=(
@@ -301,7 +309,7 @@ def bake_settings_from_object(obj):
     values = {}
     for name in ui_setting_names():
         value = getattr(props, name)
-        if name == "resolution":
+        if name in ("resolution", "visibility_refinement"):
             value = tuple(value)
         elif isinstance(value, float):
             value = float(str(np.float32(value)))  # FloatProperty is float32: 0.05, not 0.0500000007

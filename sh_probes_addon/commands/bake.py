@@ -42,8 +42,8 @@ CAPTURE_CHOICES = {"auto": None, "tiled": "TILED", "panorama": "PANORAMA"}
 VOLUME_NAME = "sh_probes CLI volume"
 BACKUP_SUFFIX = "1"  # SCENE.blend -> SCENE.blend1, as Blender names the previous version of a file
 
-# Flag destination -> (BakeSettings field, choices mapping or None). --resolution, --part and
-# --indirect-only need their own handling.
+# Flag destination -> (BakeSettings field, choices mapping or None). --resolution, --visibility-refinement,
+# --part and --indirect-only need their own handling.
 SETTING_FLAGS = {
     "order": ("lmax", None),
     "samples": ("samples", None),
@@ -95,6 +95,9 @@ def add_arguments(parser):
                        help="store lamps baked into the SH, on the fly, or auto "
                             "(on the fly; beyond 8 the weakest baked)")
     light.add_argument("--shadow-rays", type=int, metavar="N", help="shadow rays per probe and soft lamp")
+    light.add_argument("--visibility-refinement", type=int, nargs="+", metavar="K",
+                       help="on-the-fly lamps' shadow-visibility nodes per probe cell: one K for every axis, or "
+                            "KX KY KZ (costs K^3 times the shadow rays, no renders)")
     light.add_argument("--emissive-meshes", choices=sorted(EMISSIVE_MESH_CHOICES),
                        help="flat emissive rectangles and discs: area lamps evaluated like lamps (default), or "
                             "captured in the SH like any other surface")
@@ -136,7 +139,7 @@ def add_arguments(parser):
 def _name_setting_defaults(parser):
     """A settings flag left out keeps the volume's value, so its help names the value of a new volume."""
     defaults = BakeSettings().to_dict()
-    fields = dict(SETTING_FLAGS, resolution=("resolution", None))
+    fields = dict(SETTING_FLAGS, resolution=("resolution", None), visibility_refinement=("visibility_refinement", None))
     for action in parser._actions:
         if action.dest not in fields:
             continue
@@ -398,6 +401,9 @@ def settings_from_args(volume_object, args, part):
             values[field] = choices[value] if choices else value
     if args.resolution is not None:
         values["resolution"] = args.resolution
+    if args.visibility_refinement is not None:
+        given = args.visibility_refinement
+        values["visibility_refinement"] = given[0] if len(given) == 1 else tuple(given)
     if part is not None:
         values["part"] = part
     if args.indirect_only:
