@@ -13,21 +13,28 @@ import struct
 import numpy as np
 import OpenEXR
 
-from . import sh
+from . import sh, visibility_grid
 from .errors import ProbeFileError
 from .lamps import Lamp
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_FILE_BYTES", "to_bytes", "read_fields", "json_text", "lamp_dicts"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_FILE_BYTES", "to_bytes", "read_fields", "json_text", "lamp_dicts",
+           "written_version"]
 
 
 FORMAT_NAME = "sh_probes.volume"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Version 2 adds the refined visibility grid (shProbesVisibilityRefinement, a channel per block node); a volume
+# at refinement 1 is still written as version 1, byte for byte what versions before it wrote.
+REFINED_VERSION = 2
 
 # Caps on what a file may declare, checked against the header before anything large is allocated.
 MAX_LMAX = 32
 MAX_AXIS = 65536
 MAX_PROBES = 1 << 24
 MAX_LAMPS = 1024
+# OpenEXR (3.5) cannot open a file of more channels, which a refined grid reaches: 1 lamp at refinement 8
+# is 512 channels, 64 of them are too many. Writing refuses such a volume, reading such a header.
+MAX_CHANNELS = 32767
 MAX_HEADER_BYTES = 64 << 20
 MAX_PAYLOAD_BYTES = 4 << 30
 MAX_FILE_BYTES = MAX_HEADER_BYTES + MAX_PAYLOAD_BYTES
@@ -56,8 +63,10 @@ def lamp_dicts(lamps):
 # File layout ---------------------------------------------------------------------------------------
 
 
-def _channel_layout(lmax, has_gradients, lamp_count):
-    """[(channel name, field, index into the field's per-probe trailing axes)], the one source of names."""
+def _channel_layout(lmax, has_gradients, lamp_count, version=1, refinement=(1, 1, 1)):
+    """[(channel name, field, index into the field's per-probe trailing axes)], the one source of names.
+    Visibility is per probe (lamp, block entry); version 1 names the one entry ``lamp.{n}.visibility``,
+    version 2 names node (k i + a, k j + b, k l + c) of probe (i, j, l) ``lamp.{n}.visibility.{a}.{b}.{c}``."""
     count = sh.coeff_count(lmax)
     layout = [(f"sh.{k}.{color}", "coefficients", (k, c)) for k in range(count) for c, color in enumerate(_COLORS)]
     if has_gradients:
@@ -72,8 +81,23 @@ def _channel_layout(lmax, has_gradients, lamp_count):
         ("probe.noise", "noise", ()),
         ("probe.state", "probe_state", ()),
     ]
-    layout += [(f"lamp.{n}.visibility", "lamp_visibility", (n,)) for n in range(lamp_count)]
+    if version == 1:
+        layout += [(f"lamp.{n}.visibility", "lamp_visibility", (n, 0)) for n in range(lamp_count)]
+    else:
+        nodes = list(np.ndindex(*refinement))  # block order: entry (a ky + b) kz + c
+        layout += [(f"lamp.{n}.visibility.{a}.{b}.{c}", "lamp_visibility", (n, entry))
+                   for n in range(lamp_count) for entry, (a, b, c) in enumerate(nodes)]
     return layout
+
+
+def _channel_count(lmax, has_gradients, lamp_count, refinement):
+    """len(_channel_layout(...)), without building it."""
+    return sh.coeff_count(lmax) * 3 * (4 if has_gradients else 1) + 3 + lamp_count * math.prod(refinement)
+
+
+def written_version(refinement):
+    """The format version a volume of visibility ``refinement`` is written in: 1 at (1, 1, 1), else 2."""
+    return 1 if tuple(refinement) == (1, 1, 1) else REFINED_VERSION
 
 
 _MAGIC = b"\x76\x2f\x31\x01"
@@ -94,7 +118,9 @@ _OUR_ATTRIBUTE_TYPES = {
     "shProbesFormat": "string", "shProbesVersion": "int", "shProbesResolution": "v3i", "shProbesLmax": "int",
     "shProbesWorldFromGrid": "m44d", "shProbesGradients": "int", "shProbesLampCount": "int",
     "shProbesLamps": "string", "shProbesSettings": "string", "shProbesMetadata": "string",
+    "shProbesVisibilityRefinement": "v3i",
 }
+_VERSION_2_ATTRIBUTES = {"shProbesVisibilityRefinement"}  # required from version 2, refused in version 1
 _KNOWN_ATTRIBUTE_TYPES = {**_STANDARD_ATTRIBUTE_TYPES, **_OUR_ATTRIBUTE_TYPES}
 # Names OpenEXR reads as structure (tiling, multi-part, deep data): a scanline probe file never has them.
 _FORBIDDEN_ATTRIBUTES = {"tiles", "chunkCount", "name", "version", "maxSamplesPerPixel", "view", "multiView"}
@@ -123,15 +149,21 @@ def _parse_volume(data):
             f"unsupported format version {version} (this add-on reads versions 1 to {FORMAT_VERSION}; "
             "a newer sh_probes wrote it)" if version > FORMAT_VERSION else f"invalid format version {version}"
         )
-    for attribute in _KNOWN_ATTRIBUTE_TYPES:
+    for attribute in _KNOWN_ATTRIBUTE_TYPES.keys() - _VERSION_2_ATTRIBUTES:
         _attribute(attributes, attribute, required=attribute != "type")
     resolution, lmax, has_gradients, lamp_count = _declared_dimensions(attributes)
+    refinement = _declared_refinement(attributes, version)
     nx, ny, nz = resolution
     width, height = nx, ny * nz
     _check_image_attributes(attributes, width, height)
 
-    layout = _channel_layout(lmax, has_gradients, lamp_count)
     declared = [channel for channel, _ in attributes["channels"][1]]
+    described = f"lmax {lmax}, gradients {bool(has_gradients)}, {lamp_count} lamps" + (
+        f", visibility refinement {refinement}" if version > 1 else "")
+    channel_count = _channel_count(lmax, has_gradients, lamp_count, refinement)
+    if channel_count > MAX_CHANNELS:
+        raise _Failure(f"{described} need {channel_count} channels, more than OpenEXR's {MAX_CHANNELS}")
+    layout = _channel_layout(lmax, has_gradients, lamp_count, version, refinement)
     expected = sorted(channel for channel, _, _ in layout)
     if declared != expected:
         missing = sorted(set(expected) - set(declared))
@@ -140,8 +172,7 @@ def _parse_volume(data):
             raise _Failure("channel list is not sorted or has duplicates")
         problems = ([f"missing channels {_few(missing)}"] if missing else []) + (
             [f"unexpected channels {_few(extra)}"] if extra else [])
-        raise _Failure(" and ".join(problems) + f" for lmax {lmax}, gradients {bool(has_gradients)}, "
-                       f"{lamp_count} lamps")
+        raise _Failure(" and ".join(problems) + f" for {described}")
     for channel, (pixel_type, x_sampling, y_sampling) in attributes["channels"][1]:
         if pixel_type != _PIXEL_TYPE_FLOAT or (x_sampling, y_sampling) != (1, 1):
             raise _Failure(f"channel {channel} must be unsampled 32-bit float")
@@ -161,16 +192,17 @@ def _parse_volume(data):
         "backface_fraction": np.empty(resolution, dtype=np.float32),
         "noise": np.empty(resolution, dtype=np.float32),
         "probe_state": np.empty(resolution, dtype=np.float32),
-        "lamp_visibility": np.empty((lamp_count,) + resolution, dtype=np.float32),
     }
     if has_gradients:
         arrays["gradients"] = np.empty(resolution + (3, count, 3), dtype=np.float32)
-    per_probe = dict(arrays, lamp_visibility=np.moveaxis(arrays["lamp_visibility"], 0, -1))
+    blocks = np.empty(resolution + (lamp_count, math.prod(refinement)), dtype=np.float32)
+    per_probe = dict(arrays, lamp_visibility=blocks)
     for channel, field, index in layout:
         per_probe[field][(Ellipsis,) + index] = planes.pop(channel).reshape(nz, ny, nx).transpose(2, 1, 0)
+    arrays["lamp_visibility"] = visibility_grid.fine_from_blocks(np.moveaxis(blocks, 3, 0), refinement)
     world_from_grid = np.asarray(attributes["shProbesWorldFromGrid"][1], dtype=np.float64).reshape(4, 4).T
     return dict(resolution=resolution, world_from_grid=world_from_grid, lmax=lmax, lamps=lamps, settings=settings,
-                metadata=metadata, **arrays)
+                metadata=metadata, visibility_refinement=refinement, **arrays)
 
 
 def _few(names):
@@ -291,6 +323,18 @@ def _declared_dimensions(attributes):
     return resolution, lmax, has_gradients, lamp_count
 
 
+def _declared_refinement(attributes, version):
+    """The visibility refinement: (1, 1, 1) in version 1, which must not declare one; required from version 2."""
+    if version == 1:
+        if "shProbesVisibilityRefinement" in attributes:
+            raise _Failure("header attribute shProbesVisibilityRefinement is not part of format version 1")
+        return (1, 1, 1)
+    refinement = tuple(_attribute(attributes, "shProbesVisibilityRefinement"))
+    if any(not 1 <= k <= visibility_grid.MAX_REFINEMENT for k in refinement):
+        raise _Failure(f"visibility refinement {refinement} outside 1 to {visibility_grid.MAX_REFINEMENT} per axis")
+    return refinement
+
+
 def _check_image_attributes(attributes, width, height):
     """The standard attributes hold what this format writes, so OpenEXR never sees a header it rejects."""
     window = (0, 0, width - 1, height - 1)
@@ -378,13 +422,15 @@ def _lamps_from_dicts(lamp_dicts):
 
 
 def to_bytes(volume):
-    """``volume`` (a ProbeVolume) as an OpenEXR file (docs/file-format.md), bytes."""
+    """``volume`` (a ProbeVolume) as an OpenEXR file (docs/file-format.md), bytes: format version 1 at
+    visibility refinement 1 (what earlier versions wrote), else version 2."""
     nx, ny, nz = volume.resolution
+    version = written_version(volume.visibility_refinement)
     header = {
         "compression": OpenEXR.NO_COMPRESSION,
         "type": OpenEXR.scanlineimage,
         "shProbesFormat": FORMAT_NAME,
-        "shProbesVersion": FORMAT_VERSION,
+        "shProbesVersion": version,
         "shProbesResolution": np.array(volume.resolution, dtype=np.int32),
         "shProbesLmax": volume.lmax,
         # Imath's M44d multiplies row vectors: store the transpose so Imath readers get p * M.
@@ -395,12 +441,19 @@ def to_bytes(volume):
         "shProbesSettings": json_text(volume.settings),
         "shProbesMetadata": json_text(volume.metadata),
     }
+    if version > 1:
+        header["shProbesVisibilityRefinement"] = np.array(volume.visibility_refinement, dtype=np.int32)
     per_probe = _per_probe_fields(volume)
+    layout = _channel_layout(volume.lmax, volume.gradients is not None, len(volume.lamps), version,
+                             volume.visibility_refinement)
+    if len(layout) > MAX_CHANNELS:
+        raise ProbeFileError(f"the volume needs {len(layout)} channels, more than the {MAX_CHANNELS} an OpenEXR "
+                             "file can hold: store fewer on-the-fly lamps or a lower visibility refinement")
     channels = {
         name: np.ascontiguousarray(
             per_probe[field][(Ellipsis,) + index].astype(np.float32).transpose(2, 1, 0).reshape(nz * ny, nx)
         )
-        for name, field, index in _channel_layout(volume.lmax, volume.gradients is not None, len(volume.lamps))
+        for name, field, index in layout
     }
     stream = io.BytesIO()
     OpenEXR.File(header, channels).write(stream)
@@ -408,13 +461,15 @@ def to_bytes(volume):
 
 
 def _per_probe_fields(volume):
-    """The stored arrays with the probe axes first, as views, keyed by field name."""
+    """The stored arrays with the probe axes first, keyed by field name; lamp_visibility as
+    (nx, ny, nz, lamps, block entry)."""
+    blocks = visibility_grid.blocks_from_fine(volume.lamp_visibility, volume.visibility_refinement)
     fields = {
         "coefficients": volume.coefficients,
         "backface_fraction": volume.backface_fraction,
         "noise": volume.noise,
         "probe_state": volume.probe_state,
-        "lamp_visibility": np.moveaxis(volume.lamp_visibility, 0, -1),
+        "lamp_visibility": np.moveaxis(blocks, 0, 3),
     }
     if volume.gradients is not None:
         fields["gradients"] = volume.gradients

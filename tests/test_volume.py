@@ -1,5 +1,6 @@
 """ProbeVolume: geometry, Taylor-blend interpolation, irradiance, validation, the EXR file and atomic writes."""
 
+import hashlib
 import io
 import json
 import os
@@ -10,7 +11,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from sh_probes_addon import cli, volume, volume_file
+from sh_probes_addon import cli, visibility_grid, volume, volume_file
 from sh_probes_addon.errors import ProbeFileError
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -142,6 +143,20 @@ def patch_int_attribute(data, attribute, value):
     key = attribute.encode() + b"\0int\0\x04\0\0\0"
     start = data.index(key) + len(key)
     return data[:start] + int(value).to_bytes(4, "little", signed=True) + data[start + 4:]
+
+
+def patch_v3i_attribute(data, attribute, values):
+    """Overwrite the value of a v3i header attribute in place."""
+    key = attribute.encode() + b"\0v3i\0\x0c\0\0\0"
+    start = data.index(key) + len(key)
+    return data[:start] + np.asarray(values, dtype="<i4").tobytes() + data[start + 12:]
+
+
+def refined_volume(rng, refinement=(2, 3, 1), resolution=(3, 2, 4), lmax=2, lamps=2):
+    """full_volume with its lamps' visibility on a grid refined by ``refinement``, random at every node."""
+    fine = visibility_grid.fine_resolution(resolution, refinement)
+    return full_volume(rng, resolution, lmax, lamps).replace(
+        visibility_refinement=refinement, lamp_visibility=rng.uniform(size=(lamps,) + fine))
 
 
 # Geometry ---------------------------------------------------------------------------------------
@@ -551,6 +566,77 @@ def test_file_is_a_plain_exr_with_documented_channels_and_header(rng):
     assert channels["lamp.0.visibility"].pixels[k * 2 + j, i] == vol.lamp_visibility[0, i, j, k]
 
 
+def version_1_reference():
+    """A 2 x 1 x 3 volume with every kind of channel and two lamps, all values exact in float32."""
+    resolution = (2, 1, 3)
+    return ProbeVolume(
+        resolution, local_from_grid(resolution, 1.5), 1,
+        np.arange(2 * 1 * 3 * 4 * 3).reshape(resolution + (4, 3)) / 8.0,
+        np.arange(2 * 1 * 3 * 3 * 4 * 3).reshape(resolution + (3, 4, 3)) / 64.0,
+        backface_fraction=np.full(resolution, 0.25), probe_state=np.array([0, 1, 2, 3, 0, 1]).reshape(resolution),
+        noise=np.full(resolution, 0.125), lamps=[FakeLamp("bulb"), FakeLamp("sun", (3.0, 2.0, 1.0))],
+        lamp_visibility=(np.arange(12).reshape((2,) + resolution) + 0.5) / 12.0,
+        settings={"lmax": 1}, metadata={"scene": "Scene"})
+
+
+# SHA-256 of version_1_reference().to_bytes() from the writer before the visibility grid (b21ba73, format
+# version 1) and from main at 2d8edcf: a volume at refinement 1 must go on writing exactly these bytes.
+VERSION_1_BYTES = (3578, "41d38e4d229bfe708df011e93136eafaa308ad22a14812819d96af464c1a056a")
+
+
+def test_unrefined_volume_writes_the_bytes_of_format_version_1(fake_lamps_module):
+    data = version_1_reference().to_bytes()
+    assert (len(data), hashlib.sha256(data).hexdigest()) == VERSION_1_BYTES
+    header = OpenEXR.File(io.BytesIO(data)).header()
+    assert header["shProbesVersion"] == 1 and "shProbesVisibilityRefinement" not in header
+    loaded = ProbeVolume.from_bytes(data)
+    assert loaded.visibility_refinement == (1, 1, 1) and loaded.lamp_visibility.shape == (2, 2, 1, 3)
+    assert loaded == version_1_reference()
+
+
+def test_refined_volume_round_trips_bit_for_bit_as_version_2(rng, tmp_path, fake_lamps_module):
+    vol = refined_volume(rng, refinement=(2, 3, 1))
+    vol.save(tmp_path / "refined.exr")
+    loaded = ProbeVolume.load(tmp_path / "refined.exr")
+    assert loaded == vol and loaded.visibility_refinement == (2, 3, 1)
+    assert np.array_equal(loaded.lamp_visibility, vol.lamp_visibility) and loaded.lamp_visibility.shape == (2, 6, 6, 4)
+    assert loaded.to_bytes() == vol.to_bytes()
+    image = OpenEXR.File(io.BytesIO(vol.to_bytes()), separate_channels=True)
+    assert image.header()["shProbesVersion"] == 2
+    np.testing.assert_array_equal(image.header()["shProbesVisibilityRefinement"], [2, 3, 1])
+    channels = image.channels()
+    lamp_channels = {name for name in channels if name.startswith("lamp.")}
+    assert lamp_channels == {f"lamp.{n}.visibility.{a}.{b}.0" for n in range(2) for a in range(2) for b in range(3)}
+    # Node (2 i + a, 3 j + b, l) of probe (i, j, l) is that probe's pixel (column i, row l * ny + j) of a.b.c.
+    for n, i, j, l, a, b in np.ndindex(2, 3, 2, 4, 2, 3):
+        assert channels[f"lamp.{n}.visibility.{a}.{b}.0"].pixels[l * 2 + j, i] == \
+            vol.lamp_visibility[n, 2 * i + a, 3 * j + b, l]
+
+
+def test_a_volume_of_more_channels_than_openexr_opens_is_refused_when_writing(fake_lamps_module):
+    """64 lamps at refinement 8 need 6 + 64 x 512 = 32774 channels."""
+    def volume_of(lamps):
+        return ProbeVolume((1, 1, 1), np.eye(4), 0, np.ones((1, 1, 1, 1, 3)), lamps=[FakeLamp()] * lamps,
+                           lamp_visibility=np.full((lamps, 8, 8, 8), 0.5), visibility_refinement=8)
+    with pytest.raises(ProbeFileError, match="32774 channels, more than the 32767"):
+        volume_of(64).to_bytes()
+    assert len(volume_of(2).to_bytes()) > 2 * 512 * 4
+
+
+@pytest.mark.slow
+def test_openexr_opens_no_more_channels_than_the_format_allows():
+    """volume_file.MAX_CHANNELS is OpenEXR's own limit (3.5.3): a file of one channel more is unreadable."""
+    def file_of(count):
+        stream = io.BytesIO()
+        channels = {f"c{n:05d}": np.zeros((1, 1), np.float32) for n in range(count)}
+        OpenEXR.File({"compression": OpenEXR.NO_COMPRESSION}, channels).write(stream)
+        return io.BytesIO(stream.getvalue())
+
+    assert len(OpenEXR.File(file_of(volume_file.MAX_CHANNELS), header_only=True).header()["channels"]) > 0
+    with pytest.raises(Exception, match="Unable to open"):
+        OpenEXR.File(file_of(volume_file.MAX_CHANNELS + 1), header_only=True)
+
+
 def test_float32_storage_error_is_bounded(rng):
     resolution = (3, 3, 3)
     exact = rng.normal(size=resolution + (9, 3)) * 10.0 ** rng.uniform(-3, 3, size=resolution + (9, 3))
@@ -596,7 +682,10 @@ BAD_FILES = [
     (lambda data: data[:300], "truncated"),
     (lambda data: data + b"junk", "unexpected bytes after"),
     (lambda data: _plain_exr(), "not a sh_probes volume"),
-    (lambda data: patch_int_attribute(data, "shProbesVersion", 2), "unsupported format version 2"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 3), "unsupported format version 3"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 2), "shProbesVisibilityRefinement is missing"),
+    (lambda data: rewrite(data, {"shProbesVisibilityRefinement": np.array([1, 1, 1], np.int32)}),
+     "shProbesVisibilityRefinement is not part of format version 1"),
     (lambda data: patch_int_attribute(data, "shProbesVersion", 0), "invalid format version 0"),
     (lambda data: patch_int_attribute(data, "shProbesLmax", 2), "missing channels dsh_dx.4.B"),
     (lambda data: patch_int_attribute(data, "shProbesLmax", 99), "SH order 99"),
@@ -631,6 +720,39 @@ def test_bad_files_raise_probe_file_error_naming_file_and_problem(rng, corrupt, 
     with pytest.raises(ProbeFileError, match=message) as caught:
         ProbeVolume.from_bytes(corrupt(good), "scene/bad.exr")
     assert str(caught.value).startswith("scene/bad.exr: ")
+
+
+REFINED_BAD_FILES = [
+    (lambda data: patch_v3i_attribute(data, "shProbesVisibilityRefinement", (2, 9, 1)),
+     r"visibility refinement \(2, 9, 1\) outside 1 to 8"),
+    (lambda data: patch_v3i_attribute(data, "shProbesVisibilityRefinement", (0, 3, 1)),
+     r"visibility refinement \(0, 3, 1\) outside 1 to 8"),
+    (lambda data: patch_v3i_attribute(data, "shProbesVisibilityRefinement", (3, 2, 1)),
+     r"missing channels lamp.0.visibility.2.0.0.* and unexpected channels lamp.0.visibility.0.2.0"),
+    (lambda data: rewrite(data, {"shProbesVisibilityRefinement": np.array([2.0, 3.0, 1.0], np.float32)}),
+     "shProbesVisibilityRefinement has type v3f, expected v3i"),
+    (lambda data: rewrite(data, drop=["lamp.1.visibility.1.2.0"]),
+     r"missing channels lamp.1.visibility.1.2.0 for lmax 1, gradients True, 2 lamps, visibility refinement \(2, 3"),
+    (lambda data: rewrite(data, add={"lamp.0.visibility": np.ones((8, 3), np.float32)}),
+     "unexpected channels lamp.0.visibility for"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 1),
+     "shProbesVisibilityRefinement is not part of format version 1"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 3), "unsupported format version 3"),
+    (lambda data: patch_int_attribute(patch_v3i_attribute(data, "shProbesVisibilityRefinement", (8, 8, 8)),
+                                      "shProbesLampCount", 64), "need 32819 channels, more than OpenEXR's 32767"),
+    (lambda data: rewrite(data, add={"lamp.0.visibility.1.0.0": np.full((8, 3), 1.5, np.float32)}),
+     r"lamp_visibility must lie in \[0, 1\]"),
+    (lambda data: rewrite(data, add={"lamp.1.visibility.0.2.0": np.full((8, 3), np.nan, np.float32)}),
+     "lamp_visibility contains NaN"),
+]
+
+
+@pytest.mark.parametrize("corrupt, message", REFINED_BAD_FILES)
+def test_bad_refined_files_raise_probe_file_error(rng, corrupt, message, fake_lamps_module):
+    good = refined_volume(rng, refinement=(2, 3, 1), lmax=1).to_bytes()
+    with pytest.raises(ProbeFileError, match=message) as caught:
+        ProbeVolume.from_bytes(corrupt(good), "scene/refined.exr")
+    assert str(caught.value).startswith("scene/refined.exr: ")
 
 
 def test_absurd_dimensions_are_refused_before_reading_pixels(rng, monkeypatch):
