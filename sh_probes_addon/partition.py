@@ -17,9 +17,11 @@ need neighbouring probes (validity dilation) are skipped in a part and run by ``
 grid, through the same ``apply_neighbour_steps`` a single-machine bake ends with.
 """
 
+import math
+
 import numpy as np
 
-from . import validity
+from . import validity, visibility_grid
 from .errors import BakeError
 from .gradients import neighbour_limited_gradients
 from .settings import BakeSettings
@@ -41,7 +43,8 @@ __all__ = [
 # Names the partition rule in part files, so parts cut by a different rule are never mixed.
 PARTITION = "round-robin-v1"
 
-# The arrays that hold one value (or block) per probe.
+# The arrays that hold one value (or block) per probe; lamp_visibility holds each lamp's block of nodes
+# (visibility_grid), kx ky kz values per lamp.
 _PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state", "noise", "lamp_visibility")
 
 # Metadata keys that describe a part rather than the bake; a merged volume drops them. "chunk" is
@@ -139,18 +142,21 @@ def _probes_entry(metadata):
     return probes
 
 
-def _probe_rows(field, array, total):
-    """A per-probe field as (probes, values) rows in flat probe order; lamp_visibility has its lamp axis first."""
+def _probe_rows(volume, field):
+    """A per-probe field of ``volume`` as (probes, values) rows in flat probe order; a row of lamp_visibility
+    holds every lamp's block of nodes."""
+    array = getattr(volume, field)
     if field == "lamp_visibility":
-        array = np.moveaxis(array, 0, -1)
-    return array.reshape(total, -1)
+        array = np.moveaxis(visibility_grid.blocks_from_fine(array, volume.visibility_refinement), 0, 3)
+    return array.reshape(int(np.prod(volume.resolution)), -1)
 
 
-def _from_probe_rows(field, rows, shape):
-    """Inverse of _probe_rows, for a field of ``shape``."""
+def _from_probe_rows(volume, field, rows):
+    """Inverse of _probe_rows: ``rows`` as the field of a volume shaped like ``volume``."""
     if field == "lamp_visibility":
-        return np.moveaxis(rows.reshape(shape[1:] + shape[:1]), -1, 0)
-    return rows.reshape(shape)
+        blocks = rows.reshape(volume.resolution + (len(volume.lamps), math.prod(volume.visibility_refinement)))
+        return visibility_grid.fine_from_blocks(np.moveaxis(blocks, 3, 0), volume.visibility_refinement)
+    return rows.reshape(getattr(volume, field).shape)
 
 
 def apply_neighbour_steps(volume):
@@ -204,6 +210,7 @@ def _bake_difference(volume, reference):
             "part count": _part_entry(v.metadata)["count"],
             "probes per render": v.metadata["probes"]["probes_per_render"],
             "gradients stored": v.gradients is not None,
+            "visibility refinement": v.visibility_refinement,
         }
 
     ours, theirs = identity(volume), identity(reference)
@@ -227,11 +234,12 @@ def merge(parts, names=None):
     parts: list of ProbeVolume parts (any order); names: their file names, for messages (defaults to
     "part 1", "part 2", ...). Refuses with BakeError, naming the files and parts, when a volume is not
     a part or is already merged, when the parts come from different bakes (scene hash, Blender version,
-    grid, world_from_grid, SH order, part count, settings other than the part, lamps), or when a part
-    is missing or given twice. Each part contributes only the probes of its own part. The merged volume
-    then gets ``apply_neighbour_steps``; its settings have part (0, 1) and its metadata ``merged_from``
-    instead of ``part`` and ``probes``. The result depends only on the set of parts: merging the same
-    parts again, in any order, gives the same volume.
+    grid, world_from_grid, SH order, visibility refinement, part count, settings other than the part,
+    lamps), or when a part is missing or given twice. Each part contributes only the probes of its own
+    part, lamp visibility included (each probe's block of nodes). The merged volume, at the parts'
+    visibility refinement, then gets ``apply_neighbour_steps``; its settings have part (0, 1) and its
+    metadata ``merged_from`` instead of ``part`` and ``probes``. The result depends only on the set of
+    parts: merging the same parts again, in any order, gives the same volume.
     """
     parts = list(parts)
     names = [f"part {n + 1}" for n in range(len(parts))] if names is None else [str(name) for name in names]
@@ -264,17 +272,16 @@ def merge(parts, names=None):
 
     ordered = sorted(zip(part_of, parts), key=lambda item: item[0][0])
     first = ordered[0][1]
-    total = int(np.prod(first.resolution))
     covered = [part_probes(part.resolution, size, index, count) for (index, count, size), part in ordered]
     fields = {}
     for field in _PROBE_FIELDS:
         if getattr(first, field) is None:
             fields[field] = None
             continue
-        rows = np.zeros_like(_probe_rows(field, getattr(first, field), total))
+        rows = np.zeros_like(_probe_rows(first, field))
         for probes, (_, part) in zip(covered, ordered):
-            rows[probes] = _probe_rows(field, getattr(part, field), total)[probes]
-        fields[field] = _from_probe_rows(field, rows, getattr(first, field).shape)
+            rows[probes] = _probe_rows(part, field)[probes]
+        fields[field] = _from_probe_rows(first, field, rows)
 
     settings = {key: value for key, value in first.settings.items() if key != _LEGACY_PART_KEY}
     settings[_PART_KEY] = [0, 1]

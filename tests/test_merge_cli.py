@@ -40,6 +40,19 @@ def test_merge_round_trip_equals_the_single_machine_bake(part_files, tmp_path, c
     assert sorted(os.listdir(tmp_path)) == sorted([os.path.basename(p) for p in paths] + [out.name, again.name])
 
 
+def test_merge_of_refined_part_files_keeps_the_visibility_grid(rng, tmp_path, capsys):
+    full = full_volume(rng, resolution=(3, 2, 4), refinement=(2, 2, 1))
+    paths = []
+    for index, part in enumerate(split_into_parts(full, 5, 2)):
+        paths.append(str(tmp_path / partition.part_file_name(index, 2)))
+        part.save(paths[-1])
+    out = tmp_path / "merged.exr"
+    assert cli.main(["merge", *paths, "--out", str(out)]) == 0
+    merged = ProbeVolume.load(out)
+    assert merged.visibility_refinement == (2, 2, 1)
+    assert merged.allclose(partition.apply_neighbour_steps(full), rtol=0.0, atol=0.0, ignore=("metadata",))
+
+
 def _fails(argv, capsys):
     assert cli.main(argv) == 1
     err = capsys.readouterr().err

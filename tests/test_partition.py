@@ -1,8 +1,10 @@
 """Fixed partition of the probes, and merging parts back into the single-machine volume (bpy-free)."""
 
+import io
 import json
 
 import numpy as np
+import OpenEXR
 import pytest
 
 from sh_probes_addon import partition, validity
@@ -110,6 +112,47 @@ def test_merge_equals_the_single_machine_bake_bit_for_bit(rng, count):
     assert np.any(merged.probe_state == validity.DILATED)
 
 
+def test_merge_of_refined_parts_equals_the_whole_bit_for_bit(rng, tmp_path):
+    """Each part carries its probes' blocks of visibility nodes, through its file (format version 2)."""
+    full = full_volume(rng, refinement=(2, 1, 3))
+    parts = split_into_parts(full, 7, 3, outside=123.0)
+    for index, part in enumerate(parts):
+        part.save(tmp_path / f"part{index}.exr")
+    loaded = [ProbeVolume.load(tmp_path / f"part{index}.exr") for index in (2, 0, 1)]
+    assert all(part.visibility_refinement == (2, 1, 3) for part in loaded)
+    merged = partition.merge(loaded)
+    assert merged.visibility_refinement == (2, 1, 3) and merged.lamp_visibility.shape == (2, 8, 3, 15)
+    assert np.array_equal(merged.lamp_visibility, full.lamp_visibility)
+    single = partition.apply_neighbour_steps(full)
+    assert merged.allclose(single, rtol=0.0, atol=0.0, ignore=("metadata",)), merged.differences(single)
+    # Each part holds the nodes of its own probes only: no part alone has the whole grid.
+    assert all(not np.array_equal(part.lamp_visibility, full.lamp_visibility) for part in parts)
+
+
+def test_parts_of_different_visibility_refinement_are_refused(rng):
+    refined = split_into_parts(full_volume(rng, refinement=(2, 1, 3)), 7, 3)
+    plain = split_into_parts(full_volume(rng), 7, 3)
+    message = _refusal([refined[0], plain[1], refined[2]], ["a.exr", "b.exr", "c.exr"])
+    assert "b.exr is not from the same bake as a.exr: visibility refinement (1, 1, 1) differs from (2, 1, 3)" in message
+
+
+def test_parts_from_before_the_visibility_grid_still_merge(rng):
+    """Part files written before the refinement existed: format version 1, no visibility_refinement setting."""
+    full = full_volume(rng)
+    parts = split_into_parts(full, 7, 3)
+
+    def older(part):
+        settings = {key: value for key, value in part.settings.items() if key != "visibility_refinement"}
+        data = part.replace(settings=settings).to_bytes()
+        assert OpenEXR.File(io.BytesIO(data), header_only=True).header()["shProbesVersion"] == 1
+        return ProbeVolume.from_bytes(data)
+
+    merged = partition.merge([older(part) for part in parts])
+    assert merged.visibility_refinement == (1, 1, 1)
+    assert np.array_equal(merged.lamp_visibility, full.lamp_visibility)
+    assert merged.allclose(partition.merge(parts), rtol=0.0, atol=0.0, ignore=("settings",))
+
+
 def test_merge_without_gradients(rng):
     full = full_volume(rng, resolution=(5, 2, 2), lmax=1, gradients=False)
     merged = partition.merge(split_into_parts(full, 3, 4))
@@ -152,11 +195,7 @@ def test_merge_is_idempotent_and_order_free(rng):
 
 
 def _with(volume, **changes):
-    fields = {name: getattr(volume, name) for name in (
-        "resolution", "world_from_grid", "lmax", "coefficients", "gradients", "backface_fraction", "probe_state",
-        "noise", "lamps", "lamp_visibility", "settings", "metadata")}
-    fields.update(changes)
-    return ProbeVolume(**fields)
+    return volume.replace(**changes)
 
 
 def _refusal(parts, names):

@@ -10,14 +10,17 @@ from sh_probes_addon.volume import ProbeVolume
 # Synthetic bakes ---------------------------------------------------------------------------------
 
 
-def full_volume(rng, resolution=(4, 3, 5), lmax=2, gradients=True):
-    """A raw single-machine bake before the neighbour steps: random data, a few invalid probes."""
+def full_volume(rng, resolution=(4, 3, 5), lmax=2, gradients=True, refinement=(1, 1, 1)):
+    """A raw single-machine bake before the neighbour steps: random data, a few invalid probes, the lamps'
+    visibility random at every node of a grid refined by ``refinement``."""
     shape = tuple(resolution)
+    fine = tuple(n * k for n, k in zip(shape, refinement))
     k = (lmax + 1) ** 2
     state = rng.choice([validity.VALID, validity.RELOCATED, validity.INVALID], size=shape, p=[0.7, 0.1, 0.2])
     world_from_grid = np.array([[0.5, 0.1, 0.0, -1.0], [0.0, 0.7, 0.2, 2.0], [0.0, 0.0, 0.9, 0.5], [0, 0, 0, 1]])
     lamps = [Lamp("POINT", name="bulb", power=40.0, radius=0.1), Lamp("SUN", name="sun", power=3.0, angle=0.01)]
-    settings = BakeSettings(resolution=shape, lmax=lmax, dilation_radius=2, probes_per_render=7).to_dict()
+    settings = BakeSettings(resolution=shape, lmax=lmax, dilation_radius=2, probes_per_render=7,
+                            visibility_refinement=refinement).to_dict()
     return ProbeVolume(
         resolution=shape,
         world_from_grid=world_from_grid,
@@ -28,7 +31,8 @@ def full_volume(rng, resolution=(4, 3, 5), lmax=2, gradients=True):
         probe_state=state,
         noise=rng.uniform(0.0, 0.1, size=shape),
         lamps=lamps,
-        lamp_visibility=rng.uniform(size=(len(lamps),) + shape),
+        lamp_visibility=rng.uniform(size=(len(lamps),) + fine),
+        visibility_refinement=refinement,
         settings=settings,
         metadata={"scene": "Scene", "scene_hash": "5ca1ab1e", "blender_version": "5.0.1"},
     )
@@ -42,12 +46,18 @@ def split_into_parts(full, size, count, outside=0.0):
     for index in range(count):
         uncovered = np.ones(total, dtype=bool)
         uncovered[partition.part_probes(full.resolution, size, index, count)] = False
+        # A visibility node lies in the cell of probe (node // k) per axis.
+        uncovered_nodes = uncovered.reshape(full.resolution)
+        for axis, k in enumerate(full.visibility_refinement):
+            uncovered_nodes = np.repeat(uncovered_nodes, k, axis=axis)
 
-        def blank(array, fill, probe_axis_first=True):
+        def blank(array, fill):
             array = np.array(array)
-            rows = array.reshape(total, -1) if probe_axis_first else array.reshape(array.shape[0], total).T
-            rows[uncovered] = fill
+            array.reshape(total, -1)[uncovered] = fill
             return array
+
+        visibility = np.array(full.lamp_visibility)
+        visibility[:, uncovered_nodes] = min(abs(outside), 1.0)
 
         parts.append(ProbeVolume(
             resolution=full.resolution,
@@ -59,7 +69,8 @@ def split_into_parts(full, size, count, outside=0.0):
             probe_state=blank(full.probe_state, 0),
             noise=blank(full.noise, min(abs(outside), 1.0)),
             lamps=full.lamps,
-            lamp_visibility=blank(full.lamp_visibility, min(abs(outside), 1.0), probe_axis_first=False),
+            lamp_visibility=visibility,
+            visibility_refinement=full.visibility_refinement,
             settings=dict(full.settings, part=[index, count]),
             metadata=dict(full.metadata, **partition.part_metadata(full.resolution, size, index, count)),
         ))
