@@ -14,7 +14,11 @@ after the resume give the same bits as one uninterrupted bake.
 
 Checkpoints of versions before the rename of "chunk" say ``render_chunks`` in the manifest, ``chunk``
 in its settings (for ``part``) and in a batch file's notes; they are read as the current names, and a
-resumed checkpoint keeps its own manifest, so its batch files' manifest digests still match.
+resumed checkpoint keeps its own manifest, so its batch files' manifest digests still match. Checkpoints
+of versions before the visibility grid have no ``visibility_refinement`` setting and store a batch's
+``lamp_visibility`` as (lamps, probes): they resume as refinement (1, 1, 1), whose batches are
+(lamps, probes, 1), the same values; a bake at another refinement is refused (or discards them) as for
+any other setting.
 """
 
 import glob
@@ -49,6 +53,8 @@ MANIFEST_NAME = "manifest.json"
 FOLDER_SUFFIX = ".partial"
 _DIGEST_BYTES = 32
 _NOTES = "notes_json"  # the payload member holding the batch's JSON notes
+# Settings added after checkpoints were first written, with the value that bakes what older versions baked.
+_SETTINGS_BEFORE_THEY_EXISTED = {"visibility_refinement": [1, 1, 1]}
 BATCH_FILE_PREFIX = "chunk_"  # batch files are chunk_NNNNNN.bin, the name older checkpoints have too
 
 
@@ -106,13 +112,16 @@ _LABELS = (
 
 
 def _with_current_names(manifest):
-    """``manifest`` with the names older versions wrote (``render_chunks``, setting ``chunk``) renamed."""
+    """``manifest`` with the names older versions wrote (``render_chunks``, setting ``chunk``) renamed and
+    the settings they did not have yet at the value they baked with."""
     manifest = dict(manifest)
     if "render_chunks" in manifest and "render_batches" not in manifest:
         manifest["render_batches"] = manifest.pop("render_chunks")
     settings = manifest.get("settings")
-    if isinstance(settings, dict) and "chunk" in settings and "part" not in settings:
-        manifest["settings"] = {("part" if key == "chunk" else key): value for key, value in settings.items()}
+    if isinstance(settings, dict):
+        if "chunk" in settings and "part" not in settings:
+            settings = {("part" if key == "chunk" else key): value for key, value in settings.items()}
+        manifest["settings"] = _SETTINGS_BEFORE_THEY_EXISTED | settings
     return manifest
 
 
@@ -235,7 +244,8 @@ class Checkpoint:
     def read_batch(self, batch, shapes):
         """Render batch ``batch`` as (arrays, notes), or None when it has no file or the file cannot be
         trusted (the reason goes to ``rejected`` and the file is deleted). ``shapes`` {name: (shape, dtype)}
-        names every array the file must hold, exactly."""
+        names every array the file must hold, exactly (an older version's ``lamp_visibility`` of
+        (lamps, probes) reads as (lamps, probes, 1))."""
         path = self.batch_path(batch)
         if not os.path.exists(path):
             return None
@@ -267,6 +277,8 @@ class Checkpoint:
             arrays = {}
             for name, (shape, dtype) in shapes.items():
                 value = archive[name]
+                if name == "lamp_visibility" and value.shape + (1,) == tuple(shape):
+                    value = value[..., None]  # older versions: (lamps, probes), one node per probe
                 if value.shape != tuple(shape) or value.dtype != np.dtype(dtype):
                     raise ValueError(f"array {name} is {value.dtype}{value.shape}, "
                                      f"expected {np.dtype(dtype)}{tuple(shape)}")

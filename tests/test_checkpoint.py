@@ -52,6 +52,8 @@ def test_identical_manifests_agree_after_a_json_round_trip():
     ({"lamps": [{"name": "Sun", "kind": "POINT"}]}, "lamps differ"),
     ({"capture_path": "PANORAMA"}, "capture path 'PANORAMA'"),
     ({"probes_per_render": 3}, "probes per render 3"),
+    ({"settings": BakeSettings(resolution=(3, 2, 1), visibility_refinement=(2, 1, 3)).to_dict()},
+     "setting visibility_refinement [2, 1, 3] differs from this bake's [1, 1, 1]"),
 ])
 def test_every_input_that_changes_the_result_is_named(change, named):
     assert named in checkpoint.manifest_difference(_manifest(**change), _manifest())
@@ -69,6 +71,19 @@ def test_a_batch_reads_back_bit_for_bit_with_its_notes(tmp_path, rng):
         assert found[name].tobytes() == value.tobytes() and found[name].dtype == value.dtype
     assert notes == {"invalid_found": 2, "warnings": ["w"], "auto": {"x": 0.1}, "batch": 1}
     assert ours.read_batch(0, _shapes(arrays)) is None and ours.rejected == []
+
+
+def test_a_refined_batch_reads_back_and_another_refinement_is_refused(tmp_path, rng):
+    """The Bake stores lamp_visibility as (lamps, probes, kx ky kz)."""
+    settings = BakeSettings(resolution=(3, 2, 1), visibility_refinement=(2, 1, 3)).to_dict()
+    ours = checkpoint.Checkpoint.open(tmp_path / "ck", _manifest(settings=settings))
+    arrays = dict(_arrays(rng), lamp_visibility=rng.uniform(size=(2, 2, 6)).astype(np.float32))
+    ours.write_batch(0, arrays, {})
+    found, _ = ours.read_batch(0, _shapes(arrays))
+    assert found["lamp_visibility"].tobytes() == arrays["lamp_visibility"].tobytes()
+    ours.write_batch(1, arrays, {})
+    unrefined = dict(_shapes(arrays), lamp_visibility=((2, 2, 1), np.float32))
+    assert ours.read_batch(1, unrefined) is None and "lamp_visibility is float32(2, 2, 6)" in ours.rejected[-1][1]
 
 
 def _damage_truncate(data):
@@ -156,6 +171,28 @@ def test_a_checkpoint_written_before_the_rename_resumes(tmp_path, rng):
     assert ours.read_batch(1, _shapes(arrays)) is None and "another render batch" in ours.rejected[-1][1]
     ours.write_batch(1, arrays, {})  # a batch rendered after the resume belongs to the same checkpoint
     assert checkpoint.Checkpoint.open(folder, manifest, resume=True).read_batch(1, _shapes(arrays)) is not None
+
+
+def test_a_checkpoint_from_before_the_visibility_grid_resumes_at_refinement_1(tmp_path, rng):
+    """Older manifests have no visibility_refinement setting and older batches a (lamps, probes) visibility:
+    they resume a bake at refinement 1 with the same values, and a refined bake refuses them."""
+    folder = tmp_path / "ck"
+    manifest = _manifest()
+    old = dict(manifest, settings={key: value for key, value in manifest["settings"].items()
+                                   if key != "visibility_refinement"})
+    checkpoint.Checkpoint.open(folder, old)
+    visibility = rng.uniform(size=(2, 2)).astype(np.float32)
+    _old_batch_file(folder / "chunk_000000.bin", old, dict(_arrays(rng), lamp_visibility=visibility), 0)
+    assert checkpoint.manifest_difference(old, manifest) is None
+    ours = checkpoint.Checkpoint.open(folder, manifest, resume=True)
+    assert ours.manifest == old  # its own manifest, so its batch files' digests match
+    shapes = dict(_shapes(_arrays(rng)), lamp_visibility=((2, 2, 1), np.float32))
+    found, _ = ours.read_batch(0, shapes)
+    assert found["lamp_visibility"].shape == (2, 2, 1) and np.array_equal(found["lamp_visibility"][..., 0], visibility)
+    refined = _manifest(settings=BakeSettings(resolution=(3, 2, 1), visibility_refinement=2).to_dict())
+    with pytest.raises(BakeError, match=r"setting visibility_refinement \[1, 1, 1\] differs from this bake's \[2, 2, 2\]"):
+        checkpoint.Checkpoint.open(folder, refined, resume=True)
+    assert sorted(os.listdir(folder)) == ["chunk_000000.bin", "manifest.json"]
 
 
 def test_a_mismatched_checkpoint_is_refused_in_one_line_and_kept(tmp_path, rng):

@@ -211,6 +211,32 @@ def test_truncated_and_missing_chunk_files_are_rendered_again(scene_file, addon,
     assert not folder.exists()
 
 
+@pytest.mark.render
+def test_a_refined_visibility_grid_resumes_to_the_same_bits(scene_file, addon, tmp_path):
+    """Batches of refinement (2, 1, 2) carry 4 nodes per probe and lamp; another refinement is refused."""
+    from sh_probes_addon.blender.bake import bake_volume
+    from sh_probes_addon.blender.props import bake_settings_from_object
+    from sh_probes_addon.errors import BakeError
+    from sh_probes_addon.settings import BakeSettings
+
+    bpy = addon
+    bpy.ops.wm.open_mainfile(filepath=str(scene_file))
+    scene, volume = bpy.context.scene, bpy.data.objects["Probes"]
+    unrefined = bake_settings_from_object(volume)
+    settings = BakeSettings.from_dict(dict(unrefined.to_dict(), visibility_refinement=[2, 1, 2]))
+    folder = tmp_path / "ck"
+    truth = bake_volume(scene, volume, settings, checkpoint_folder=str(folder))
+    assert truth.volume.visibility_refinement == (2, 1, 2) and truth.volume.lamp_visibility.shape == (1, 8, 1, 2)
+    os.remove(folder / "chunk_000002.bin")
+    with pytest.raises(BakeError, match=r"setting visibility_refinement \[2, 1, 2\] differs from this bake's \[1, 1, 1\]"):
+        bake_volume(scene, volume, unrefined, checkpoint_folder=str(folder), resume=True)
+    resumed = bake_volume(scene, volume, settings, checkpoint_folder=str(folder), resume=True)
+    assert resumed.report["chunks"]["resumed_render_chunks"] == [0, 1, 3]
+    assert not any("was not used" in warning for warning in resumed.report["warnings"])
+    _assert_same_volume(resumed.volume, truth.volume)
+    resumed.remove_checkpoint()
+
+
 # Through the operator: a killed background bake is offered for resume ------------------------------
 
 
