@@ -190,7 +190,8 @@ def test_a_checkpoint_from_before_the_visibility_grid_resumes_at_refinement_1(tm
     found, _ = ours.read_batch(0, shapes)
     assert found["lamp_visibility"].shape == (2, 2, 1) and np.array_equal(found["lamp_visibility"][..., 0], visibility)
     refined = _manifest(settings=BakeSettings(resolution=(3, 2, 1), visibility_refinement=2).to_dict())
-    with pytest.raises(BakeError, match=r"setting visibility_refinement \[1, 1, 1\] differs from this bake's \[2, 2, 2\]"):
+    refused = r"setting visibility_refinement \[1, 1, 1\] differs from this bake's \[2, 2, 2\]"
+    with pytest.raises(BakeError, match=refused):
         checkpoint.Checkpoint.open(folder, refined, resume=True)
     assert sorted(os.listdir(folder)) == ["chunk_000000.bin", "manifest.json"]
 

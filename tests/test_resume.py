@@ -228,7 +228,8 @@ def test_a_refined_visibility_grid_resumes_to_the_same_bits(scene_file, addon, t
     truth = bake_volume(scene, volume, settings, checkpoint_folder=str(folder))
     assert truth.volume.visibility_refinement == (2, 1, 2) and truth.volume.lamp_visibility.shape == (1, 8, 1, 2)
     os.remove(folder / "chunk_000002.bin")
-    with pytest.raises(BakeError, match=r"setting visibility_refinement \[2, 1, 2\] differs from this bake's \[1, 1, 1\]"):
+    refused = r"setting visibility_refinement \[2, 1, 2\] differs from this bake's \[1, 1, 1\]"
+    with pytest.raises(BakeError, match=refused):
         bake_volume(scene, volume, unrefined, checkpoint_folder=str(folder), resume=True)
     resumed = bake_volume(scene, volume, settings, checkpoint_folder=str(folder), resume=True)
     assert resumed.report["chunks"]["resumed_render_chunks"] == [0, 1, 3]

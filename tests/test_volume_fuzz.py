@@ -1,9 +1,10 @@
 """Fuzzing the probe-file reader: mutated valid files either load cleanly or raise ProbeFileError.
 
 Valid files of format versions 1 and 2 (a refined visibility grid). Mutations: bit flips, truncations,
-header edits (attribute values, sizes, names, JSON text, channel names), inserted and deleted bytes, appended junk, spliced files and NaN or Inf written over a stored
-value. Nothing may reach OpenEXR in a state it complains about: the C++ library must print nothing.
-Every kind of mutation must produce refusals, and a NaN or Inf anywhere in the pixel data always is one.
+header edits (attribute values, sizes, names, JSON text, channel names), inserted and deleted bytes,
+appended junk, spliced files and NaN or Inf written over a stored value. Nothing may reach OpenEXR in a
+state it complains about: the C++ library must print nothing. Every kind of mutation must produce
+refusals, and a NaN or Inf anywhere in the pixel data always is one.
 """
 
 import math
