@@ -7,11 +7,12 @@ evaluated per point. What this module does to fit a volume into that:
 - Frame: Blender (x, y, z) is three.js (x, z, -y), a proper rotation; the coefficients are carried with
   ``sh.rotate``. The two bases are then the same real SH without Condon-Shortley phase, so nothing else
   changes: three.js evaluates E = sum A_l c_lm Y_lm(n) and a white Lambert material shows E / pi, as Cycles.
-- On-the-fly lamps are baked into the probes (their SH at each probe times its stored visibility, and
-  their SH gradient where the volume has gradients), as the bake's "baked" lamp mode would.
+- On-the-fly lamps are baked into the probes (their SH at each probe times its visibility there, and
+  their SH gradient where the volume has gradients), as the bake's "baked" lamp mode would. A refined
+  visibility grid is read at the probes only: three.js has no visibility channel.
 - Bands above 2 are dropped; the irradiance they carried is reported (``truncation``).
 - Gradients are dropped, unless the volume is resampled (``resolution``): then ``ProbeVolume.sample``,
-  which uses them, gives the new probes.
+  which uses them, gives the new probes, and the lamps are baked at the new probes.
 - Rotated, sheared or permuted volumes are refused with one line unless resampled onto their world
   bounding box; mirrored axes (negative scale) are flipped back, which changes nothing.
 
@@ -104,22 +105,23 @@ def _blender_box(volume):
     return corners.min(axis=0), corners.max(axis=0)
 
 
-def _with_lamps_baked(volume):
-    """``volume`` with its on-the-fly lamps' direct light added to the probes (SH times the probe's
-    visibility, gradients likewise), and no on-the-fly lamps left."""
-    if not volume.lamps:
+def _with_lamps_baked(volume, source=None):
+    """``volume`` with the on-the-fly lamps of ``source`` (by default its own) added to its probes: each
+    lamp's SH at the probe times ``source``'s visibility there, interpolated on its visibility grid
+    (gradients likewise); no on-the-fly lamps left."""
+    source = volume if source is None else source
+    if not source.lamps:
         return volume
     positions = volume.probe_positions().reshape(-1, 3)
     count = sh.coeff_count(volume.lmax)
     coefficients = volume.coefficients.reshape(-1, count, 3).astype(np.float64)
     gradients = None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3).astype(np.float64)
-    coefficients, gradients = add_shadowed_lamps(coefficients, gradients, volume.lamps,
-                                                 volume.lamp_visibility.reshape(len(volume.lamps), -1), positions,
-                                                 volume.lmax)
+    coefficients, gradients = add_shadowed_lamps(coefficients, gradients, source.lamps,
+                                                 source.visibility_at(positions), positions, volume.lmax)
     shape = volume.resolution
     return volume.replace(coefficients=coefficients.reshape(shape + (count, 3)),
                           gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
-                          lamps=(), lamp_visibility=None)
+                          lamps=(), lamp_visibility=None, visibility_refinement=(1, 1, 1))
 
 
 def _axis_aligned(volume, name):
@@ -147,8 +149,8 @@ def _axis_aligned(volume, name):
 
 
 def _resampled(volume, resolution):
-    """``volume`` sampled (with its gradients) at the cell centres of ``resolution`` cells over its world
-    bounding box: an axis-aligned volume with every probe valid."""
+    """``volume``'s SH sampled (with its gradients) at the cell centres of ``resolution`` cells over its
+    world bounding box: an axis-aligned volume with every probe valid and no lamps."""
     linear = volume.world_from_grid[:3, :3]
     grid_corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.float64)
     corners = (grid_corners * np.asarray(volume.resolution) - 0.5) @ linear.T + volume.world_from_grid[:3, 3]
@@ -175,12 +177,12 @@ def _checked_resolution(resolution):
 
 def prepare_volume(volume, resolution=None, name="volume"):
     """The volume three.js will show, still in Blender's frame at the source order: on-the-fly lamps baked in,
-    axis-aligned (resampled onto ``resolution`` (NX, NY, NZ) probes when given). Raises SHProbesError when
-    the grid is rotated or sheared and no ``resolution`` is given."""
-    baked = _with_lamps_baked(volume)
+    axis-aligned (resampled onto ``resolution`` (NX, NY, NZ) probes when given, the lamps then baked at the
+    new probes, so a finer grid keeps what a refined visibility grid knew). Raises SHProbesError when the
+    grid is rotated or sheared and no ``resolution`` is given."""
     if resolution is not None:
-        return _resampled(baked, _checked_resolution(resolution))
-    return _axis_aligned(baked, name)
+        return _with_lamps_baked(_resampled(volume, _checked_resolution(resolution)), volume)
+    return _axis_aligned(_with_lamps_baked(volume), name)
 
 
 def to_three(volume, info=None):

@@ -206,6 +206,30 @@ def test_on_the_fly_lamp_is_baked_with_its_visibility(tmp_path):
     assert report["irradiance_error_at_probes"]["max"] > 0.05  # the order-2 lobe is not a cosine
 
 
+def test_a_refined_visibility_grid_is_read_at_the_probes():
+    """Refinement (2, 1, 1) of 2 probes: nodes at grid x -1/4, 1/4, 3/4, 5/4 seen 0, 1, 0.2, 0.6. Each probe sits
+    midway between two nodes, so three.js gets the sun at visibility 0.5 and 0.4, as a probe-grid volume with
+    those values exports; the refinement itself is gone, unless the export is resampled onto the nodes."""
+    d = np.array([0.0, 0.6, 0.8])
+    lamp = Lamp("SUN", power=2.0, angle=0.0, mode="ON_THE_FLY",
+                matrix_world=np.block([[_rotation_to(-d), np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
+    refined = uniform_volume(np.zeros((9, 3)), (2, 1, 1), lamps=[lamp], visibility_refinement=(2, 1, 1),
+                             lamp_visibility=np.array([0.0, 1.0, 0.2, 0.6]).reshape(1, 4, 1, 1))
+    at_probes = uniform_volume(np.zeros((9, 3)), (2, 1, 1), lamps=[lamp],
+                               lamp_visibility=np.array([0.5, 0.4]).reshape(1, 2, 1, 1))
+    prepared = prepare_volume(refined)
+    assert prepared.visibility_refinement == (1, 1, 1) and not prepared.lamps
+    np.testing.assert_allclose(prepared.coefficients, prepare_volume(at_probes).coefficients, rtol=1e-6, atol=1e-7)
+    e0 = lamp.direct_irradiance(np.zeros((1, 3)), d[None])[0]
+    c = to_three(prepared).coefficients[:, 0, 0].astype(np.float64)  # three.js (a, 0, 0): Blender (a, 0, 0)
+    np.testing.assert_allclose(three_irradiance(c, np.tile(blender_to_three(d), (2, 1))),
+                               np.outer([0.5, 0.4], e0 * 1.0625), rtol=1e-5)
+    # Resampled onto 4 probes, which sit at the 4 nodes: the lamp is baked there with each node's value.
+    c = to_three(prepare_volume(refined, resolution=(4, 1, 1))).coefficients[:, 0, 0].astype(np.float64)
+    np.testing.assert_allclose(three_irradiance(c, np.tile(blender_to_three(d), (4, 1))),
+                               np.outer([0.0, 1.0, 0.2, 0.6], e0 * 1.0625), rtol=1e-5, atol=1e-6 * e0.max())
+
+
 def _rotation_to(direction):
     """A rotation whose local -Z axis (a lamp's emission) points along ``direction``."""
     z = -np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
