@@ -188,3 +188,5 @@ def test_mutated_files_load_cleanly_or_raise_probe_file_error(fake_lamps_module,
     assert len(messages) >= 15, messages
     printed = capfd.readouterr()
     assert printed.err == "" and printed.out == ""
+    with capfd.disabled():  # docs/reliability.md quotes it (pytest -s)
+        print(f"\nfuzz: {outcomes['refused']} refused ({len(messages)} distinct messages), {outcomes['loaded']} loaded")
