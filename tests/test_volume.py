@@ -613,6 +613,17 @@ def test_refined_volume_round_trips_bit_for_bit_as_version_2(rng, tmp_path, fake
             vol.lamp_visibility[n, 2 * i + a, 3 * j + b, l]
 
 
+def test_a_version_2_file_may_declare_refinement_1(fake_lamps_module):
+    """What the writer stores as version 1 reads the same from version 2's names (another writer's choice)."""
+    vol = version_1_reference()
+    data = vol.to_bytes()
+    channels = OpenEXR.File(io.BytesIO(data), separate_channels=True).channels()
+    renamed = {f"lamp.{n}.visibility.0.0.0": channels[f"lamp.{n}.visibility"].pixels for n in range(2)}
+    version_2 = rewrite(data, {"shProbesVersion": 2, "shProbesVisibilityRefinement": np.array([1, 1, 1], np.int32)},
+                        drop=["lamp.0.visibility", "lamp.1.visibility"], add=renamed)
+    assert ProbeVolume.from_bytes(version_2) == vol
+
+
 def test_a_volume_of_more_channels_than_openexr_opens_is_refused_when_writing(fake_lamps_module):
     """64 lamps at refinement 8 need 6 + 64 x 512 = 32774 channels."""
     def volume_of(lamps):
