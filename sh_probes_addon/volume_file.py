@@ -17,15 +17,12 @@ from . import sh, visibility_grid
 from .errors import ProbeFileError
 from .lamps import Lamp
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_FILE_BYTES", "to_bytes", "read_fields", "json_text", "lamp_dicts",
-           "written_version"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_CHANNELS", "MAX_FILE_BYTES", "to_bytes", "read_fields", "json_text",
+           "lamp_dicts", "channel_count"]
 
 
 FORMAT_NAME = "sh_probes.volume"
-FORMAT_VERSION = 2
-# Version 2 adds the refined visibility grid (shProbesVisibilityRefinement, a channel per block node); a volume
-# at refinement 1 is still written as version 1, byte for byte what versions before it wrote.
-REFINED_VERSION = 2
+FORMAT_VERSION = 2  # 2: the refined visibility grid (shProbesVisibilityRefinement, a channel per block node)
 
 # Caps on what a file may declare, checked against the header before anything large is allocated.
 MAX_LMAX = 32
@@ -90,14 +87,10 @@ def _channel_layout(lmax, has_gradients, lamp_count, version=1, refinement=(1, 1
     return layout
 
 
-def _channel_count(lmax, has_gradients, lamp_count, refinement):
-    """len(_channel_layout(...)), without building it."""
+def channel_count(lmax, has_gradients, lamp_count, refinement):
+    """Channels of the file of a volume of order ``lmax``, with gradients or not, ``lamp_count`` on-the-fly
+    lamps at visibility ``refinement`` (three ints): at most MAX_CHANNELS can be written."""
     return sh.coeff_count(lmax) * 3 * (4 if has_gradients else 1) + 3 + lamp_count * math.prod(refinement)
-
-
-def written_version(refinement):
-    """The format version a volume of visibility ``refinement`` is written in: 1 at (1, 1, 1), else 2."""
-    return 1 if tuple(refinement) == (1, 1, 1) else REFINED_VERSION
 
 
 _MAGIC = b"\x76\x2f\x31\x01"
@@ -160,9 +153,9 @@ def _parse_volume(data):
     declared = [channel for channel, _ in attributes["channels"][1]]
     described = f"lmax {lmax}, gradients {bool(has_gradients)}, {lamp_count} lamps" + (
         f", visibility refinement {refinement}" if version > 1 else "")
-    channel_count = _channel_count(lmax, has_gradients, lamp_count, refinement)
-    if channel_count > MAX_CHANNELS:
-        raise _Failure(f"{described} need {channel_count} channels, more than OpenEXR's {MAX_CHANNELS}")
+    needed = channel_count(lmax, has_gradients, lamp_count, refinement)
+    if needed > MAX_CHANNELS:
+        raise _Failure(f"{described} need {needed} channels, more than OpenEXR's {MAX_CHANNELS}")
     layout = _channel_layout(lmax, has_gradients, lamp_count, version, refinement)
     expected = sorted(channel for channel, _, _ in layout)
     if declared != expected:
@@ -425,7 +418,8 @@ def to_bytes(volume):
     """``volume`` (a ProbeVolume) as an OpenEXR file (docs/file-format.md), bytes: format version 1 at
     visibility refinement 1 (what earlier versions wrote), else version 2."""
     nx, ny, nz = volume.resolution
-    version = written_version(volume.visibility_refinement)
+    # The lowest version that holds the volume: at refinement 1, byte for byte what version-1 writers wrote.
+    version = 1 if volume.visibility_refinement == (1, 1, 1) else 2
     header = {
         "compression": OpenEXR.NO_COMPRESSION,
         "type": OpenEXR.scanlineimage,
@@ -443,12 +437,13 @@ def to_bytes(volume):
     }
     if version > 1:
         header["shProbesVisibilityRefinement"] = np.array(volume.visibility_refinement, dtype=np.int32)
+    needed = channel_count(volume.lmax, volume.gradients is not None, len(volume.lamps), volume.visibility_refinement)
+    if needed > MAX_CHANNELS:
+        raise ProbeFileError(f"the volume needs {needed} channels, more than the {MAX_CHANNELS} an OpenEXR "
+                             "file can hold: store fewer on-the-fly lamps or a lower visibility refinement")
     per_probe = _per_probe_fields(volume)
     layout = _channel_layout(volume.lmax, volume.gradients is not None, len(volume.lamps), version,
                              volume.visibility_refinement)
-    if len(layout) > MAX_CHANNELS:
-        raise ProbeFileError(f"the volume needs {len(layout)} channels, more than the {MAX_CHANNELS} an OpenEXR "
-                             "file can hold: store fewer on-the-fly lamps or a lower visibility refinement")
     channels = {
         name: np.ascontiguousarray(
             per_probe[field][(Ellipsis,) + index].astype(np.float32).transpose(2, 1, 0).reshape(nz * ny, nx)

@@ -603,6 +603,7 @@ def test_refined_volume_round_trips_bit_for_bit_as_version_2(rng, tmp_path, fake
     assert loaded.to_bytes() == vol.to_bytes()
     image = OpenEXR.File(io.BytesIO(vol.to_bytes()), separate_channels=True)
     assert image.header()["shProbesVersion"] == 2
+    assert len(image.channels()) == 9 * 3 * 4 + 3 + 2 * 6 == volume_file.channel_count(2, True, 2, (2, 3, 1))
     np.testing.assert_array_equal(image.header()["shProbesVisibilityRefinement"], [2, 3, 1])
     channels = image.channels()
     lamp_channels = {name for name in channels if name.startswith("lamp.")}
