@@ -9,12 +9,21 @@ rays, not renders; the SH stays on its grid.
 
 Node (k i + a, k j + b, k l + c) belongs to probe (i, j, l), entry (a ky + b) kz + c of its block, so
 parts, checkpoints and files carry the visibility probe by probe.
+
+A node inside geometry would read 0 and darken the lit surface next to it, so a node whose survey rays
+(``SURVEY_DIRECTIONS``) mostly hit back faces moves out past the nearest enclosing surface, by at most one
+node spacing (``node_relocations``), as probes are relocated (``validity.relocation_offsets``).
 """
+
+import math
 
 import numpy as np
 
+from .validity import relocation_offsets
+
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "block_offsets",
-           "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate"]
+           "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate", "SURVEY_DIRECTIONS",
+           "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
 
@@ -98,3 +107,32 @@ def interpolate(field, grid):
     for index, weight in lattice_corners(grid, field.shape[1:]):
         result += weight * flat[:, np.ravel_multi_index(index.T, field.shape[1:])]
     return result
+
+
+def _spherical_fibonacci(count):
+    """``count`` unit vectors spread evenly over the sphere (a spherical Fibonacci set), (count, 3)."""
+    index = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * index / count
+    phi = index * math.pi * (3.0 - math.sqrt(5.0))
+    radius = np.sqrt(1.0 - z * z)
+    return np.stack([radius * np.cos(phi), radius * np.sin(phi), z], axis=-1)
+
+
+SURVEY_DIRECTIONS = _spherical_fibonacci(16)  # rays per node that tell inside geometry from free space
+
+
+def node_spacing(world_from_grid, refinement):
+    """The smallest world distance between neighbouring nodes of the visibility grid."""
+    columns = np.linalg.norm(np.asarray(world_from_grid, dtype=np.float64)[:3, :3], axis=0)
+    return float(np.min(columns / np.asarray(checked_refinement(refinement))))
+
+
+def node_relocations(backfacing, distances, spacing, threshold):
+    """World moves (N, 3) of nodes from their survey along ``SURVEY_DIRECTIONS``: ``backfacing`` (N, S)
+    bool and first-hit ``distances`` (N, S) (inf for a miss). A node whose back-face fraction exceeds
+    ``threshold`` (the bake's validity threshold) is inside geometry and moves along its nearest back-face
+    hit just past that surface, when that is at most one node ``spacing`` away; every other node stays."""
+    backfacing = np.asarray(backfacing, dtype=bool)
+    inside = backfacing.mean(axis=1) > threshold
+    offsets = relocation_offsets(SURVEY_DIRECTIONS, backfacing, distances, spacing, max_fraction=1.0)
+    return np.where(inside[:, None], offsets, 0.0)

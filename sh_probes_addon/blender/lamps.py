@@ -294,10 +294,37 @@ class Occluders:
     def occluded(self, origins, directions, lengths):
         """(R,) bool: whether each segment origin + t direction, 0 < t < length (unit directions), hits geometry."""
         hit = np.zeros(len(origins), dtype=bool)
+        for tree, candidates, start, step, local_length in self._segments(origins, directions, lengths, hit):
+            for index, o, d, t in zip(candidates.tolist(), start.tolist(), step.tolist(), local_length.tolist()):
+                if t > 0.0 and tree.ray_cast(o, d, t)[0] is not None:
+                    hit[index] = True
+        return hit
+
+    def first_hits(self, origins, directions, lengths):
+        """Each segment's nearest hit, as in ``occluded``: (distances (R,) in metres, inf for a miss;
+        backfacing (R,) bool, the hit surface facing away from the ray's origin)."""
+        distances = np.full(len(origins), np.inf)
+        backfacing = np.zeros(len(origins), dtype=bool)
+        for tree, candidates, start, step, local_length in self._segments(origins, directions, lengths):
+            world_length = lengths[candidates]
+            for index, o, d, t, world in zip(candidates.tolist(), start.tolist(), step.tolist(),
+                                             local_length.tolist(), world_length.tolist()):
+                if t <= 0.0:
+                    continue
+                location, normal, _, distance = tree.ray_cast(o, d, t)
+                # The local-frame ratio converts to metres; n . d keeps its sign through the instance's matrix.
+                if location is not None and distance / t * world < distances[index]:
+                    distances[index] = distance / t * world
+                    backfacing[index] = normal.dot(d) > 0.0
+        return distances, backfacing
+
+    def _segments(self, origins, directions, lengths, done=None):
+        """Per instance whose world box a segment crosses: (tree, segment numbers, local start points,
+        local segment vectors, their local lengths); segments already ``done`` (bool (R,)) are skipped."""
         # Zero components become tiny ones, so the slab products stay finite (0 * inf would be NaN).
         inverse = 1.0 / np.where(np.abs(directions) < 1e-30, np.copysign(1e-30, directions), directions)
         for tree, local_from_world, box_min, box_max in self.instances:
-            pending = np.flatnonzero(~hit)
+            pending = np.arange(len(origins)) if done is None else np.flatnonzero(~done)
             if not len(pending):
                 break
             # Slab test of the segments against the instance's world box.
@@ -312,11 +339,7 @@ class Occluders:
             tips = origins[candidates] + lengths[candidates, None] * directions[candidates]
             end = tips @ local_from_world[:3, :3].T + local_from_world[:3, 3]
             step = end - start
-            local_length = np.linalg.norm(step, axis=-1)
-            for index, o, d, t in zip(candidates.tolist(), start.tolist(), step.tolist(), local_length.tolist()):
-                if t > 0.0 and tree.ray_cast(o, d, t)[0] is not None:
-                    hit[index] = True
-        return hit
+            yield tree, candidates, start, step, np.linalg.norm(step, axis=-1)
 
 
 def _local_triangles(obj, small):
