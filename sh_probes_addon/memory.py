@@ -6,7 +6,10 @@ world's importance map, which for a world that is not constant is the largest pa
 whole volume's arrays (held through the bake, copied a few times by dilation, the gradient limiter and
 the EXR write), and one render batch's working set (the Cycles buffers, Blender's render result, the
 EXR written and read back, the float64 tiles, projection and gradient temporaries: a fixed cost per
-capture pixel, ``capture.BYTES_PER_CAPTURE_PIXEL``, and the shadow rays of the lamps). Render batches
+capture pixel, ``capture.BYTES_PER_CAPTURE_PIXEL``, and the shadow rays of the lamps: every lamp's from
+each probe, and, with a visibility refinement (kx, ky, kz) above 1, each on-the-fly lamp's from the
+kx ky kz nodes of each probe's block, ``visibility_grid``; the volume stores that many visibilities per
+probe and on-the-fly lamp too). Render batches
 run one after another, so one batch counts. benchmarks/bake_memory.py measures the estimate against
 the measured peak; docs/reliability.md has the numbers.
 """
@@ -16,7 +19,7 @@ import sys
 
 from . import capture
 
-__all__ = ["MemoryEstimate", "estimate_bake_memory", "world_map_pixels", "resident_mb"]
+__all__ = ["MemoryEstimate", "estimate_bake_memory", "shadow_ray_points", "world_map_pixels", "resident_mb"]
 
 MB = 2**20
 # Measured by benchmarks/bake_memory.py (Blender 5.0, CPU): a 100-probe bake of sphere_light (constant
@@ -70,17 +73,21 @@ def world_map_pixels(sampling_method, resolution, varies):
 
 
 def estimate_bake_memory(resident_at_start_mb, triangles, world_pixels, probes, coefficient_count, has_gradients,
-                         lamp_count, on_the_fly_lamps, shadow_rays, probes_per_render, pixels_per_probe):
+                         lamp_count, on_the_fly_lamps, shadow_rays, probes_per_render, pixels_per_probe,
+                         visibility_nodes=1):
     """The MemoryEstimate of a bake of ``probes`` probes (``coefficient_count`` SH coefficients each,
     gradients when ``has_gradients``), ``probes_per_render`` per render batch of ``pixels_per_probe``
     capture pixels per copy, in a scene of ``triangles`` triangles, a world importance map of
     ``world_pixels`` (``world_map_pixels``) and ``lamp_count`` lamps (``on_the_fly_lamps`` of them
     stored with their visibility, ``shadow_rays`` each), in a process holding ``resident_at_start_mb``
-    when the bake starts."""
-    per_probe = 4 * (3 * coefficient_count * (4 if has_gradients else 1) + 3 + on_the_fly_lamps)
+    when the bake starts. ``visibility_nodes`` is kx ky kz of the visibility refinement: the on-the-fly
+    lamps' visibility nodes per probe, each stored and, above 1, cast on top of the probe's own rays."""
+    nodes = int(visibility_nodes)
+    per_probe = 4 * (3 * coefficient_count * (4 if has_gradients else 1) + 3 + on_the_fly_lamps * nodes)
     per_render = min(int(probes), int(probes_per_render))
+    ray_points = shadow_ray_points(lamp_count, on_the_fly_lamps, nodes)
     batch = per_render * (capture.COPIES * pixels_per_probe * capture.BYTES_PER_CAPTURE_PIXEL
-                          + lamp_count * shadow_rays * BYTES_PER_SHADOW_RAY) / MB
+                          + ray_points * shadow_rays * BYTES_PER_SHADOW_RAY) / MB
     components = {
         "process at start": float(resident_at_start_mb),
         "Cycles session and scene": CYCLES_SESSION_MB + (triangles * BYTES_PER_TRIANGLE
@@ -89,6 +96,13 @@ def estimate_bake_memory(resident_at_start_mb, triangles, world_pixels, probes, 
         "one render batch": batch,
     }
     return MemoryEstimate(components, batch, per_render)
+
+
+def shadow_ray_points(lamp_count, on_the_fly_lamps, visibility_nodes):
+    """(Lamp, point) pairs a probe casts shadow rays for: every lamp from the probe itself, plus each
+    on-the-fly lamp from its ``visibility_nodes`` block nodes when there are more than one (at one, the
+    probe's own rays are the node's)."""
+    return int(lamp_count) + (int(on_the_fly_lamps) * int(visibility_nodes) if visibility_nodes > 1 else 0)
 
 
 def resident_mb():

@@ -64,7 +64,9 @@ class BakeResult:
 
 class _Timer:
     def __init__(self):
-        self.seconds = {"sync": 0.0, "render": 0.0, "lamps": 0.0, "projection": 0.0, "validity": 0.0}
+        # "visibility": the on-the-fly lamps' shadow rays at the visibility grid's nodes (refinement above 1)
+        self.seconds = {"sync": 0.0, "render": 0.0, "lamps": 0.0, "visibility": 0.0, "projection": 0.0,
+                        "validity": 0.0}
 
     def add(self, key, since):
         now = time.perf_counter()
@@ -102,6 +104,7 @@ class Bake(AutoRounds):
         self.render_count = 0
         self.rendered_rays = 0
         self.non_finite_pixels = 0
+        self.shadow_rays_cast = {"probes": 0, "nodes": 0}  # from probes (and check probes), from visibility nodes
         self.warnings = []
         self._occluders = None
         self.emissive_meshes = []  # meshes standing as area lamps, hidden from the capture's camera rays
@@ -333,7 +336,8 @@ class Bake(AutoRounds):
             memory.resident_mb(), _triangle_count(self._depsgraph()), _world_map_pixels(self.scene),
             int(np.prod(settings.resolution)),
             sh.coeff_count(settings.lmax), self.gradients is not None, len(self.lamps), len(self.on_the_fly),
-            settings.shadow_rays, self.probes_per_render, self.layout.width * self.layout.height)
+            settings.shadow_rays, self.probes_per_render, self.layout.width * self.layout.height,
+            visibility_nodes=int(np.prod(settings.visibility_refinement)))
 
     # Checkpoint: every finished render batch's share of the bake's arrays and counters.
 
@@ -468,9 +472,16 @@ class Bake(AutoRounds):
         started = self.timer.add("projection", started)
 
         if self.lamps:
+            visibility = self.shadowed(flat, positions)
+            if not self.refined_visibility:  # the probes' own rays are the on-the-fly lamps' visibility grid
+                on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
+                self.lamp_visibility[:, flat, 0] = visibility[on_the_fly]
             coefficients, gradient = probe_batch.add_baked_lamps(
-                coefficients, gradient, self.lamps, self._lamp_visibility(flat, positions), positions, settings.lmax)
+                coefficients, gradient, self.lamps, visibility, positions, settings.lmax)
         started = self.timer.add("lamps", started)
+        if self.refined_visibility:
+            self.lamp_visibility[:, flat] = self.node_visibility(flat, settings.visibility_refinement)
+            started = self.timer.add("visibility", started)
 
         coefficients, gradient = probe_batch.apply_window(coefficients, gradient, settings)
         self.coefficients[flat] = coefficients
@@ -483,18 +494,10 @@ class Bake(AutoRounds):
         self.relocated += int(np.count_nonzero(relocated))
         self.timer.add("projection", started)
 
-    def _lamp_visibility(self, flat, positions):
-        """Every lamp's visibility (len(lamps), n) at the probes ``flat`` at ``positions``, shadowed by the
-        scene; the on-the-fly lamps' visibility grid is kept for the volume: these rows themselves at
-        refinement 1, else the nodes of the probes' blocks (``node_visibility``)."""
-        visibility = self.shadowed(flat, positions)
-        refinement = self.settings.visibility_refinement
-        if refinement == (1, 1, 1):
-            on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
-            self.lamp_visibility[:, flat, 0] = visibility[on_the_fly]
-        else:
-            self.lamp_visibility[:, flat] = self.node_visibility(flat, refinement)
-        return visibility
+    @property
+    def refined_visibility(self):
+        """Whether on-the-fly lamps have their visibility cast at nodes of their own (refinement above 1)."""
+        return bool(self.on_the_fly) and self.settings.visibility_refinement != (1, 1, 1)
 
     def node_visibility(self, flat, refinement):
         """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
@@ -508,25 +511,28 @@ class Bake(AutoRounds):
         # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
         node_ids = 2 * int(np.prod(self.settings.resolution)) + (
             np.asarray(flat)[:, None] * len(offsets) + np.arange(len(offsets))).reshape(-1)
-        depsgraph = self._depsgraph()
-        if self._occluders is None:
-            self._occluders = blender_lamps.Occluders(self.scene, depsgraph)
-        visibility = blender_lamps.lamp_visibility(
-            self.scene, depsgraph, self.on_the_fly, positions, self.settings.shadow_rays, self.settings.seed,
-            probe_ids=node_ids, occluders=self._occluders)
-        return np.asarray(visibility, dtype=np.float64).reshape(len(self.on_the_fly), len(flat), len(offsets))
+        visibility = self._cast(self.on_the_fly, positions, node_ids, "nodes")
+        return visibility.reshape(len(self.on_the_fly), len(flat), len(offsets))
 
     def shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
         ``probe_ids`` (n,)."""
         if not self.lamps:
             return np.ones((0, len(positions)))
+        return self._cast(self.lamps, positions, probe_ids, "probes")
+
+    def _cast(self, lamps, positions, ids, counter):
+        """``lamps``' visibility (len(lamps), n) float64 at ``positions`` from shadow rays hashed by ``ids``,
+        the rays counted in ``shadow_rays_cast[counter]``."""
         depsgraph = self._depsgraph()
         if self._occluders is None:  # built once, shared by every batch's shadow rays
             self._occluders = blender_lamps.Occluders(self.scene, depsgraph)
+        if self._occluders.instances:  # nothing to hit: no ray is cast
+            rays = sum(blender_lamps.rays_per_point(lamp, self.settings.shadow_rays) for lamp in lamps)
+            self.shadow_rays_cast[counter] += rays * len(positions)
         return np.asarray(blender_lamps.lamp_visibility(
-            self.scene, depsgraph, self.lamps, positions, self.settings.shadow_rays, self.settings.seed,
-            probe_ids=probe_ids, occluders=self._occluders), dtype=np.float64)
+            self.scene, depsgraph, lamps, positions, self.settings.shadow_rays, self.settings.seed,
+            probe_ids=ids, occluders=self._occluders), dtype=np.float64)
 
 
 def bake_volume(scene, volume_object, settings=None, progress=None, capture_path=None, **options):

@@ -7,7 +7,7 @@ import time
 import bpy
 import numpy as np
 
-from .. import capture, validity
+from .. import capture, validity, visibility_grid
 from . import osl_camera
 
 __all__ = ["bake_report"]
@@ -57,6 +57,7 @@ def bake_report(bake, volume):
         "renders": bake.render_count,
         "rendered_rays": bake.rendered_rays,
         "lamps": _lamp_modes(bake),
+        "visibility": _visibility(bake, seconds["visibility"]),
         "non_finite_pixels": bake.non_finite_pixels,
         "auto": bake.auto.report if bake.auto is not None else None,
         "warnings": list(bake.warnings),
@@ -71,6 +72,15 @@ def _lamp_modes(bake):
     """Each lamp's name, kind and storage: as collected, or as Auto chose it (its report's ``lamps``)."""
     chosen = {entry["name"]: entry["mode"] for entry in (bake.auto.report.get("lamps") or [])} if bake.auto else {}
     return [{"name": lamp.name, "kind": lamp.kind, "mode": chosen.get(lamp.name, lamp.mode)} for lamp in bake.lamps]
+
+
+def _visibility(bake, node_seconds):
+    """The on-the-fly lamps' visibility grid: its refinement, nodes per lamp, and the shadow rays this run
+    cast from probes (check probes included) and from the grid's own nodes, with the nodes' seconds."""
+    refinement = bake.settings.visibility_refinement
+    return {"refinement": list(refinement), "on_the_fly_lamps": len(bake.on_the_fly),
+            "nodes": int(np.prod(visibility_grid.fine_resolution(bake.settings.resolution, refinement))),
+            "shadow_rays": dict(bake.shadow_rays_cast), "node_seconds": round(node_seconds, 6)}
 
 
 def _peak_rss_mb():

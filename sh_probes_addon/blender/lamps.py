@@ -30,7 +30,7 @@ from ..lamps import Lamp, resolve_mode
 from .compat import rendered_node_tree
 from .scene_state import SceneChanges, ViewLayerHide
 
-__all__ = ["collect_lamps", "lamp_visibility", "Occluders", "render_evaluation", "render_collections",
+__all__ = ["collect_lamps", "lamp_visibility", "rays_per_point", "Occluders", "render_evaluation", "render_collections",
            "instance_renders", "GEOMETRY_TYPES"]
 
 GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
@@ -413,6 +413,12 @@ def _is_hard(lamp):
     return (lamp.kind == "SUN" and lamp.angle == 0.0) or (lamp.kind in ("POINT", "SPOT") and lamp.radius == 0.0)
 
 
+def rays_per_point(lamp, rays):
+    """Shadow rays ``lamp_visibility`` casts from each point to ``lamp`` when asked for ``rays``: none for
+    a lamp that casts no shadow, one to a hard source, ``rays`` across a soft one."""
+    return 0 if not lamp.cast_shadow else 1 if _is_hard(lamp) else int(rays)
+
+
 def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None, occluders=None):
     """Fraction of unoccluded shadow rays from each point to each lamp: (n_lamps, P) float32.
 
@@ -437,12 +443,12 @@ def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None,
         return visibility
     reach = occluders.reach(points)
     for number, lamp in enumerate(lamps):
-        if not lamp.cast_shadow:
+        count = rays_per_point(lamp, rays)
+        if count == 0:
             continue
         if _is_hard(lamp):
-            count, samples = 1, np.zeros((len(points), 1, 2))  # the centre (radius 0) or the sun's direction
+            samples = np.zeros((len(points), 1, 2))  # the centre (radius 0) or the sun's direction
         else:
-            count = rays
             samples = (_pattern(count)[None] + _shifts(seed, lamp.name, probe_ids)[:, None]) % 1.0
         directions, lengths = _lamp_rays(lamp, points, samples, reach)
         offset = _RAY_OFFSET + _RAY_OFFSET_RELATIVE * np.max(np.abs(points), axis=-1)

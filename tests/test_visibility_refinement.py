@@ -1,0 +1,95 @@
+"""The bake's visibility grid (BakeSettings.visibility_refinement) against a sun's shadow edge in closed form.
+
+A sun of angular diameter 2 degrees shines straight down past the edge x = 0 of a black roof 2 m above a
+row of three probes (x = -1, 0, 1; the middle one in the penumbra, 3.5 cm either side of the edge). Off
+the penumbra the sun's irradiance on an upward surface is its strength where x > 0 and 0 where x < 0,
+and the world and the roof are black, so that is the whole irradiance. Interpolated between the probes
+the edge is spread over 2 m; on a grid of 4 nodes per probe cell along x, over one fine cell.
+"""
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.render
+
+STRENGTH = 2.0
+ANGLE_DEGREES = 2.0
+SHADOW_RAYS = 16
+# Points on the probes' plane at least one fine cell (0.25 m) from the edge, off the penumbra.
+QUERY_X = np.array([-1.4, -1.0, -0.75, -0.5, -0.3, 0.3, 0.5, 0.75, 1.0, 1.4])
+
+
+def _edge_scene(blender):
+    import scenes
+
+    scene = blender.context.scene
+    scenes.world(scene)
+    scenes.quad(scene, "roof", (-5.0, 0.0, 3.0), (0.0, 0.0, -1.0), 10.0, scenes.material("black", (0.0,) * 3))
+    light = blender.data.lights.new("sun", 'SUN')  # shines along its -Z: straight down
+    light.energy = STRENGTH
+    light.angle = np.radians(ANGLE_DEGREES)
+    scene.collection.objects.link(blender.data.objects.new("sun", light))
+    return scene, scenes.volume(scene, (0.0, 0.0, 1.0), (1.5, 0.1, 0.1))
+
+
+def _bake(scene, volume, refinement):
+    from sh_probes_addon.blender import scene_state
+    from sh_probes_addon.blender.bake import bake_volume
+    from sh_probes_addon.settings import BakeSettings
+
+    before = scene_state.snapshot(scene)
+    result = bake_volume(scene, volume, BakeSettings(
+        resolution=(3, 1, 1), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
+        lamp_mode="ON_THE_FLY", emissive_lamps=False, shadow_rays=SHADOW_RAYS, visibility_refinement=refinement))
+    assert scene_state.snapshot(scene) == before
+    return result
+
+
+def _query():
+    points = np.stack([QUERY_X, np.zeros_like(QUERY_X), np.ones_like(QUERY_X)], axis=-1)
+    return points, np.broadcast_to([0.0, 0.0, 1.0], points.shape)
+
+
+def _truth(points):
+    """The sun's irradiance (N, 3) on upward surfaces off the penumbra: its strength where lit, 0 in the
+    roof's shadow (the world and the roof are black)."""
+    return np.where(points[:, :1] > 0.0, STRENGTH, 0.0) * np.ones(3)
+
+
+def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender):
+    from sh_probes_addon.blender.lamps import lamp_visibility
+
+    scene, volume = _edge_scene(blender)
+    points, normals = _query()
+    coarse = _bake(scene, volume, 1)
+    fine = _bake(scene, volume, (4, 1, 1))
+
+    # Refinement 1 is the probes' own shadow rays, bit for bit (the volume's visibility grid is the probes').
+    probes = coarse.volume.probe_positions().reshape(-1, 3)
+    depsgraph = blender.context.evaluated_depsgraph_get()
+    own = lamp_visibility(scene, depsgraph, coarse.volume.lamps, probes, SHADOW_RAYS, 0, probe_ids=np.arange(3))
+    assert np.array_equal(coarse.volume.lamp_visibility.reshape(1, 3), own)
+    assert own[0, 0] == 0.0 and 0.2 < own[0, 1] < 0.8 and own[0, 2] == 1.0  # the middle probe is in the penumbra
+
+    truth = _truth(points)
+    coarse_error = np.abs(coarse.volume.irradiance(points, normals) - truth)
+    fine_error = np.abs(fine.volume.irradiance(points, normals) - truth)
+    assert np.max(coarse_error) > 0.2 * STRENGTH  # visibility interpolated across the probes' 1 m cells
+    np.testing.assert_allclose(fine_error, 0.0, atol=1e-6 * STRENGTH)
+
+    # The on-the-fly part is the lamp's closed form times the interpolated visibility, nothing else.
+    for result in (coarse, fine):
+        lamp_part = result.volume.irradiance(points, normals) - result.volume.irradiance(
+            points, normals, include_lamps=False)
+        expected = result.volume.visibility_at(points)[0][:, None] * result.volume.lamps[0].direct_irradiance(
+            points, normals)
+        np.testing.assert_allclose(lamp_part, expected, rtol=1e-12, atol=1e-12)
+
+    # The report counts what was cast: a hard-edged 16-ray sun from 3 probes, and from 3 x 4 nodes.
+    assert coarse.report["visibility"] == {"refinement": [1, 1, 1], "on_the_fly_lamps": 1, "nodes": 3,
+                                           "shadow_rays": {"probes": 3 * SHADOW_RAYS, "nodes": 0},
+                                           "node_seconds": 0.0}
+    refined = fine.report["visibility"]
+    assert refined["refinement"] == [4, 1, 1] and refined["nodes"] == 12
+    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 12 * SHADOW_RAYS}
+    assert 0.0 < refined["node_seconds"] == fine.report["timings"]["visibility"] < fine.report["timings"]["total"]
