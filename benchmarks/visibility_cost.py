@@ -5,7 +5,12 @@ For refinement k = 1, 2, 4 (k along every axis, k^3 nodes per probe and on-the-f
 repeated, the refinements interleaved so that a shared machine's load drifts over all of them alike. The
 table gives each refinement's median and max bake time over the repeats, its ratio to refinement 1, the
 shadow rays cast (from the probes and from the grid's nodes: the report's ``visibility``), the nodes'
-seconds (the report's ``timings['visibility']``) and their share of the bake, and the nodes' cost per ray.
+seconds (the report's ``timings['visibility']``) and their share of the bake, the nodes' cost per ray, and
+the bakes' CPU time (all threads: the steadier figure on a shared machine) with its ratio. What it buys: at
+the accuracy benchmarks' 40 free points with random normals (bake_accuracy.query_points), the on-the-fly
+lamps' direct light with the volume's interpolated visibility against the same light with visibility cast
+at the point itself (EXACT_VISIBILITY_RAYS rays), relative to the latter (floored at 5 % of its median):
+the visibility grid's own error, nothing of the capture's.
 One warm-up bake loads Cycles' kernels first.
 
 Run: nice .venv/bin/python benchmarks/visibility_cost.py [--repeats N] [--refinements 1 2 4]
@@ -21,9 +26,28 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (puts the repository on sys.path)
 
 import bpy  # noqa: E402
+import numpy as np  # noqa: E402
 
+from benchmarks.bake_accuracy import query_points  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
+from sh_probes_addon.blender.lamps import lamp_visibility  # noqa: E402
+
+EXACT_VISIBILITY_RAYS = 256
+
+
+def lamp_light_errors(scene, volume, points, normals):
+    """Relative error (N,) of the on-the-fly lamps' light at ``points`` with ``volume``'s interpolated
+    visibility against visibility cast at the points, and the fraction of points darkened by more than 5 %."""
+    exact = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
+                            EXACT_VISIBILITY_RAYS, seed=1)
+    interpolated = volume.visibility_at(points)
+    lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])  # (L, N, 3)
+    truth = np.einsum("ln,lnc->nc", exact, lit)
+    estimate = np.einsum("ln,lnc->nc", interpolated, lit)
+    scale = np.maximum(np.linalg.norm(truth, axis=1), 0.05 * np.median(np.linalg.norm(truth, axis=1)))
+    signed = (np.linalg.norm(estimate, axis=1) - np.linalg.norm(truth, axis=1)) / scale
+    return np.linalg.norm(estimate - truth, axis=1) / scale, float(np.mean(signed < -0.05))
 
 
 def main(argv=None):
@@ -37,11 +61,15 @@ def main(argv=None):
     settings = room.settings
     bake_volume(scene, room.volume, dataclasses.replace(settings, samples=2, capture_resolution=4))  # warm-up
 
-    reports = {k: [] for k in args.refinements}
+    points, normals = query_points(scene, room.volume, np.random.default_rng(7))
+    reports, errors = {k: [] for k in args.refinements}, {}
+    timings = {k: common.Timing() for k in args.refinements}  # the bakes' CPU time, the steadier figure
     for _ in range(args.repeats):
         for k in args.refinements:
             refined = dataclasses.replace(settings, visibility_refinement=k)
-            reports[k].append(bake_volume(scene, room.volume, refined).report)
+            result = timings[k].run(bake_volume, scene, room.volume, refined)
+            reports[k].append(result.report)
+            errors[k] = lamp_light_errors(scene, result.volume, points, normals)
 
     first = reports[args.refinements[0]][0]
     lamps = ", ".join(f"{lamp['name']} {lamp['kind']} {lamp['mode']}" for lamp in first["lamps"])
@@ -62,12 +90,20 @@ def main(argv=None):
         rows.append((f"{k} ({k ** 3} nodes per probe)", runs[0]["visibility"]["nodes"],
                      f"{statistics.median(totals):.2f} / {max(totals):.2f}", f"{statistics.median(totals) / base:.3f}",
                      f"{probe_rays:,}", f"{node_rays:,}", f"{statistics.median(nodes):.3f} / {max(nodes):.3f}",
+                     f"{timings[k].cpu:.2f}", f"{timings[k].cpu / timings[args.refinements[0]].cpu:.3f}",
                      f"{100 * share:.1f} %", per_ray,
                      f"{statistics.median(report['timings']['lamps'] for report in runs):.3f}"))
     print(common.markdown_table(
         ("refinement", "nodes per lamp", "bake s (median / max)", "bake / refinement 1", "probe shadow rays",
-         "node shadow rays", "node visibility s (median / max)", "node share of bake", "per node ray",
+         "node shadow rays", "node visibility s (median / max)", "bake CPU s", "CPU / refinement 1",
+         "node share of bake", "per node ray",
          "lamps s (probe rays, baked SH)"), rows))
+    print(f"\nThe on-the-fly lamps' direct light at {len(points)} free points, interpolated visibility against "
+          f"{EXACT_VISIBILITY_RAYS} rays cast at the point (the last repeat's volume):\n")
+    print(common.markdown_table(
+        ("refinement", "relative error median / p90 / max", "points darkened by more than 5 %"),
+        [(k, " / ".join(f"{100 * value:.2f} %" for value in np.percentile(error, [50, 90, 100])),
+          f"{100 * darkened:.0f} %") for k, (error, darkened) in errors.items()]))
 
 
 if __name__ == "__main__":

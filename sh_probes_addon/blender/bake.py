@@ -46,6 +46,9 @@ from .world import distant_world
 __all__ = ["Bake", "BakeResult", "bake_volume", "volume_transform"]
 
 LAMP_RANKING_PROBES = 64  # probes, evenly spread, at which AUTO ranks the lamps it keeps on the fly
+# A batch's visibility-node shadow rays get a progress line of their own from this many on (about a
+# second at the 3-10 us a ray benchmarks/visibility_cost.py measures).
+NODE_RAYS_WORTH_A_LINE = 200_000
 
 
 class BakeResult:
@@ -480,6 +483,11 @@ class Bake(AutoRounds):
                 coefficients, gradient, self.lamps, visibility, positions, settings.lmax)
         started = self.timer.add("lamps", started)
         if self.refined_visibility:
+            nodes = len(flat) * int(np.prod(settings.visibility_refinement))
+            rays = nodes * blender_lamps.rays_per_point(self.on_the_fly, settings.shadow_rays)
+            if rays >= NODE_RAYS_WORTH_A_LINE:
+                self.report_progress(f"batch {self.done + 1}/{len(self.todo)}: casting {rays:,} shadow rays at "
+                                     f"{nodes:,} visibility nodes")
             self.lamp_visibility[:, flat] = self.node_visibility(flat, settings.visibility_refinement)
             started = self.timer.add("visibility", started)
 
@@ -528,8 +536,8 @@ class Bake(AutoRounds):
         if self._occluders is None:  # built once, shared by every batch's shadow rays
             self._occluders = blender_lamps.Occluders(self.scene, depsgraph)
         if self._occluders.instances:  # nothing to hit: no ray is cast
-            rays = sum(blender_lamps.rays_per_point(lamp, self.settings.shadow_rays) for lamp in lamps)
-            self.shadow_rays_cast[counter] += rays * len(positions)
+            self.shadow_rays_cast[counter] += blender_lamps.rays_per_point(lamps, self.settings.shadow_rays) * len(
+                positions)
         return np.asarray(blender_lamps.lamp_visibility(
             self.scene, depsgraph, lamps, positions, self.settings.shadow_rays, self.settings.seed,
             probe_ids=ids, occluders=self._occluders), dtype=np.float64)

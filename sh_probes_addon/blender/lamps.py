@@ -30,8 +30,8 @@ from ..lamps import Lamp, resolve_mode
 from .compat import rendered_node_tree
 from .scene_state import SceneChanges, ViewLayerHide
 
-__all__ = ["collect_lamps", "lamp_visibility", "rays_per_point", "Occluders", "render_evaluation", "render_collections",
-           "instance_renders", "GEOMETRY_TYPES"]
+__all__ = ["collect_lamps", "lamp_visibility", "rays_per_point", "Occluders", "render_evaluation",
+           "render_collections", "instance_renders", "GEOMETRY_TYPES"]
 
 GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
 # Triangles merged into one world-space BVH (its Python build lists cost ~250 bytes per triangle, briefly).
@@ -413,9 +413,13 @@ def _is_hard(lamp):
     return (lamp.kind == "SUN" and lamp.angle == 0.0) or (lamp.kind in ("POINT", "SPOT") and lamp.radius == 0.0)
 
 
-def rays_per_point(lamp, rays):
-    """Shadow rays ``lamp_visibility`` casts from each point to ``lamp`` when asked for ``rays``: none for
-    a lamp that casts no shadow, one to a hard source, ``rays`` across a soft one."""
+def rays_per_point(lamps, rays):
+    """Shadow rays ``lamp_visibility`` casts from each point to ``lamps`` when asked for ``rays``: none to a
+    lamp that casts no shadow, one to a hard source, ``rays`` across a soft one."""
+    return sum(_lamp_rays_per_point(lamp, rays) for lamp in lamps)
+
+
+def _lamp_rays_per_point(lamp, rays):
     return 0 if not lamp.cast_shadow else 1 if _is_hard(lamp) else int(rays)
 
 
@@ -443,7 +447,7 @@ def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None,
         return visibility
     reach = occluders.reach(points)
     for number, lamp in enumerate(lamps):
-        count = rays_per_point(lamp, rays)
+        count = _lamp_rays_per_point(lamp, rays)
         if count == 0:
             continue
         if _is_hard(lamp):

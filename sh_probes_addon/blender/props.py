@@ -149,7 +149,8 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         name="Visibility Refinement",
         description=(
             "Shadow-visibility nodes of the on-the-fly lamps per probe cell and axis: sharper shadow edges "
-            "between probes for shadow rays only (k^3 times the rays at refinement k), no extra renders"
+            "between probes for shadow rays only (each such lamp casts kx ky kz times its rays, and the volume "
+            "stores as many visibilities), no extra renders"
         ),
         size=3, min=1, max=8, default=_DEFAULTS.visibility_refinement,
     )

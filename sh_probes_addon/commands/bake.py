@@ -97,7 +97,8 @@ def add_arguments(parser):
     light.add_argument("--shadow-rays", type=int, metavar="N", help="shadow rays per probe and soft lamp")
     light.add_argument("--visibility-refinement", type=int, nargs="+", metavar="K",
                        help="on-the-fly lamps' shadow-visibility nodes per probe cell: one K for every axis, or "
-                            "KX KY KZ (costs K^3 times the shadow rays, no renders)")
+                            "KX KY KZ; each such lamp casts its shadow rays from KX KY KZ nodes per probe "
+                            "and the volume stores as many visibilities (no extra renders; docs/lamps.md)")
     light.add_argument("--emissive-meshes", choices=sorted(EMISSIVE_MESH_CHOICES),
                        help="flat emissive rectangles and discs: area lamps evaluated like lamps (default), or "
                             "captured in the SH like any other surface")
