@@ -6,7 +6,8 @@ repeated, the refinements interleaved so that a shared machine's load drifts ove
 table gives each refinement's median and max bake time over the repeats, its ratio to refinement 1, the
 shadow rays cast (from the probes and from the grid's nodes: the report's ``visibility``), the nodes'
 seconds (the report's ``timings['visibility']``) and their share of the bake, the nodes' cost per ray, and
-the bakes' CPU time (all threads: the steadier figure on a shared machine) with its ratio. What it buys: at
+the bakes' CPU time (all threads: the steadier figure on a shared machine) with its ratio, and the node rays
+timed alone (``node_casts``: CPU seconds, over the refinement-1 bake's CPU seconds, and per ray). What it buys: at
 the accuracy benchmarks' 40 free points with random normals (bake_accuracy.query_points), the on-the-fly
 lamps' direct light with the volume's interpolated visibility against the same light with visibility cast
 at the point itself (EXACT_VISIBILITY_RAYS rays), relative to the latter (floored at 5 % of its median):
@@ -30,10 +31,23 @@ import numpy as np  # noqa: E402
 
 from benchmarks.bake_accuracy import query_points  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
-from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
+from sh_probes_addon.blender.bake import Bake, bake_volume  # noqa: E402
 from sh_probes_addon.blender.lamps import lamp_visibility  # noqa: E402
 
 EXACT_VISIBILITY_RAYS = 256
+
+
+def node_casts(scene, volume, settings, refinement, repeats):
+    """Timing of the on-the-fly lamps' shadow rays at every node of ``refinement``'s grid alone (a started
+    Bake's ``node_visibility`` over all probes, no render): Python ray casts on one thread, so its CPU
+    time is the cast's own, steadier than the bake's wall time on a shared machine."""
+    bake = Bake(scene, volume, dataclasses.replace(settings, visibility_refinement=refinement))
+    bake.start()
+    every = np.arange(int(np.prod(settings.resolution)))
+    timing = common.Timing()
+    for _ in range(repeats):
+        timing.run(bake.node_visibility, every, bake.settings.visibility_refinement)
+    return timing
 
 
 def lamp_light_errors(scene, volume, points, normals):
@@ -71,6 +85,8 @@ def main(argv=None):
             reports[k].append(result.report)
             errors[k] = lamp_light_errors(scene, result.volume, points, normals)
 
+    casts = {k: node_casts(scene, room.volume, settings, k, args.repeats) for k in args.refinements if k > 1}
+
     first = reports[args.refinements[0]][0]
     lamps = ", ".join(f"{lamp['name']} {lamp['kind']} {lamp['mode']}" for lamp in first["lamps"])
     resolution = "x".join(map(str, settings.resolution))
@@ -86,17 +102,21 @@ def main(argv=None):
         probe_rays = runs[0]["visibility"]["shadow_rays"]["probes"]
         node_rays = runs[0]["visibility"]["shadow_rays"]["nodes"]
         share = statistics.median(node / total for node, total in zip(nodes, totals))
-        per_ray = f"{1e6 * statistics.median(nodes) / node_rays:.2f} us" if node_rays else "-"
+        cast = casts.get(k)
+        per_ray = f"{1e6 * cast.cpu / node_rays:.2f} us" if cast else "-"
+        alone = (f"{cast.cpu:.3f} / {max(cast.cpus):.3f}", f"{100 * cast.cpu / timings[args.refinements[0]].cpu:.1f} %"
+                 ) if cast else ("-", "-")
         rows.append((f"{k} ({k ** 3} nodes per probe)", runs[0]["visibility"]["nodes"],
                      f"{statistics.median(totals):.2f} / {max(totals):.2f}", f"{statistics.median(totals) / base:.3f}",
                      f"{probe_rays:,}", f"{node_rays:,}", f"{statistics.median(nodes):.3f} / {max(nodes):.3f}",
                      f"{timings[k].cpu:.2f}", f"{timings[k].cpu / timings[args.refinements[0]].cpu:.3f}",
-                     f"{100 * share:.1f} %", per_ray,
+                     f"{100 * share:.1f} %", *alone, per_ray,
                      f"{statistics.median(report['timings']['lamps'] for report in runs):.3f}"))
     print(common.markdown_table(
         ("refinement", "nodes per lamp", "bake s (median / max)", "bake / refinement 1", "probe shadow rays",
          "node shadow rays", "node visibility s (median / max)", "bake CPU s", "CPU / refinement 1",
-         "node share of bake", "per node ray",
+         "node share of bake (wall)", "node rays alone, CPU s (median / max)",
+         "node rays alone / refinement-1 bake (CPU)", "per node ray (CPU)",
          "lamps s (probe rays, baked SH)"), rows))
     print(f"\nThe on-the-fly lamps' direct light at {len(points)} free points, interpolated visibility against "
           f"{EXACT_VISIBILITY_RAYS} rays cast at the point (the last repeat's volume):\n")

@@ -4,7 +4,8 @@ A sun of angular diameter 2 degrees shines straight down past the edge x = 0 of 
 row of three probes (x = -1, 0, 1; the middle one in the penumbra, 3.5 cm either side of the edge). Off
 the penumbra the sun's irradiance on an upward surface is its strength where x > 0 and 0 where x < 0,
 and the world and the roof are black, so that is the whole irradiance. Interpolated between the probes
-the edge is spread over 2 m; on a grid of 4 nodes per probe cell along x, over one fine cell.
+the edge is spread over 2 m; on a grid of 4 nodes per probe cell along x, over one fine cell (the y and z
+refinements, 2 and 3, leave it as it is but lay the nodes out in three dimensions).
 """
 
 import numpy as np
@@ -32,15 +33,16 @@ def _edge_scene(blender):
     return scene, scenes.volume(scene, (0.0, 0.0, 1.0), (1.5, 0.1, 0.1))
 
 
-def _bake(scene, volume, refinement):
+def _bake(scene, volume, refinement, messages):
     from sh_probes_addon.blender import scene_state
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.settings import BakeSettings
 
     before = scene_state.snapshot(scene)
-    result = bake_volume(scene, volume, BakeSettings(
+    settings = BakeSettings(
         resolution=(3, 1, 1), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
-        lamp_mode="ON_THE_FLY", emissive_lamps=False, shadow_rays=SHADOW_RAYS, visibility_refinement=refinement))
+        lamp_mode="ON_THE_FLY", emissive_lamps=False, shadow_rays=SHADOW_RAYS, visibility_refinement=refinement)
+    result = bake_volume(scene, volume, settings, progress=lambda fraction, message: messages.append(message))
     assert scene_state.snapshot(scene) == before
     return result
 
@@ -56,13 +58,18 @@ def _truth(points):
     return np.where(points[:, :1] > 0.0, STRENGTH, 0.0) * np.ones(3)
 
 
-def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender):
+def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender, monkeypatch):
+    from sh_probes_addon.blender import bake
     from sh_probes_addon.blender.lamps import lamp_visibility
 
     scene, volume = _edge_scene(blender)
     points, normals = _query()
-    coarse = _bake(scene, volume, 1)
-    fine = _bake(scene, volume, (4, 1, 1))
+    monkeypatch.setattr(bake, "NODE_RAYS_WORTH_A_LINE", 72 * SHADOW_RAYS)  # this tiny bake's node rays get a line
+    coarse_messages, fine_messages = [], []
+    coarse = _bake(scene, volume, 1, coarse_messages)
+    fine = _bake(scene, volume, (4, 2, 3), fine_messages)  # 4 nodes along x per probe cell, 2 along y, 3 along z
+    assert "batch 1/1: casting 1,152 shadow rays at 72 visibility nodes" in fine_messages
+    assert not any("visibility nodes" in message for message in coarse_messages)
 
     # Refinement 1 is the probes' own shadow rays, bit for bit (the volume's visibility grid is the probes').
     probes = coarse.volume.probe_positions().reshape(-1, 3)
@@ -76,6 +83,10 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender):
     fine_error = np.abs(fine.volume.irradiance(points, normals) - truth)
     assert np.max(coarse_error) > 0.2 * STRENGTH  # visibility interpolated across the probes' 1 m cells
     np.testing.assert_allclose(fine_error, 0.0, atol=1e-6 * STRENGTH)
+    # Every node, where the volume says it is, holds its own side of the edge (all off the penumbra).
+    nodes = fine.volume.visibility_positions()
+    assert nodes.shape == (12, 2, 3, 3) and np.min(np.abs(nodes[..., 0])) == pytest.approx(0.125)
+    np.testing.assert_array_equal(fine.volume.lamp_visibility[0], nodes[..., 0] > 0.0)
 
     # The on-the-fly part is the lamp's closed form times the interpolated visibility, nothing else.
     for result in (coarse, fine):
@@ -85,11 +96,11 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender):
             points, normals)
         np.testing.assert_allclose(lamp_part, expected, rtol=1e-12, atol=1e-12)
 
-    # The report counts what was cast: a hard-edged 16-ray sun from 3 probes, and from 3 x 4 nodes.
+    # The report counts what was cast: the 16-ray sun from 3 probes, and from 3 x 24 nodes.
     assert coarse.report["visibility"] == {"refinement": [1, 1, 1], "on_the_fly_lamps": 1, "nodes": 3,
                                            "shadow_rays": {"probes": 3 * SHADOW_RAYS, "nodes": 0},
                                            "node_seconds": 0.0}
     refined = fine.report["visibility"]
-    assert refined["refinement"] == [4, 1, 1] and refined["nodes"] == 12
-    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 12 * SHADOW_RAYS}
+    assert refined["refinement"] == [4, 2, 3] and refined["nodes"] == 72
+    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 72 * SHADOW_RAYS}
     assert 0.0 < refined["node_seconds"] == fine.report["timings"]["visibility"] < fine.report["timings"]["total"]
