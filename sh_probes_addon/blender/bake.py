@@ -15,6 +15,9 @@ captures, check probes, finer grids.
 Given a checkpoint folder, every finished batch's share of the arrays goes to disk (``checkpoint``)
 before its progress line, and ``resume`` takes matching batches back instead of rendering them; the
 peak memory is estimated (``memory``) before the first render. docs/reliability.md has both.
+
+Long module: one bake's state lives through all its phases (layout, batches, checkpoint, shadow rays,
+assembly) in ``Bake``; Auto's rounds and the report are already apart (``bake_auto``, ``bake_report``).
 """
 
 import contextlib
