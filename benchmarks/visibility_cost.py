@@ -11,7 +11,10 @@ timed alone (``node_casts``: CPU seconds, over the refinement-1 bake's CPU secon
 the accuracy benchmarks' 40 free points with random normals (bake_accuracy.query_points), the on-the-fly
 lamps' direct light with the volume's interpolated visibility against the same light with visibility cast
 at the point itself (EXACT_VISIBILITY_RAYS rays), relative to the latter (floored at 5 % of its median):
-the visibility grid's own error, nothing of the capture's.
+the visibility grid's own error, nothing of the capture's. And its limit: nodes inside a solid read 0 (they
+are not moved out as probes are), so on the top of the room's shelf (a 5 x 5 grid of points 1 mm above it,
+normals up, lit by the point lamp) the lamps' light with interpolated visibility over the light with
+visibility cast at the point.
 One warm-up bake loads Cycles' kernels first.
 
 Run: nice .venv/bin/python benchmarks/visibility_cost.py [--repeats N] [--refinements 1 2 4]
@@ -50,15 +53,31 @@ def node_casts(scene, volume, settings, refinement, repeats):
     return timing
 
 
+def shelf_top(scene, count=5, inset=0.05):
+    """Points (count^2, 3) 1 mm above the top of the room's shelf, ``inset`` in from its edges, normals up."""
+    shelf = scene.objects["Shelf"]
+    matrix = np.array(shelf.matrix_world, dtype=np.float64)
+    corners = np.array([corner[:] for corner in shelf.bound_box]) @ matrix[:3, :3].T + matrix[:3, 3]
+    low, high = corners.min(axis=0), corners.max(axis=0)
+    x, y = np.meshgrid(np.linspace(low[0] + inset, high[0] - inset, count),
+                       np.linspace(low[1] + inset, high[1] - inset, count), indexing="ij")
+    points = np.stack([x.ravel(), y.ravel(), np.full(x.size, high[2] + 1e-3)], axis=-1)
+    return points, np.broadcast_to([0.0, 0.0, 1.0], points.shape)
+
+
+def lamp_light(scene, volume, points, normals):
+    """The on-the-fly lamps' light (N, 3) at ``points``: with the volume's interpolated visibility, and with
+    EXACT_VISIBILITY_RAYS shadow rays cast at the points."""
+    exact = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
+                            EXACT_VISIBILITY_RAYS, seed=1)
+    lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])  # (L, N, 3)
+    return np.einsum("ln,lnc->nc", volume.visibility_at(points), lit), np.einsum("ln,lnc->nc", exact, lit)
+
+
 def lamp_light_errors(scene, volume, points, normals):
     """Relative error (N,) of the on-the-fly lamps' light at ``points`` with ``volume``'s interpolated
     visibility against visibility cast at the points, and the fraction of points darkened by more than 5 %."""
-    exact = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
-                            EXACT_VISIBILITY_RAYS, seed=1)
-    interpolated = volume.visibility_at(points)
-    lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])  # (L, N, 3)
-    truth = np.einsum("ln,lnc->nc", exact, lit)
-    estimate = np.einsum("ln,lnc->nc", interpolated, lit)
+    estimate, truth = lamp_light(scene, volume, points, normals)
     scale = np.maximum(np.linalg.norm(truth, axis=1), 0.05 * np.median(np.linalg.norm(truth, axis=1)))
     signed = (np.linalg.norm(estimate, axis=1) - np.linalg.norm(truth, axis=1)) / scale
     return np.linalg.norm(estimate - truth, axis=1) / scale, float(np.mean(signed < -0.05))
@@ -76,7 +95,8 @@ def main(argv=None):
     bake_volume(scene, room.volume, dataclasses.replace(settings, samples=2, capture_resolution=4))  # warm-up
 
     points, normals = query_points(scene, room.volume, np.random.default_rng(7))
-    reports, errors = {k: [] for k in args.refinements}, {}
+    shelf_points, shelf_normals = shelf_top(scene)
+    reports, errors, shelf = {k: [] for k in args.refinements}, {}, {}
     timings = {k: common.Timing() for k in args.refinements}  # the bakes' CPU time, the steadier figure
     for _ in range(args.repeats):
         for k in args.refinements:
@@ -84,6 +104,8 @@ def main(argv=None):
             result = timings[k].run(bake_volume, scene, room.volume, refined)
             reports[k].append(result.report)
             errors[k] = lamp_light_errors(scene, result.volume, points, normals)
+            interpolated, exact = lamp_light(scene, result.volume, shelf_points, shelf_normals)
+            shelf[k] = np.linalg.norm(interpolated, axis=1) / np.linalg.norm(exact, axis=1)
 
     casts = {k: node_casts(scene, room.volume, settings, k, args.repeats) for k in args.refinements if k > 1}
 
@@ -124,6 +146,10 @@ def main(argv=None):
         ("refinement", "relative error median / p90 / max", "points darkened by more than 5 %"),
         [(k, " / ".join(f"{100 * value:.2f} %" for value in np.percentile(error, [50, 90, 100])),
           f"{100 * darkened:.0f} %") for k, (error, darkened) in errors.items()]))
+    print(f"\nOn top of the shelf ({len(shelf_points)} points): the lamps' light with interpolated visibility over "
+          "the light with visibility cast at the point:\n")
+    print(common.markdown_table(("refinement", "median", "min", "max"), [
+        (k, *(f"{statistic(ratio):.3f}" for statistic in (np.median, np.min, np.max))) for k, ratio in shelf.items()]))
 
 
 if __name__ == "__main__":
