@@ -30,8 +30,8 @@ from ..lamps import Lamp, resolve_mode
 from .compat import rendered_node_tree
 from .scene_state import SceneChanges, ViewLayerHide
 
-__all__ = ["collect_lamps", "lamp_visibility", "Occluders", "render_evaluation", "render_collections",
-           "instance_renders", "GEOMETRY_TYPES"]
+__all__ = ["collect_lamps", "lamp_visibility", "rays_per_point", "Occluders", "render_evaluation",
+           "render_collections", "instance_renders", "GEOMETRY_TYPES"]
 
 GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
 # Triangles merged into one world-space BVH (its Python build lists cost ~250 bytes per triangle, briefly).
@@ -436,6 +436,16 @@ def _is_hard(lamp):
     return (lamp.kind == "SUN" and lamp.angle == 0.0) or (lamp.kind in ("POINT", "SPOT") and lamp.radius == 0.0)
 
 
+def rays_per_point(lamps, rays):
+    """Shadow rays ``lamp_visibility`` casts from each point to ``lamps`` when asked for ``rays``: none to a
+    lamp that casts no shadow, one to a hard source, ``rays`` across a soft one."""
+    return sum(_lamp_rays_per_point(lamp, rays) for lamp in lamps)
+
+
+def _lamp_rays_per_point(lamp, rays):
+    return 0 if not lamp.cast_shadow else 1 if _is_hard(lamp) else int(rays)
+
+
 def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None, occluders=None):
     """Fraction of unoccluded shadow rays from each point to each lamp: (n_lamps, P) float32.
 
@@ -460,12 +470,12 @@ def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None,
         return visibility
     reach = occluders.reach(points)
     for number, lamp in enumerate(lamps):
-        if not lamp.cast_shadow:
+        count = _lamp_rays_per_point(lamp, rays)
+        if count == 0:
             continue
         if _is_hard(lamp):
-            count, samples = 1, np.zeros((len(points), 1, 2))  # the centre (radius 0) or the sun's direction
+            samples = np.zeros((len(points), 1, 2))  # the centre (radius 0) or the sun's direction
         else:
-            count = rays
             samples = (_pattern(count)[None] + _shifts(seed, lamp.name, probe_ids)[:, None]) % 1.0
         directions, lengths = _lamp_rays(lamp, points, samples, reach)
         offset = _RAY_OFFSET + _RAY_OFFSET_RELATIVE * np.max(np.abs(points), axis=-1)
