@@ -98,9 +98,39 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender, monkeypatch):
 
     # The report counts what was cast: the 16-ray sun from 3 probes, and from 3 x 24 nodes.
     assert coarse.report["visibility"] == {"refinement": [1, 1, 1], "on_the_fly_lamps": 1, "nodes": 3,
-                                           "shadow_rays": {"probes": 3 * SHADOW_RAYS, "nodes": 0},
+                                           "shadow_rays": {"probes": 3 * SHADOW_RAYS, "nodes": 0, "node_survey": 0},
                                            "node_seconds": 0.0}
     refined = fine.report["visibility"]
     assert refined["refinement"] == [4, 2, 3] and refined["nodes"] == 72
-    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 72 * SHADOW_RAYS}
+    # The roof faces the probes, so no node is inside it; every node surveys its 16 directions all the same.
+    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 72 * SHADOW_RAYS, "node_survey": 72 * 16}
     assert 0.0 < refined["node_seconds"] == fine.report["timings"]["visibility"] < fine.report["timings"]["total"]
+
+
+def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
+    """A thick black floor (top at z = 0.9) under a hard sun, two probes at z = 0.5 (inside it) and 1.5: at
+    refinement 4 along z the nodes sit at z = 0.125, 0.375, ..., one of them 2.5 cm under the top, which
+    would read 0 and take the floor's lit top down to 0.14 of the sun. Moved out, the top reads the sun."""
+    import scenes
+    from sh_probes_addon.blender import scene_building
+    from sh_probes_addon.blender.bake import bake_volume
+    from sh_probes_addon.settings import BakeSettings
+
+    scene = blender.context.scene
+    scenes.world(scene)
+    scene_building.slab(scene.collection, "floor", (-3.0, -3.0, -1.0), (3.0, 3.0, 0.9),
+                        scenes.material("black", (0.0,) * 3))
+    light = blender.data.lights.new("sun", 'SUN')
+    light.energy, light.angle = STRENGTH, 0.0
+    scene.collection.objects.link(blender.data.objects.new("sun", light))
+    volume = scenes.volume(scene, (0.0, 0.0, 1.0), (1.0, 1.0, 1.0))
+    settings = BakeSettings(resolution=(1, 1, 2), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
+                            lamp_mode="ON_THE_FLY", emissive_lamps=False, visibility_refinement=(1, 1, 4))
+    result = bake_volume(scene, volume, settings)
+    points = np.array([[0.0, 0.0, 0.91], [0.5, -0.3, 0.92], [-0.7, 0.6, 0.95]])
+    normals = np.broadcast_to([0.0, 0.0, 1.0], points.shape)
+    np.testing.assert_allclose(result.volume.irradiance(points, normals), STRENGTH, rtol=1e-6)
+    nodes_z = result.volume.visibility_positions()[0, 0, :, 2]
+    assert nodes_z[3] == pytest.approx(0.875)  # the grid keeps its positions; only the rays start elsewhere
+    assert result.volume.lamp_visibility[0, 0, 0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    assert result.report["visibility"]["shadow_rays"]["node_survey"] == 8 * 16

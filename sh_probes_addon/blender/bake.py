@@ -15,9 +15,6 @@ captures, check probes, finer grids.
 Given a checkpoint folder, every finished batch's share of the arrays goes to disk (``checkpoint``)
 before its progress line, and ``resume`` takes matching batches back instead of rendering them; the
 peak memory is estimated (``memory``) before the first render. docs/reliability.md has both.
-
-Long module: one bake's state lives through all its phases (layout, batches, checkpoint, shadow rays,
-assembly) in ``Bake``; Auto's rounds and the report are already apart (``bake_auto``, ``bake_report``).
 """
 
 import contextlib
@@ -44,6 +41,7 @@ from .bake_report import bake_report
 from .capture_render import LIGHT_PATH_SETTINGS, CaptureRenderer, render_view_layer
 from .props import bake_settings_from_object
 from .scene_state import SceneChanges, snapshot
+from .shadow_rays import ShadowRays
 from .world import distant_world
 
 __all__ = ["Bake", "BakeResult", "bake_volume", "volume_transform"]
@@ -80,7 +78,7 @@ class _Timer:
         return now
 
 
-class Bake(AutoRounds):
+class Bake(AutoRounds, ShadowRays):
     """One bake of ``volume_object`` in ``scene``; see the module docstring and the contracts.
 
     ``settings`` None reads them from the volume (``props.bake_settings_from_object``).
@@ -110,9 +108,9 @@ class Bake(AutoRounds):
         self.render_count = 0
         self.rendered_rays = 0
         self.non_finite_pixels = 0
-        self.shadow_rays_cast = {"probes": 0, "nodes": 0}  # from probes (and check probes), from visibility nodes
+        # From probes (and check probes), from visibility nodes, and the nodes' inside-geometry survey
+        self.shadow_rays_cast = {"probes": 0, "nodes": 0, "node_survey": 0}
         self.warnings = []
-        self._occluders = None
         self.emissive_meshes = []  # meshes standing as area lamps, hidden from the capture's camera rays
         self._batch_directory = None
         self._phase = "new"
@@ -143,7 +141,7 @@ class Bake(AutoRounds):
         if self.samples_per_copy < 2:
             self.warn(f"with fewer than {2 * capture.COPIES} samples Cycles puts the one sample of every pixel at "
                       "the same spot: the capture is point-sampled, edges are biased, and the noise estimate reads 0")
-        self.scene_hash = scene_content_hash(self.scene, self._depsgraph())
+        self.scene_hash = scene_content_hash(self.scene, self.depsgraph())
         self.light_paths = {name: _plain(getattr(self.scene.cycles, name)) for name in LIGHT_PATH_SETTINGS}
         self.capture_light_paths = capture.radiance_light_paths(self.light_paths)
 
@@ -158,7 +156,7 @@ class Bake(AutoRounds):
         self.on_the_fly = [lamp for lamp in self.lamps if lamp.mode == "ON_THE_FLY"]
         if self.auto is not None:
             self.auto.distant, self.auto.report["distant_light"] = distant_world(
-                self.scene, self._depsgraph(), settings.lmax)
+                self.scene, self.depsgraph(), settings.lmax)
 
         self.grid_rounds = []  # Auto: each finished grid's resolution and surface-error estimate
         self.allocate()
@@ -307,7 +305,7 @@ class Bake(AutoRounds):
         seen = {}
         for obj in self.view_layer.objects:
             seen[obj.as_pointer()] = obj
-        for datablock in self._depsgraph().ids:
+        for datablock in self.depsgraph().ids:
             if isinstance(datablock, bpy.types.Object):
                 original = datablock.original
                 seen.setdefault(original.as_pointer(), original)
@@ -320,7 +318,7 @@ class Bake(AutoRounds):
             raise BakeError("no bake settings given and the object has no SH probe settings (register the add-on)")
         return bake_settings_from_object(self.volume_object)
 
-    def _depsgraph(self):
+    def depsgraph(self):
         if bpy.context.scene == self.scene and getattr(bpy.context, "view_layer", None) == self.view_layer:
             return bpy.context.evaluated_depsgraph_get()
         depsgraph = self.view_layer.depsgraph
@@ -329,17 +327,17 @@ class Bake(AutoRounds):
 
     def _collect_lamps(self):
         notes = []
-        lamps = list(blender_lamps.collect_lamps(self._depsgraph(), self.settings.lamp_mode, notes))
+        lamps = list(blender_lamps.collect_lamps(self.depsgraph(), self.settings.lamp_mode, notes))
         for note in notes:
             self.warn(note)
         if self.settings.emissive_lamps:
-            self.emissive_meshes = emissive_meshes.for_grid(self._depsgraph(), self.world_from_grid, self.settings)
+            self.emissive_meshes = emissive_meshes.for_grid(self.depsgraph(), self.world_from_grid, self.settings)
         return lamps + [lamp for mesh in self.emissive_meshes for lamp in mesh.lamps]
 
     def estimate_memory(self):
         settings = self.settings
         return memory.estimate_bake_memory(
-            memory.resident_mb(), _triangle_count(self._depsgraph()), _world_map_pixels(self.scene),
+            memory.resident_mb(), _triangle_count(self.depsgraph()), _world_map_pixels(self.scene),
             int(np.prod(settings.resolution)),
             sh.coeff_count(settings.lmax), self.gradients is not None, len(self.lamps), len(self.on_the_fly),
             settings.shadow_rays, self.probes_per_render, self.layout.width * self.layout.height,
@@ -504,46 +502,6 @@ class Bake(AutoRounds):
         self.invalid_found += int(np.count_nonzero(invalid))
         self.relocated += int(np.count_nonzero(relocated))
         self.timer.add("projection", started)
-
-    @property
-    def refined_visibility(self):
-        """Whether on-the-fly lamps have their visibility cast at nodes of their own (refinement above 1)."""
-        return bool(self.on_the_fly) and self.settings.visibility_refinement != (1, 1, 1)
-
-    def node_visibility(self, flat, refinement):
-        """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
-        the blocks of probes ``flat`` (n,) for ``refinement``: at the grid's own positions (a relocated
-        probe moves its capture, not the field's nodes), shadow rays hashed by node."""
-        if not self.on_the_fly:
-            return np.ones((0, len(flat), int(np.prod(refinement))))
-        offsets = visibility_grid.block_offsets(refinement)
-        grid = capture.grid_indices(self.settings.resolution, flat)[:, None, :] + offsets
-        positions = capture.grid_positions(self.world_from_grid, grid.reshape(-1, 3))
-        # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
-        node_ids = 2 * int(np.prod(self.settings.resolution)) + (
-            np.asarray(flat)[:, None] * len(offsets) + np.arange(len(offsets))).reshape(-1)
-        visibility = self._cast(self.on_the_fly, positions, node_ids, "nodes")
-        return visibility.reshape(len(self.on_the_fly), len(flat), len(offsets))
-
-    def shadowed(self, probe_ids, positions):
-        """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
-        ``probe_ids`` (n,)."""
-        if not self.lamps:
-            return np.ones((0, len(positions)))
-        return self._cast(self.lamps, positions, probe_ids, "probes")
-
-    def _cast(self, lamps, positions, ids, counter):
-        """``lamps``' visibility (len(lamps), n) float64 at ``positions`` from shadow rays hashed by ``ids``,
-        the rays counted in ``shadow_rays_cast[counter]``."""
-        depsgraph = self._depsgraph()
-        if self._occluders is None:  # built once, shared by every batch's shadow rays
-            self._occluders = blender_lamps.Occluders(self.scene, depsgraph)
-        if self._occluders.instances:  # nothing to hit: no ray is cast
-            self.shadow_rays_cast[counter] += blender_lamps.rays_per_point(lamps, self.settings.shadow_rays) * len(
-                positions)
-        return np.asarray(blender_lamps.lamp_visibility(
-            self.scene, depsgraph, lamps, positions, self.settings.shadow_rays, self.settings.seed,
-            probe_ids=ids, occluders=self._occluders), dtype=np.float64)
 
 
 def bake_volume(scene, volume_object, settings=None, progress=None, capture_path=None, **options):

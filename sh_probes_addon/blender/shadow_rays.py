@@ -1,0 +1,80 @@
+"""The bake's shadow rays (``ShadowRays``, a base of ``blender.bake.Bake``, working on its state): every
+lamp's visibility at the probes, and the on-the-fly lamps' visibility grid at its nodes when it is finer
+than the probes' (``visibility_grid``). A node inside geometry is moved out first, as probes are.
+"""
+
+import numpy as np
+
+from .. import capture, visibility_grid
+from . import lamps as blender_lamps
+
+__all__ = ["ShadowRays"]
+
+
+class ShadowRays:
+    """Shadow rays of a ``Bake`` (its base class); see the module docstring."""
+
+    _occluders = None  # built on first use
+
+    @property
+    def refined_visibility(self):
+        """Whether on-the-fly lamps have their visibility cast at nodes of their own (refinement above 1)."""
+        return bool(self.on_the_fly) and self.settings.visibility_refinement != (1, 1, 1)
+
+    def node_visibility(self, flat, refinement):
+        """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
+        the blocks of probes ``flat`` (n,) for ``refinement``, shadow rays hashed by node. A node stands at
+        its grid position (a relocated probe moves its capture, not the field's nodes) unless it is inside
+        geometry, where it would read 0 and darken the lit surface next to it: then it moves out past the
+        nearest enclosing surface (``visibility_grid.node_relocations``)."""
+        if not self.on_the_fly:
+            return np.ones((0, len(flat), int(np.prod(refinement))))
+        offsets = visibility_grid.block_offsets(refinement)
+        grid = capture.grid_indices(self.settings.resolution, flat)[:, None, :] + offsets
+        positions = capture.grid_positions(self.world_from_grid, grid.reshape(-1, 3))
+        positions = positions + self._node_moves(positions, refinement)
+        # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
+        node_ids = 2 * int(np.prod(self.settings.resolution)) + (
+            np.asarray(flat)[:, None] * len(offsets) + np.arange(len(offsets))).reshape(-1)
+        visibility = self._cast(self.on_the_fly, positions, node_ids, "nodes")
+        return visibility.reshape(len(self.on_the_fly), len(flat), len(offsets))
+
+    def shadowed(self, probe_ids, positions):
+        """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
+        ``probe_ids`` (n,)."""
+        if not self.lamps:
+            return np.ones((0, len(positions)))
+        return self._cast(self.lamps, positions, probe_ids, "probes")
+
+    def occluders(self):
+        """The scene's shadow-casting geometry, built once and shared by every batch's rays."""
+        if self._occluders is None:
+            self._occluders = blender_lamps.Occluders(self.scene, self.depsgraph())
+        return self._occluders
+
+    def _node_moves(self, positions, refinement):
+        """World moves (n, 3) that take nodes at ``positions`` out of geometry: a survey of
+        ``visibility_grid.SURVEY_DIRECTIONS`` rays per node, to the geometry's far side."""
+        occluders = self.occluders()
+        if not occluders.instances:
+            return np.zeros_like(positions)
+        directions = visibility_grid.SURVEY_DIRECTIONS
+        origins = np.repeat(positions, len(directions), axis=0)
+        distances, backfacing = occluders.first_hits(
+            origins, np.tile(directions, (len(positions), 1)), occluders.reach(origins))
+        self.shadow_rays_cast["node_survey"] += len(origins)
+        shape = (len(positions), len(directions))
+        return visibility_grid.node_relocations(
+            backfacing.reshape(shape), distances.reshape(shape),
+            visibility_grid.node_spacing(self.world_from_grid, refinement), self.settings.validity_threshold)
+
+    def _cast(self, lamps, positions, ids, counter):
+        """``lamps``' visibility (len(lamps), n) float64 at ``positions`` from shadow rays hashed by ``ids``,
+        the rays counted in ``shadow_rays_cast[counter]``."""
+        occluders = self.occluders()
+        if occluders.instances:  # nothing to hit: no ray is cast
+            self.shadow_rays_cast[counter] += blender_lamps.rays_per_point(lamps, self.settings.shadow_rays) * len(
+                positions)
+        return np.asarray(blender_lamps.lamp_visibility(
+            self.scene, self.depsgraph(), lamps, positions, self.settings.shadow_rays, self.settings.seed,
+            probe_ids=ids, occluders=occluders), dtype=np.float64)
