@@ -6,10 +6,13 @@ plane truth, cached in ``--cache``), bake at the default BakeSettings (optionall
 ``--grid`` or ``--emissive-lamps``), and print per point: the truth, the relative error of the grid,
 the share of the truth that the emissive meshes' direct light and each on-the-fly lamp make
 (unshadowed closed forms), and, for the ``--at-point`` worst points, the error of a one-probe volume
-baked exactly there at 256 spp (no interpolation at all). ``--panel-off`` turns the room's emissive
-ceiling panel off, ``--lamps-off`` the scene's lamps (the truth is rendered again for such a scene).
+baked exactly there at 256 spp (no interpolation at all). ``--visibility-refinement`` (repeatable) bakes the
+grid once per refinement of the on-the-fly lamps' visibility grid and prints each one's error and bake time
+(and its ratio to the first's) next to the visibility cast exactly at the points. ``--panel-off`` turns the
+room's emissive ceiling panel off, ``--lamps-off`` the scene's lamps (the truth is rendered again for such a scene).
 
 Run: nice .venv/bin/python benchmarks/accuracy_decomposition.py --scene room [--at-point 8]
+     [--visibility-refinement 1 --visibility-refinement 2 --visibility-refinement 4]
 """
 
 import argparse
@@ -24,10 +27,10 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
-from benchmarks.bake_accuracy import DEFAULT_GRIDS, query_points, relative_errors  # noqa: E402
+from benchmarks.bake_accuracy import (  # noqa: E402
+    DEFAULT_GRIDS, cached_truth, query_points, relative_errors, truth_cache_path)
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-from sh_probes_truth.plane import plane_truth  # noqa: E402
 from sh_probes_addon.settings import BakeSettings  # noqa: E402
 
 AT_POINT_SAMPLES = 256
@@ -59,18 +62,6 @@ def room_panel():
     matrix = ((1, 0, 0, x), (0, 1, 0, y), (0, 0, 1, z), (0, 0, 0, 1))
     return Lamp(kind="AREA", shape="RECTANGLE", size=width, size_y=height, color=(1.0, 0.9, 0.75),
                 power=np.pi * width * height * strength, matrix_world=matrix, name="panel")
-
-
-def cached_truth(scene, points, normals, samples, path):
-    if path and os.path.exists(path):
-        data = np.load(path)
-        if np.array_equal(data["points"], points) and np.array_equal(data["normals"], normals):
-            return data["truth"], data["error"]
-    truth, error = plane_truth(scene, points, normals, samples=samples, pixels=4, with_error=True)
-    if path:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        np.savez(path, points=points, normals=normals, truth=truth, error=error)
-    return truth, error
 
 
 def exact_visibility_errors(scene, volume, points, normals, truth):
@@ -121,15 +112,17 @@ def main(argv=None):
     parser.add_argument("--no-grid", action="store_true", help="skip the grid bake (then --points or the first points)")
     parser.add_argument("--points", type=int, nargs="*", default=None, help="one-probe bakes at these points")
     parser.add_argument("--extra", nargs="*", default=[], help="BakeSettings overrides key=value")
+    parser.add_argument("--visibility-refinement", type=int, nargs="+", action="append", metavar="K",
+                        help="the on-the-fly lamps' visibility refinement, K or KX KY KZ; repeat it to bake once per "
+                             "refinement (times and ratios against the first); at-point bakes use the first")
     args = parser.parse_args(argv)
 
     scene = common.fresh_scene()
     volume_object = build(args.scene, scene, args.panel_off, args.lamps_off)
     points, normals = query_points(scene, volume_object, np.random.default_rng(args.seed))
-    tag = (f"{args.scene}{'_panel_off' if args.panel_off else ''}{'_lamps_off' if args.lamps_off else ''}_"
-           f"{args.seed}_{args.truth_samples}")
+    tag = f"{args.scene}{'_panel_off' if args.panel_off else ''}{'_lamps_off' if args.lamps_off else ''}"
     truth, truth_error = cached_truth(scene, points, normals, args.truth_samples,
-                                      args.cache and os.path.join(args.cache, tag + ".npz"))
+                                      truth_cache_path(args.cache, tag, args.seed, args.truth_samples))
     noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)
 
     settings = BakeSettings(resolution=tuple(args.grid or DEFAULT_GRIDS[args.scene]))
@@ -140,21 +133,32 @@ def main(argv=None):
         current = getattr(settings, key)
         settings = dataclasses.replace(settings, **{key: type(current)(value) if not isinstance(current, bool)
                                                     else value == "True"})
+    refinements = [k[0] if len(k) == 1 else tuple(k) for k in args.visibility_refinement or []] or [
+        settings.visibility_refinement]
+    settings = dataclasses.replace(settings, visibility_refinement=refinements[0])
     print(f"{args.scene}{' (panel off)' if args.panel_off else ''}: {settings}", flush=True)
     errors = np.zeros(len(points))
     if not args.no_grid:
-        timing = common.Timing()
-        baked = timing.run(bake_volume, scene, volume_object, settings).volume
+        bakes = []  # (refinement, volume, errors, timing), the first refinement first
+        for refinement in refinements:
+            timing = common.Timing()
+            refined = dataclasses.replace(settings, visibility_refinement=refinement)
+            volume = timing.run(bake_volume, scene, volume_object, refined).volume
+            bakes.append((refined.visibility_refinement, volume, relative_errors(volume.irradiance(points, normals),
+                                                                                 truth), timing))
+        baked, errors, first = bakes[0][1], bakes[0][2], bakes[0][3]
         estimate = baked.irradiance(points, normals)
-        errors = relative_errors(estimate, truth)
         shares = {lamp.name: np.linalg.norm(lamp.direct_irradiance(points, normals), axis=1)
                   / np.linalg.norm(truth, axis=1) for lamp in baked.lamps}
         if args.scene == "room" and not args.panel_off:
             shares["panel"] = np.linalg.norm(room_panel().exact_irradiance(points, normals), axis=1) / np.linalg.norm(
                 truth, axis=1)
-        print(f"grid bake {timing.wall:.1f} s wall, {timing.cpu:.1f} s CPU; median {100 * np.median(errors):.2f} %, "
-              f"p90 {100 * np.percentile(errors, 90):.2f} %, max {100 * errors.max():.2f} %; truth noise median "
-              f"{100 * np.median(noise):.2f} %", flush=True)
+        print(f"truth noise median {100 * np.median(noise):.2f} %", flush=True)
+        for refinement, _, refined, timing in bakes:
+            print(f"grid bake, visibility refinement {'x'.join(map(str, refinement))}: {timing.wall:.1f} s wall "
+                  f"({timing.wall / first.wall:.2f}x the first), {timing.cpu:.1f} s CPU "
+                  f"({timing.cpu / first.cpu:.2f}x); median {100 * np.median(refined):.2f} %, "
+                  f"p90 {100 * np.percentile(refined, 90):.2f} %, max {100 * refined.max():.2f} %", flush=True)
         for label, exact in zip(("", " and area lamps exact"),
                                 exact_visibility_errors(scene, baked, points, normals, truth)):
             print(f"with the on-the-fly lamps' visibility exact at the points (shadow rays there, not interpolated)"
@@ -163,12 +167,14 @@ def main(argv=None):
         signed = (estimate.sum(axis=1) - truth.sum(axis=1)) / truth.sum(axis=1)
         order = np.argsort(-errors)
         names = list(shares)
-        print("point | x y z | normal | truth lum | error | signed | truth noise | " + " | ".join(
-            f"{name} share" for name in names))
+        print("point | x y z | normal | truth lum | error | signed | truth noise | "
+              + "".join(f"error at {'x'.join(map(str, bake[0]))} | " for bake in bakes[1:])
+              + " | ".join(f"{name} share" for name in names))
         for number in order:
             print(f"{number} | {np.round(points[number], 2).tolist()} | {np.round(normals[number], 2).tolist()} | "
                   f"{truth[number].mean():.4f} | {100 * errors[number]:.2f} % | {100 * signed[number]:+.2f} % | "
                   f"{100 * noise[number]:.2f} % | "
+                  + "".join(f"{100 * bake[2][number]:.2f} % | " for bake in bakes[1:])
                   + " | ".join(f"{100 * shares[name][number]:.1f} %" for name in names), flush=True)
     if args.at_point or args.points:
         order = np.argsort(-errors)[:args.at_point] if not args.no_grid else np.arange(args.at_point)

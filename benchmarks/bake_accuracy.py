@@ -12,7 +12,8 @@ gradients. The truth's own noise (standard error from its pixel spread) is print
 known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdoor: sun, sky, wall
 and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default
 BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO, emissive meshes as area
-lamps) on the grids DEFAULT_GRIDS, scored the same way.
+lamps) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this table alone). The truths are
+cached in ``--cache`` (shared with accuracy_decomposition.py).
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
 """
@@ -66,24 +67,50 @@ def relative_errors(estimate, truth):
     return np.linalg.norm(estimate - truth, axis=1) / np.linalg.norm(truth, axis=1)
 
 
+def cached_truth(scene, points, normals, samples, path):
+    """plane_truth (16 pixels per point) and its standard error at ``points``, read from the .npz ``path`` when
+    it holds the same points and normals, else rendered and written there (no cache when ``path`` is empty)."""
+    if path and os.path.exists(path):
+        data = np.load(path)
+        if np.array_equal(data["points"], points) and np.array_equal(data["normals"], normals):
+            return data["truth"], data["error"]
+    truth, error = plane_truth(scene, points, normals, samples=samples, pixels=4, with_error=True)
+    if path:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        np.savez(path, points=points, normals=normals, truth=truth, error=error)
+    return truth, error
+
+
+def truth_cache_path(cache, tag, seed, samples):
+    """The file in the folder ``cache`` (empty: none) for the truth of scene ``tag`` at ``seed`` and ``samples``;
+    accuracy_decomposition.py and this benchmark share it."""
+    return cache and os.path.join(cache, f"{tag}_{seed}_{samples}.npz")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="a coarser, noisier bake and truth (< 3 minutes)")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--skip-defaults", action="store_true", help="leave out the default-settings table")
+    parser.add_argument("--defaults-only", action="store_true", help="only the default-settings table")
+    parser.add_argument("--cache", default="out/truth_cache",
+                        help="folder of cached truths, shared with accuracy_decomposition.py ('' for none)")
     args = parser.parse_args(argv)
     if args.quick:
         grid, samples, capture_resolution, truth_samples = (5, 4, 3), 32, 8, 1024
     else:
         grid, samples, capture_resolution, truth_samples = (8, 7, 5), 64, 12, 4096
+    if args.defaults_only:
+        defaults_table(args, truth_samples)
+        return
 
     scene = common.fresh_scene()
     room = demo_scene.build_room(scene, resolution=grid, samples=samples, capture_resolution=capture_resolution)
     rng = np.random.default_rng(args.seed)
     points, normals = query_points(scene, room.volume, rng)
     truth_time = common.Timing()
-    truth, truth_error = truth_time.run(plane_truth, scene, points, normals, samples=truth_samples, pixels=4,
-                                        with_error=True)
+    truth, truth_error = truth_time.run(cached_truth, scene, points, normals, truth_samples,
+                                        truth_cache_path(args.cache, "room", args.seed, truth_samples))
     truth_noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)
 
     rows = []
@@ -102,7 +129,8 @@ def main(argv=None):
     print(f"Demo room, {'x'.join(map(str, grid))} probes, SH order {room.settings.lmax}, {samples} samples per "
           f"direction, capture resolution {capture_resolution}; {POINTS} random points at least {MARGIN} m from "
           f"meshes and lamps, random normals (seed {args.seed}); Blender {bpy.app.version_string}.")
-    print(f"Truth: plane_truth, {truth_samples} samples x 16 pixels per point, {truth_time.wall:.1f} s; its own "
+    print(f"Truth: plane_truth, {truth_samples} samples x 16 pixels per point, {truth_time.wall:.1f} s (read from "
+          f"the cache if it was there); its own "
           f"relative standard error: median {100 * np.median(truth_noise):.2f} %, "
           f"max {100 * truth_noise.max():.2f} %.\n")
     headers = ("gradients", "lamps", "ceiling panel", "median error", "p90 error", "max error", "bake wall",
@@ -123,7 +151,8 @@ def defaults_table(args, truth_samples):
         else:
             volume = scenes.build(name, scene).volume
         points, normals = query_points(scene, volume, np.random.default_rng(args.seed))
-        truth = plane_truth(scene, points, normals, samples=truth_samples, pixels=4)
+        truth = cached_truth(scene, points, normals, truth_samples,
+                             truth_cache_path(args.cache, name, args.seed, truth_samples))[0]
         timing = common.Timing()
         baked = timing.run(bake_volume, scene, volume, BakeSettings(resolution=grid)).volume
         errors = relative_errors(baked.irradiance(points, normals), truth)
