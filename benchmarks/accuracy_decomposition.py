@@ -143,9 +143,10 @@ def main(argv=None):
         for refinement in refinements:
             timing = common.Timing()
             refined = dataclasses.replace(settings, visibility_refinement=refinement)
-            volume = timing.run(bake_volume, scene, volume_object, refined).volume
-            bakes.append((refined.visibility_refinement, volume, relative_errors(volume.irradiance(points, normals),
-                                                                                 truth), timing))
+            result = timing.run(bake_volume, scene, volume_object, refined)
+            bakes.append((refined.visibility_refinement, result.volume,
+                          relative_errors(result.volume.irradiance(points, normals), truth), timing,
+                          result.report["timings"].get("lamps", 0.0)))
         baked, errors, first = bakes[0][1], bakes[0][2], bakes[0][3]
         estimate = baked.irradiance(points, normals)
         shares = {lamp.name: np.linalg.norm(lamp.direct_irradiance(points, normals), axis=1)
@@ -154,26 +155,27 @@ def main(argv=None):
             shares["panel"] = np.linalg.norm(room_panel().exact_irradiance(points, normals), axis=1) / np.linalg.norm(
                 truth, axis=1)
         print(f"truth noise median {100 * np.median(noise):.2f} %", flush=True)
-        for refinement, _, refined, timing in bakes:
+        for refinement, _, refined, timing, lamp_seconds in bakes:
             print(f"grid bake, visibility refinement {'x'.join(map(str, refinement))}: {timing.wall:.1f} s wall "
                   f"({timing.wall / first.wall:.2f}x the first), {timing.cpu:.1f} s CPU "
-                  f"({timing.cpu / first.cpu:.2f}x); median {100 * np.median(refined):.2f} %, "
+                  f"({timing.cpu / first.cpu:.2f}x), lamps and shadow rays {lamp_seconds:.1f} s wall; "
+                  f"median {100 * np.median(refined):.2f} %, "
                   f"p90 {100 * np.percentile(refined, 90):.2f} %, max {100 * refined.max():.2f} %", flush=True)
-        for label, exact in zip(("", " and area lamps exact"),
-                                exact_visibility_errors(scene, baked, points, normals, truth)):
+        exact_errors = exact_visibility_errors(scene, baked, points, normals, truth)
+        for label, exact in zip(("", " and area lamps exact"), exact_errors):
             print(f"with the on-the-fly lamps' visibility exact at the points (shadow rays there, not interpolated)"
                   f"{label}: median {100 * np.median(exact):.2f} %, p90 {100 * np.percentile(exact, 90):.2f} %, "
                   f"max {100 * exact.max():.2f} %", flush=True)
         signed = (estimate.sum(axis=1) - truth.sum(axis=1)) / truth.sum(axis=1)
         order = np.argsort(-errors)
         names = list(shares)
-        print("point | x y z | normal | truth lum | error | signed | truth noise | "
+        print("point | x y z | normal | truth lum | error | signed | truth noise | exact visibility | "
               + "".join(f"error at {'x'.join(map(str, bake[0]))} | " for bake in bakes[1:])
               + " | ".join(f"{name} share" for name in names))
         for number in order:
             print(f"{number} | {np.round(points[number], 2).tolist()} | {np.round(normals[number], 2).tolist()} | "
                   f"{truth[number].mean():.4f} | {100 * errors[number]:.2f} % | {100 * signed[number]:+.2f} % | "
-                  f"{100 * noise[number]:.2f} % | "
+                  f"{100 * noise[number]:.2f} % | {100 * exact_errors[0][number]:.2f} % | "
                   + "".join(f"{100 * bake[2][number]:.2f} % | " for bake in bakes[1:])
                   + " | ".join(f"{100 * shares[name][number]:.1f} %" for name in names), flush=True)
     if args.at_point or args.points:

@@ -16,7 +16,7 @@ lamp costs the preview.
    seconds of ``--repeats`` renders after a warm-up, and the slope per lamp, so the figure is the node
    group's own cost per shading sample. ``--eevee`` adds EEVEE (slow headless: software GL).
 
-Run: nice .venv/bin/python benchmarks/lamp_storage.py [--quick] [--skip-preview] [--eevee]
+Run: nice .venv/bin/python benchmarks/lamp_storage.py [--quick] [--skip-preview] [--eevee] [--cases square ...]
 """
 
 import argparse
@@ -120,6 +120,8 @@ def accuracy(args):
     cases = [("sun (room, through the window)", "room", "sun")]
     cases += [(lamp[0], "room", lamp) for lamp in LOCAL_LAMPS]
     cases.append(("sun (outdoor)", "outdoor", None))
+    if args.cases:
+        cases = [case for case in cases if any(word in case[0] for word in args.cases)]
     for label, scene_name, lamp in cases:
         if scene_name == "room":
             scene, built = room_with(lamp)
@@ -225,6 +227,8 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--truth-samples", type=int, default=None)
     parser.add_argument("--skip-accuracy", action="store_true")
+    parser.add_argument("--cases", nargs="+", default=None, metavar="WORD",
+                        help="only the accuracy rows whose label contains one of these words (e.g. square rectangle)")
     parser.add_argument("--skip-preview", action="store_true")
     parser.add_argument("--eevee", action="store_true", help="time the preview in EEVEE too (slow headless)")
     parser.add_argument("--lamps", type=int, nargs="+", default=[0, 1, 2, 4, 8, 16])
