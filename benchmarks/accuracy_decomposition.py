@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
 from benchmarks.bake_accuracy import (  # noqa: E402
-    DEFAULT_GRIDS, cached_truth, query_points, relative_errors, truth_cache_path)
+    DEFAULT_GRIDS, POINTS, cached_truth, query_points, relative_errors, truth_cache_path)
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
 from sh_probes_addon.settings import BakeSettings  # noqa: E402
@@ -102,6 +102,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scene", default="room", choices=("room", "outdoor", "courtyard"))
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--count", type=int, default=POINTS,
+                        help=f"random points (default {POINTS}: bake_accuracy.py's; another count draws another set)")
     parser.add_argument("--truth-samples", type=int, default=4096)
     parser.add_argument("--cache", default="out/truth_cache")
     parser.add_argument("--panel-off", action="store_true")
@@ -119,8 +121,9 @@ def main(argv=None):
 
     scene = common.fresh_scene()
     volume_object = build(args.scene, scene, args.panel_off, args.lamps_off)
-    points, normals = query_points(scene, volume_object, np.random.default_rng(args.seed))
-    tag = f"{args.scene}{'_panel_off' if args.panel_off else ''}{'_lamps_off' if args.lamps_off else ''}"
+    points, normals = query_points(scene, volume_object, np.random.default_rng(args.seed), args.count)
+    tag = (f"{args.scene}{'_panel_off' if args.panel_off else ''}{'_lamps_off' if args.lamps_off else ''}"
+           f"{'' if args.count == POINTS else f'_{args.count}_points'}")
     truth, truth_error = cached_truth(scene, points, normals, args.truth_samples,
                                       truth_cache_path(args.cache, tag, args.seed, args.truth_samples))
     noise = np.linalg.norm(truth_error, axis=1) / np.linalg.norm(truth, axis=1)

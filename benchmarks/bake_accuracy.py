@@ -50,17 +50,17 @@ BAKES = (  # (gradient mode, lamp mode, emissive meshes as lamps)
 DEFAULT_GRIDS = {"room": (8, 7, 5), "outdoor": (6, 6, 4), "courtyard": (6, 6, 4)}
 
 
-def query_points(scene, volume, rng):
-    """POINTS free points (MARGIN clear of meshes, and of every local lamp's surface) and random unit normals."""
+def query_points(scene, volume, rng, count=POINTS):
+    """``count`` free points (MARGIN clear of meshes, and of every local lamp's surface) and random unit normals."""
     lamps = [obj for obj in scene.objects if obj.type == 'LIGHT' and obj.data.type != 'SUN']
     centres = np.array([tuple(obj.matrix_world.translation) for obj in lamps]).reshape(-1, 3)
     radii = np.array([obj.data.shadow_soft_size for obj in lamps])
-    candidates = free_points(scene, volume, 4 * POINTS, rng, margin=MARGIN)
+    candidates = free_points(scene, volume, 4 * count, rng, margin=MARGIN)
     clearance = np.linalg.norm(candidates[:, None, :] - centres[None], axis=2) - radii
     points = candidates[np.all(clearance > MARGIN, axis=1)]
-    if len(points) < POINTS:
+    if len(points) < count:
         raise RuntimeError("not enough free points in the room")
-    return points[:POINTS], random_normals(POINTS, rng)
+    return points[:count], random_normals(count, rng)
 
 
 def relative_errors(estimate, truth):
