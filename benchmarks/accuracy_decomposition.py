@@ -1,10 +1,10 @@
 """Where the default bake's error comes from, point by point (issue 11): the model at a point against
 the interpolation between probes, and which light makes the worst points.
 
-For a scene (the demo room or the outdoor scene of bake_accuracy.py, same 40 points and normals, same
-plane truth, cached in ``--cache``), bake at the default BakeSettings (optionally another ``--lmax``,
-``--grid`` or ``--emissive-lamps``), and print per point: the truth, the relative error of the grid,
-the share of the truth that the emissive meshes' direct light and each on-the-fly lamp make
+For a scene (the demo room, the outdoor scene or the courtyard of bake_accuracy.py, same 40 points and
+normals, or ``--count`` others, same plane truth, cached in ``--cache``), bake at the default BakeSettings
+(optionally another ``--lmax``, ``--grid`` or ``--extra`` overrides), and print per point: the truth, the
+relative error of the grid, the share of the truth that the emissive meshes' direct light and each on-the-fly lamp make
 (unshadowed closed forms), and, for the ``--at-point`` worst points, the error of a one-probe volume
 baked exactly there at 256 spp (no interpolation at all). ``--visibility-refinement`` (repeatable) bakes the
 grid once per refinement of the on-the-fly lamps' visibility grid and prints each one's error and bake time
