@@ -134,5 +134,7 @@ def node_relocations(backfacing, distances, spacing, threshold):
     hit just past that surface, when that is at most one node ``spacing`` away; every other node stays."""
     backfacing = np.asarray(backfacing, dtype=bool)
     inside = backfacing.mean(axis=1) > threshold
+    # A node on a surface hits it at distance 0: count that as just past the node.
+    distances = np.maximum(np.asarray(distances, dtype=np.float64), 1e-9 * spacing)
     offsets = relocation_offsets(SURVEY_DIRECTIONS, backfacing, distances, spacing, max_fraction=1.0)
     return np.where(inside[:, None], offsets, 0.0)

@@ -35,6 +35,13 @@ def test_free_nodes_and_deep_nodes_stay():
     assert np.all(visibility_grid.node_relocations(backfacing, free_distances, spacing, threshold=0.25) == 0.0)
 
 
+def test_a_node_on_a_surface_moves_off_it():
+    spacing = 0.1
+    backfacing, distances = _survey_of_slab_top(0.0, spacing)  # every upward ray hits the top at distance 0
+    move = visibility_grid.node_relocations(backfacing, distances, spacing, threshold=0.25)
+    assert 0.0 < np.linalg.norm(move[0]) <= 0.05 * spacing + 1e-9 and move[0, 2] > 0.0
+
+
 def test_node_spacing_is_the_smallest_per_axis_step():
     world_from_grid = np.diag([0.6, 0.3, 0.9, 1.0])
     assert visibility_grid.node_spacing(world_from_grid, (2, 1, 4)) == pytest.approx(0.225)
