@@ -1,9 +1,11 @@
-"""bpy-free data of the preview node group (blender/preview_graph.py): the atlas every lookup reads and
+"""bpy-free data of the preview node group (blender/preview_graph.py): the atlases its lookups read and
 the SH basis written as polynomials in the normal. See docs/preview.md, "Atlas layout".
 
-Tile column ``c`` of the atlas holds one RGB quantity (a coefficient, a gradient component, or three lamps'
+Tile column ``c`` of an atlas holds one RGB quantity (a coefficient, a gradient component, or three lamps'
 visibility), tile row ``z`` one z-slice of nx by ny texels inside a border of edge copies. The node group
-reads it with closest-texel lookups at texel centres and blends the 8 corner probes itself.
+reads it with closest-texel lookups at texel centres and blends the 8 corner nodes itself. A volume whose
+lamp visibility grid is finer than its probe grid (visibility_grid.py) keeps the visibility in an atlas of
+its own, laid out the same way at the fine grid's resolution.
 """
 
 import numpy as np
@@ -12,9 +14,10 @@ from . import sh
 from .errors import SHProbesError
 
 __all__ = ["PREVIEW_LMAX", "MAX_ATLAS_SIDE", "TILE_BORDER", "BASIS_POLYNOMIALS", "AtlasLayout", "atlas_layout",
-           "atlas_pixels", "grid_gradients", "basis_weights", "preview_coefficient_count"]
+           "atlas_pixels", "visibility_layout", "visibility_atlas_pixels", "grid_gradients", "basis_weights",
+           "preview_bands", "omitted_bands", "preview_coefficients", "preview_coefficient_count", "polynomial_values"]
 
-PREVIEW_LMAX = 2  # highest band the node tree evaluates
+PREVIEW_LMAX = 4  # highest band the node tree evaluates: with band 5's zero lobe, exact up to order 5
 MAX_ATLAS_SIDE = 16384  # common GPU texture limit
 TILE_BORDER = 1  # texels of edge copies around each tile: a cell's upper corner always lies in its tile
 
@@ -22,9 +25,10 @@ TILE_BORDER = 1  # texels of edge copies around each tile: a cell's upper corner
 class AtlasLayout:
     """Where each quantity sits in a volume's atlas.
 
-    ``columns`` names the tile columns left to right: ``("c", k)`` coefficient k, ``("d", k)`` its
-    gradient offset c - h . u_i, ``("g", axis, k)`` h, half its gradient along grid axis 0, 1 or 2, and
-    ``("vis", t)`` the visibility of lamps 3t, 3t+1, 3t+2 in R, G, B.
+    ``columns`` names the tile columns left to right: ``("c", k)`` the k-th previewed coefficient
+    (``preview_coefficients``), ``("d", k)`` its gradient offset c - h . u_i, ``("g", axis, k)`` h, half its
+    gradient along grid axis 0, 1 or 2, and ``("vis", t)`` the visibility of lamps 3t, 3t+1, 3t+2 in R, G, B.
+    ``resolution`` is the lattice of the tiles: the probes', or the visibility grid's nodes.
     """
 
     def __init__(self, resolution, coefficient_count, with_gradients, lamp_count):
@@ -56,15 +60,47 @@ class AtlasLayout:
         return self._column_of[name]
 
 
-def preview_coefficient_count(volume):
-    """Coefficients the preview evaluates: bands 0 to min(lmax, PREVIEW_LMAX)."""
-    return sh.coeff_count(min(volume.lmax, PREVIEW_LMAX))
+def preview_bands(lmax, preview_lmax=PREVIEW_LMAX):
+    """Bands the preview of an order-``lmax`` volume evaluates: those up to min(lmax, ``preview_lmax``)
+    whose cosine-lobe factor is not zero (odd bands above 1 contribute exactly nothing to irradiance)."""
+    lobe = sh.cosine_lobe(min(lmax, preview_lmax))
+    return tuple(int(band) for band in np.flatnonzero(lobe))
 
 
-def atlas_layout(volume):
-    """The AtlasLayout of ``volume`` (a ProbeVolume): bands up to PREVIEW_LMAX, gradients if baked."""
-    return AtlasLayout(volume.resolution, preview_coefficient_count(volume), volume.gradients is not None,
-                       len(volume.lamps))
+def omitted_bands(lmax, preview_lmax=PREVIEW_LMAX):
+    """Bands of an order-``lmax`` volume that add to its irradiance but that its preview leaves out."""
+    lobe = sh.cosine_lobe(lmax)
+    return tuple(band for band in range(preview_lmax + 1, lmax + 1) if lobe[band] != 0.0)
+
+
+def preview_coefficients(lmax, preview_lmax=PREVIEW_LMAX):
+    """Flat SH indices (increasing) of the coefficients the preview evaluates (``preview_bands``)."""
+    bands = preview_bands(lmax, preview_lmax)
+    return np.flatnonzero(np.isin(sh.degree_order(bands[-1])[0], bands))
+
+
+def preview_coefficient_count(volume, preview_lmax=PREVIEW_LMAX):
+    """How many coefficients the preview of ``volume`` evaluates."""
+    return len(preview_coefficients(volume.lmax, preview_lmax))
+
+
+def _refined(volume):
+    return tuple(volume.visibility_refinement) != (1, 1, 1)
+
+
+def atlas_layout(volume, preview_lmax=PREVIEW_LMAX):
+    """The AtlasLayout of ``volume`` (a ProbeVolume): the previewed coefficients, gradients if baked, and the
+    lamps' visibility unless it has an atlas of its own (``visibility_layout``)."""
+    return AtlasLayout(volume.resolution, preview_coefficient_count(volume, preview_lmax),
+                       volume.gradients is not None, 0 if _refined(volume) else len(volume.lamps))
+
+
+def visibility_layout(volume):
+    """The AtlasLayout of the lamps' visibility on a grid finer than the probes' (visibility tiles only, at
+    ``volume.visibility_resolution``); None at refinement 1 (it is in the main atlas) or without lamps."""
+    if not _refined(volume) or not volume.lamps:
+        return None
+    return AtlasLayout(volume.visibility_resolution, 0, False, len(volume.lamps))
 
 
 def grid_gradients(volume):
@@ -74,51 +110,77 @@ def grid_gradients(volume):
     return np.einsum("ba,xyzbkc->xyzakc", linear, volume.gradients.astype(np.float64))
 
 
-def atlas_pixels(volume):
+def atlas_pixels(volume, preview_lmax=PREVIEW_LMAX):
     """The atlas of ``volume`` as (layout, pixels (height, width, 4) float32), rows bottom to top."""
-    layout = atlas_layout(volume)
-    nx, ny, nz = layout.resolution
+    layout = atlas_layout(volume, preview_lmax)
+    _check_size(layout, "use fewer probes or a lower SH order for the preview")
     count = layout.coefficient_count
-    if max(layout.width, layout.height) > MAX_ATLAS_SIDE:
-        raise SHProbesError(
-            f"the preview atlas would be {layout.width} x {layout.height} texels, over the "
-            f"{MAX_ATLAS_SIDE} a GPU can sample: use fewer probes or a lower SH order for the preview"
-        )
     tiles = {}  # column -> (nx, ny, nz, 3)
-    coefficients = volume.coefficients[..., :count, :].astype(np.float64)
+    coefficients = volume.coefficients[..., preview_coefficients(volume.lmax, preview_lmax), :].astype(np.float64)
     for k in range(count):
         tiles[("c", k)] = coefficients[..., k, :]
     if layout.with_gradients:
-        half_gradients = 0.5 * grid_gradients(volume)[..., :count, :]  # the half steps of ProbeVolume.sample
+        half_gradients = 0.5 * grid_gradients(volume)[..., preview_coefficients(volume.lmax, preview_lmax), :]
         probe_grid = np.moveaxis(np.indices(layout.resolution, dtype=np.float64), 0, -1)
         offsets = coefficients - np.einsum("xyza,xyzakc->xyzkc", probe_grid, half_gradients)
         for k in range(count):
             tiles[("d", k)] = offsets[..., k, :]
             for axis in range(3):
                 tiles[("g", axis, k)] = half_gradients[..., axis, k, :]
-    visibility = np.asarray(volume.lamp_visibility, dtype=np.float64)
+    tiles.update(_visibility_tiles(layout, volume.lamp_visibility))
+    return layout, _pack(layout, tiles)
+
+
+def visibility_atlas_pixels(volume):
+    """The visibility atlas of ``volume`` as (layout, pixels) like ``atlas_pixels``, or None where the
+    visibility sits in the main atlas (``visibility_layout``)."""
+    layout = visibility_layout(volume)
+    if layout is None:
+        return None
+    _check_size(layout, "use a lower visibility refinement (along z above all) or fewer probes")
+    return layout, _pack(layout, _visibility_tiles(layout, volume.lamp_visibility))
+
+
+def _check_size(layout, advice):
+    if max(layout.width, layout.height) > MAX_ATLAS_SIDE:
+        raise SHProbesError(
+            f"the preview atlas of a {' x '.join(map(str, layout.resolution))} lattice would be {layout.width} x "
+            f"{layout.height} texels, over the {MAX_ATLAS_SIDE} a GPU can sample: {advice}"
+        )
+
+
+def _visibility_tiles(layout, lamp_visibility):
+    """The ``("vis", t)`` tiles of ``layout``: lamps 3t..3t+2 of ``lamp_visibility`` (L, mx, my, mz) in R, G, B."""
+    visibility = np.asarray(lamp_visibility, dtype=np.float64)
+    tiles = {}
     for name in layout.columns:
         if name[0] == "vis":
-            tile = np.zeros((nx, ny, nz, 3))
+            tile = np.zeros(layout.resolution + (3,))
             group = visibility[3 * name[1]:3 * name[1] + 3]
             tile[..., :len(group)] = np.moveaxis(group, 0, -1)
             tiles[name] = tile
+    return tiles
 
+
+def _pack(layout, tiles):
+    """Pixels (height, width, 4) float32 of ``layout`` holding ``tiles`` (column name -> (nx, ny, nz, 3))."""
+    nz = layout.resolution[2]
+    tile_width, tile_height = layout.tile_size
     pixels = np.zeros((layout.height, layout.width, 4), dtype=np.float32)
     pixels[..., 3] = 1.0
     for name, tile in tiles.items():
         column = layout.column(name)
-        # Tile (column c, row z) holds slice z, probe (i, j) at texel (c * tile_width + B + i, z * tile_height + B + j),
+        # Tile (column c, row z) holds slice z, node (i, j) at texel (c * tile_width + B + i, z * tile_height + B + j),
         # inside a border of B copies of the edge texels.
         slices = np.transpose(tile, (2, 1, 0, 3))  # (nz, ny, nx, 3)
         bordered = np.pad(slices, ((0, 0), (TILE_BORDER,) * 2, (TILE_BORDER,) * 2, (0, 0)), mode="edge")
-        tile_width, tile_height = layout.tile_size
         pixels[:, column * tile_width:(column + 1) * tile_width, :3] = bordered.reshape(nz * tile_height, tile_width, 3)
-    return layout, pixels
+    return pixels
 
 
-# Polynomials in the unit normal (x, y, z) whose first (L+1)^2 span bands 0..L on the sphere (L <= 2):
-# each is a sum of coefficient * product of axes; () is the constant 1.
+# Polynomials in the unit normal (x, y, z), each a sum of coefficient * product of axes (() is the constant 1):
+# the first 1, 4 and 9 span bands 0, 0-1 and 0-2 on the sphere, all 18 bands 0-2 and 4 (quartic monomials,
+# two or three per parity class of the axes, that with the lower ones span band 4; band 3 is not previewed).
 BASIS_POLYNOMIALS = (
     ((1.0, ()),),
     ((1.0, (1,)),),
@@ -129,6 +191,15 @@ BASIS_POLYNOMIALS = (
     ((1.0, (2, 2)),),
     ((1.0, (0, 2)),),
     ((1.0, (0, 0)), (-1.0, (1, 1))),
+    ((1.0, (0, 0, 1, 1)),),
+    ((1.0, (0, 0, 2, 2)),),
+    ((1.0, (1, 1, 2, 2)),),
+    ((1.0, (0, 0, 0, 1)),),
+    ((1.0, (0, 1, 2, 2)),),
+    ((1.0, (0, 0, 0, 2)),),
+    ((1.0, (0, 1, 1, 2)),),
+    ((1.0, (1, 1, 1, 2)),),
+    ((1.0, (0, 0, 1, 2)),),
 )
 
 
@@ -137,16 +208,19 @@ def polynomial_values(directions, polynomial):
     return sum(weight * np.prod(directions[:, list(axes)], axis=1) for weight, axes in polynomial)
 
 
-def basis_weights(lmax):
-    """Y_k(n) = sum_j weights[k, j] * polynomial_j(n) for bands 0..lmax (lmax <= 2), weights (K, K).
+def basis_weights(lmax, preview_lmax=PREVIEW_LMAX):
+    """Y_k(n) = sum_j weights[i, j] * polynomial_j(n) for the previewed coefficients k = preview_coefficients[i]
+    of an order-``lmax`` volume, weights (K, K) over the first K of BASIS_POLYNOMIALS.
 
     Solved from ``sh.evaluate`` on the sphere, so the node tree follows the one SH convention by
     construction; entries below 1e-12 (rounding of an exact zero) are dropped.
     """
-    count = sh.coeff_count(lmax)
+    indices = preview_coefficients(lmax, preview_lmax)
+    count = len(indices)
     directions = np.random.default_rng(0).standard_normal((4 * count, 3))  # any generic set: the fit is exact
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     design = np.stack([polynomial_values(directions, p) for p in BASIS_POLYNOMIALS[:count]], axis=1)
-    weights = np.linalg.lstsq(design, sh.evaluate(directions, lmax), rcond=None)[0].T
+    basis = sh.evaluate(directions, min(lmax, preview_lmax))[:, indices]
+    weights = np.linalg.lstsq(design, basis, rcond=None)[0].T
     weights[np.abs(weights) < 1e-12] = 0.0
     return weights

@@ -7,15 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from sh_probes_addon import preview_atlas, sh
+from sh_probes_addon import preview_atlas, sh, visibility_grid
 from sh_probes_addon.errors import SHProbesError
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.preview_atlas import TILE_BORDER
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
 
-def _volume(resolution=(3, 4, 2), lmax=2, lamp_count=5, seed=1):
-    """A sheared, rotated volume with random coefficients, gradients and lamp visibility."""
+def _volume(resolution=(3, 4, 2), lmax=2, lamp_count=5, seed=1, refinement=(1, 1, 1)):
+    """A sheared, rotated volume with random coefficients, gradients and lamp visibility (on a grid
+    ``refinement`` times finer than the probes')."""
     rng = np.random.default_rng(seed)
     matrix = np.eye(4)
     angle = math.radians(25.0)
@@ -27,7 +28,9 @@ def _volume(resolution=(3, 4, 2), lmax=2, lamp_count=5, seed=1):
              for n in range(lamp_count)]
     return ProbeVolume(resolution, matrix @ local_from_grid(resolution, 1.0), lmax,
                        rng.normal(size=resolution + (count, 3)), rng.normal(size=resolution + (3, count, 3)),
-                       lamps=lamps, lamp_visibility=rng.uniform(0.0, 1.0, (lamp_count,) + resolution))
+                       lamps=lamps, visibility_refinement=refinement,
+                       lamp_visibility=rng.uniform(0.0, 1.0, (lamp_count,)
+                                                   + visibility_grid.fine_resolution(resolution, refinement)))
 
 
 def _texel(pixels, layout, name, i, j, k):
@@ -88,24 +91,35 @@ def test_atlas_holds_coefficients_offsets_gradients_and_visibility_in_bordered_s
     np.testing.assert_array_equal(tile[:, -1], tile[:, -2])
 
 
-@pytest.mark.parametrize("resolution", [(3, 4, 2), (1, 3, 1), (2, 1, 4)])
-def test_node_group_lookup_reproduces_the_volume_everywhere(resolution):
-    """The node group's arithmetic (in float64 here) on the atlas equals ProbeVolume.sample with and
-    without gradients, at random points, on every cell boundary, on the outer probes and beyond the box."""
-    volume = _volume(resolution)
-    layout, pixels = preview_atlas.atlas_pixels(volume)
+def _query_grid(resolution, refinement=(1, 1, 1)):
+    """Grid coordinates (N, 3): random inside the lattice, on its edge and beyond the box, and exactly on
+    nodes of the lattice ``refinement`` times finer (the probes' own at 1), one axis at a time."""
     n = np.array(resolution, dtype=np.float64)
     rng = np.random.default_rng(4)
     grid = rng.uniform(-1.0, n, (200, 3))  # u in probe units: inside, on the lattice's edge and beyond the box
     boundaries = rng.uniform(-0.5, n - 0.5, (60, 3))
-    for axis in range(3):  # exactly on cell boundaries and outer probes, one axis at a time
-        boundaries[20 * axis:20 * (axis + 1), axis] = rng.integers(0, resolution[axis], 20)
-    grid = np.concatenate([grid, boundaries, np.array([[0.0, 0.0, 0.0], n - 1.0])])
+    for axis, k in enumerate(refinement):  # exactly on cell boundaries and outer nodes, one axis at a time
+        nodes = rng.integers(0, resolution[axis] * k, 20)
+        boundaries[20 * axis:20 * (axis + 1), axis] = (nodes - 0.5 * (k - 1)) / k
+    return np.concatenate([grid, boundaries, np.array([[0.0, 0.0, 0.0], n - 1.0])])
+
+
+@pytest.mark.parametrize("resolution, lmax", [((3, 4, 2), 2), ((1, 3, 1), 2), ((2, 1, 4), 2), ((3, 2, 2), 4)])
+def test_node_group_lookup_reproduces_the_volume_everywhere(resolution, lmax):
+    """The node group's arithmetic (in float64 here) on the atlas equals ProbeVolume.sample with and
+    without gradients, at random points, on every cell boundary, on the outer probes and beyond the box,
+    for every previewed coefficient (an order-4 volume's bands 0-2 and 4)."""
+    volume = _volume(resolution, lmax)
+    layout, pixels = preview_atlas.atlas_pixels(volume)
+    n = np.array(resolution, dtype=np.float64)
+    grid = _query_grid(resolution)
     points = grid @ volume.world_from_grid[:3, :3].T + volume.world_from_grid[:3, 3]
     weights_at = np.clip(grid, 0.0, n - 1.0)
     taylor = 2.0 * np.clip(grid, -0.5, n - 0.5) - weights_at  # the Coefficient group's Taylor input
-    expected_plain = volume.sample(points, use_gradients=False)
-    expected = volume.sample(points, use_gradients=True)
+    previewed = preview_atlas.preview_coefficients(lmax)
+    assert len(previewed) == layout.coefficient_count == {2: 9, 4: 18}[lmax]
+    expected_plain = volume.sample(points, use_gradients=False)[:, previewed]
+    expected = volume.sample(points, use_gradients=True)[:, previewed]
     assert np.max(np.abs(expected - expected_plain)) > 0.1  # the gradients matter here
     for k in range(layout.coefficient_count):
         plain = _node_group_lookup(pixels, layout, ("c", k), weights_at)
@@ -121,12 +135,70 @@ def test_atlas_refuses_what_a_gpu_cannot_sample():
     too_wide = _volume((400, 2, 2), lmax=2, lamp_count=0)
     with pytest.raises(SHProbesError, match="16384"):
         preview_atlas.atlas_pixels(too_wide)
+    # The visibility grid's own atlas: 8 x 8 nodes per cell of a 20^3 grid stack 160 slices of 162 texels.
+    too_tall = _volume((20, 20, 20), lmax=1, lamp_count=1, refinement=8)
+    preview_atlas.atlas_pixels(too_tall)  # the probes' atlas is fine
+    with pytest.raises(SHProbesError, match="visibility refinement"):
+        preview_atlas.visibility_atlas_pixels(too_tall)
 
 
-def test_basis_polynomials_follow_the_one_sh_convention(rng):
+def test_refinement_one_keeps_the_visibility_in_the_main_atlas():
+    volume = _volume()
+    layout, pixels = preview_atlas.atlas_pixels(volume)
+    assert preview_atlas.visibility_layout(volume) is None and preview_atlas.visibility_atlas_pixels(volume) is None
+    assert layout.columns[-2:] == (("vis", 0), ("vis", 1))
+    refined = _volume(refinement=(3, 2, 1))
+    layout, _ = preview_atlas.atlas_pixels(refined)
+    assert not any(name[0] == "vis" for name in layout.columns) and layout.resolution == (3, 4, 2)
+    fine = preview_atlas.visibility_layout(refined)
+    assert fine.resolution == (9, 8, 2) and fine.columns == (("vis", 0), ("vis", 1))
+
+
+@pytest.mark.parametrize("refinement", [(3, 2, 1), (2, 1, 3)])
+def test_visibility_lookup_on_the_finer_grid_reproduces_visibility_at(refinement):
+    """The node group's visibility lookup on the fine atlas, at v = k u + (k - 1) / 2 clamped to the fine
+    lattice, equals ProbeVolume.visibility_at inside, on fine nodes and beyond the box; the probe grid's
+    coordinates (what the single atlas used) would not."""
+    volume = _volume(refinement=refinement)
+    layout, pixels = preview_atlas.visibility_atlas_pixels(volume)
+    grid = _query_grid(volume.resolution, refinement)
+    points = grid @ volume.world_from_grid[:3, :3].T + volume.world_from_grid[:3, 3]
+    fine = np.clip(visibility_grid.fine_from_grid(grid, refinement), 0.0, np.array(layout.resolution) - 1.0)
+    expected = volume.visibility_at(points)  # (lamps, N)
+    looked_up = np.concatenate([_node_group_lookup(pixels, layout, ("vis", tile), fine) for tile in range(2)],
+                               axis=1)[:, :len(volume.lamps)]
+    np.testing.assert_allclose(looked_up, expected.T, atol=1e-6)
+    coarse = np.clip(grid, 0.0, np.array(volume.resolution) - 1.0)
+    wrong = _node_group_lookup(pixels, layout, ("vis", 0), coarse)
+    assert np.max(np.abs(wrong - expected[:3].T)) > 0.2
+
+
+@pytest.mark.parametrize("lmax", [1, 2, 4])
+def test_basis_polynomials_follow_the_one_sh_convention(rng, lmax):
     directions = rng.normal(size=(50, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    weights = preview_atlas.basis_weights(2)
-    polynomials = np.stack([preview_atlas.polynomial_values(directions, p) for p in preview_atlas.BASIS_POLYNOMIALS],
-                           axis=1)
-    np.testing.assert_allclose(polynomials @ weights.T, sh.evaluate(directions, 2), atol=1e-12)
+    weights = preview_atlas.basis_weights(lmax)
+    polynomials = np.stack([preview_atlas.polynomial_values(directions, p)
+                            for p in preview_atlas.BASIS_POLYNOMIALS[:len(weights)]], axis=1)
+    previewed = preview_atlas.preview_coefficients(lmax)
+    np.testing.assert_allclose(polynomials @ weights.T, sh.evaluate(directions, lmax)[:, previewed], atol=1e-12)
+
+
+def test_previewed_bands_give_the_whole_irradiance_up_to_order_5(rng):
+    """Bands 3 and 5 have a zero cosine lobe, so bands 0-2 and 4 are an order-5 volume's whole irradiance;
+    band 6 is not (order 6 says so)."""
+    assert [preview_atlas.preview_bands(lmax) for lmax in (1, 2, 3, 4, 5, 6)] == [
+        (0, 1), (0, 1, 2), (0, 1, 2), (0, 1, 2, 4), (0, 1, 2, 4), (0, 1, 2, 4)]
+    assert [preview_atlas.omitted_bands(lmax) for lmax in (3, 5, 6, 8)] == [(), (), (6,), (6, 8)]
+    assert preview_atlas.preview_bands(4, preview_lmax=2) == (0, 1, 2)
+    assert preview_atlas.omitted_bands(4, preview_lmax=2) == (4,)
+    directions = rng.normal(size=(40, 3))
+    coefficients = rng.normal(size=(sh.coeff_count(5), 3))
+    previewed = preview_atlas.preview_coefficients(5)
+    lobe = sh.cosine_lobe(5)[sh.degree_order(5)[0][previewed]]
+    normals = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    partial = sh.evaluate(normals, 5)[:, previewed] @ (lobe[:, None] * coefficients[previewed])
+    np.testing.assert_allclose(partial, sh.irradiance(coefficients, normals), atol=1e-12)
+    without_band_4 = preview_atlas.preview_coefficients(5, preview_lmax=2)
+    assert np.max(np.abs(partial - sh.evaluate(normals, 5)[:, without_band_4] @ (
+        sh.cosine_lobe(2)[sh.degree_order(2)[0]][:, None] * coefficients[without_band_4]))) > 0.01

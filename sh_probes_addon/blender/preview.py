@@ -9,7 +9,7 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..errors import SHProbesError
-from ..preview_atlas import PREVIEW_LMAX
+from ..preview_atlas import omitted_bands, preview_bands
 from . import props
 from .compat import node_tree
 from .node_builder import NodeBuilder, socket
@@ -166,8 +166,9 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
         except SHProbesError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
-        if volume.lmax > PREVIEW_LMAX:
-            self.report({"WARNING"}, f"The preview shows SH bands 0-{PREVIEW_LMAX} of this order-{volume.lmax} volume")
+        if omitted_bands(volume.lmax):
+            shown = ", ".join(map(str, preview_bands(volume.lmax)))
+            self.report({"WARNING"}, f"The preview shows SH bands {shown} of this order-{volume.lmax} volume")
         self.report({"INFO"}, f"Previewing {volume_object.name} on {len(targets)} object(s)")
         return {"FINISHED"}
 

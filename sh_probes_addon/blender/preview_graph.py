@@ -12,10 +12,14 @@ filtering, not as an exact bilinear blend; docs/preview.md, "EEVEE").
 Gradients use sum_i w_i (c_i + g_i . (u_t - (u_w + u_i) / 2)) = T(c - h . u_i) + (2 u_t - u_w) . T(h), T the
 trilinear filter, u grid coordinates (probe (i, j, k) at (i, j, k)), u_w and u_t the point clamped to the
 lattice and to the box, g the gradient in grid units and h = g / 2, so they cost lookups only. Bands 0 to
-2 are evaluated; a volume of higher order is previewed with those bands.
+2 and 4 are evaluated (``preview_atlas.preview_bands``: band 3's and 5's cosine-lobe factors are 0); a volume
+of order 6 or more is previewed with those bands.
 
 Two inner groups per volume, "SH Probes Lookup: <name>" (one trilinear lookup) and "SH Probes
-Coefficient: <name>" (one interpolated coefficient), keep the main group small, and so fast to build.
+Coefficient: <name>" (one interpolated coefficient), keep the main group small, and so fast to build. A
+visibility grid finer than the probes' has its own atlas image and lookup group ("SH Probes Visibility:
+<name>", "SH Probes Visibility Lookup: <name>"), addressed at the fine grid coordinate
+v = k u + (k - 1) / 2 (``visibility_grid.fine_from_grid``) clamped to the fine lattice.
 """
 
 import math
@@ -24,7 +28,17 @@ import bpy
 import numpy as np
 
 from .. import sh
-from ..preview_atlas import BASIS_POLYNOMIALS, PREVIEW_LMAX, TILE_BORDER, atlas_pixels, basis_weights
+from ..preview_atlas import (
+    BASIS_POLYNOMIALS,
+    PREVIEW_LMAX,
+    TILE_BORDER,
+    atlas_pixels,
+    basis_weights,
+    omitted_bands,
+    preview_bands,
+    preview_coefficients,
+    visibility_atlas_pixels,
+)
 from .node_builder import NodeBuilder
 from .preview_lamps import lamp_irradiance
 
@@ -34,6 +48,8 @@ PREVIEW_PREFIX = "SH Probes Preview: "
 ATLAS_PREFIX = "SH Probes Atlas: "
 LOOKUP_PREFIX = "SH Probes Lookup: "
 COEFFICIENT_PREFIX = "SH Probes Coefficient: "
+VISIBILITY_PREFIX = "SH Probes Visibility: "
+VISIBILITY_LOOKUP_PREFIX = "SH Probes Visibility Lookup: "
 
 # An unlinked Normal input is (0, 0, 0) and an unlinked Position input this far away: shader node
 # groups have no "use the shading normal / position when unlinked" default, so the group detects these.
@@ -126,29 +142,45 @@ def _group_tree(name, wanted, defaults=None):
     return tree
 
 
-def build_preview(volume, volume_object_name):
+def build_preview(volume, volume_object_name, preview_lmax=PREVIEW_LMAX):
     """Create or rebuild in place the preview node group of ``volume`` (a ProbeVolume); returns it.
 
-    The group, its two inner groups and its atlas image are named after ``volume_object_name``; materials
-    that use the group keep working after a rebuild. Coefficients of bands above PREVIEW_LMAX are not
-    previewed (the group's description and a frame label say so).
+    The group, its inner groups and its atlas images are named after ``volume_object_name``; materials
+    that use the group keep working after a rebuild. Bands above ``preview_lmax`` (at most PREVIEW_LMAX)
+    are not previewed (the group's description and a frame label say so).
     """
     name = preview_name(volume_object_name)
     tree = _group_tree(name, _PREVIEW_SOCKETS, _PREVIEW_DEFAULTS)  # emptied first: its inner groups have no user
-    layout, pixels = atlas_pixels(volume)
+    layout, pixels = atlas_pixels(volume, preview_lmax)
+    fine = visibility_atlas_pixels(volume)
     image = _store_atlas(ATLAS_PREFIX + volume_object_name, pixels)
     lookup = _lookup_group(LOOKUP_PREFIX + volume_object_name, image, layout)
     coefficient = _coefficient_group(COEFFICIENT_PREFIX + volume_object_name, lookup, layout)
-    _build_graph(tree, volume, layout, lookup, coefficient)
-    bands = min(volume.lmax, PREVIEW_LMAX)
-    note = f"SH bands 0-{bands} of a volume of order {volume.lmax}"
-    if volume.lmax > PREVIEW_LMAX:
-        note += f": bands {PREVIEW_LMAX + 1}-{volume.lmax} are not previewed"
+    visibility = (layout, lookup)
+    if fine is None:  # at refinement 1 the visibility sits in the main atlas: drop a finer one's datablocks
+        _remove(bpy.data.node_groups, VISIBILITY_LOOKUP_PREFIX + volume_object_name)
+        _remove(bpy.data.images, VISIBILITY_PREFIX + volume_object_name)
+    else:
+        fine_image = _store_atlas(VISIBILITY_PREFIX + volume_object_name, fine[1])
+        visibility = (fine[0], _lookup_group(VISIBILITY_LOOKUP_PREFIX + volume_object_name, fine_image, fine[0]))
+    _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax)
+    bands = preview_bands(volume.lmax, preview_lmax)
+    note = f"SH bands {', '.join(map(str, bands))} of a volume of order {volume.lmax}"
+    omitted = omitted_bands(volume.lmax, preview_lmax)
+    if omitted:
+        note += f": bands {', '.join(map(str, omitted))} are not previewed"
+    elif volume.lmax > bands[-1]:
+        note += f" (bands above {bands[-1]} add no irradiance)"
     tree.description = f"Interpolated probe lighting of {volume_object_name}. {note}."
     frame = tree.nodes.new("NodeFrame")
     frame.name = frame.label = note
     frame.location = (0.0, 200.0)
     return tree
+
+
+def _remove(collection, name):
+    if collection.get(name) is not None:
+        collection.remove(collection[name])
 
 
 def _lookup_group(name, image, layout):
@@ -216,7 +248,9 @@ def _coefficient_group(name, lookup, layout):
     return tree
 
 
-def _build_graph(tree, volume, layout, lookup, coefficient):
+def _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax):
+    """The main group. ``visibility``: (layout, lookup group) of the lamps' visibility tiles, the main
+    atlas's own or the finer grid's."""
     nodes = NodeBuilder(tree)
     group_in = nodes.node("NodeGroupInput").outputs
     geometry = nodes.node("ShaderNodeNewGeometry").outputs
@@ -247,8 +281,7 @@ def _build_graph(tree, volume, layout, lookup, coefficient):
     # Each term is accumulated before the next one's lookups start (the After inputs): Cycles' SVM has a
     # 255-float stack, and without that order it may fetch every texture first and hold them all.
     nodes.stage = 8
-    lmax = min(volume.lmax, PREVIEW_LMAX)
-    weights = _irradiance_weights(nodes, normal, lmax)
+    weights = _irradiance_weights(nodes, normal, volume.lmax, preview_lmax)
     irradiance = None
     for k, weight in enumerate(weights):
         value = nodes.group(coefficient, Index=float(k), Taylor=taylor, After=irradiance,
@@ -256,10 +289,24 @@ def _build_graph(tree, volume, layout, lookup, coefficient):
         term = nodes.vector("SCALE", value, scale=weight)
         irradiance = term if irradiance is None else nodes.vector("ADD", irradiance, term)
 
+    visibility_layout, visibility_lookup = visibility
+    if visibility_layout is not layout and volume.lamps:
+        # Fine grid coordinates v = k u + (k - 1) / 2 of the unclamped u, clamped to the fine lattice, computed
+        # once the coefficients are summed: they are not held on Cycles' stack through the sum.
+        delayed = nodes.after(irradiance, position)
+        fine = []
+        for axis, (count, k) in enumerate(zip(visibility_layout.resolution, volume.visibility_refinement)):
+            row = tuple(float(k * v) for v in grid_from_world[axis, :3])
+            offset = float(k * grid_from_world[axis, 3] + 0.5 * (k - 1))
+            fine.append(nodes.clamp(nodes.math("ADD", nodes.vector("DOT_PRODUCT", delayed, row), offset),
+                                    0.0, count - 1.0))
+        corners = _corner_coordinates(nodes, visibility_layout, fine)
+
     nodes.stage = 12
     for number, lamp in enumerate(volume.lamps):
         if number % 3 == 0:
-            visibility = nodes.separate(nodes.group(lookup, Column=float(layout.column(("vis", number // 3))),
+            column = float(visibility_layout.column(("vis", number // 3)))
+            visibility = nodes.separate(nodes.group(visibility_lookup, Column=column,
                                                     After=irradiance, **corners)["Value"])
         lit = lamp_irradiance(nodes, lamp, nodes.after(irradiance, position), normal)
         irradiance = nodes.vector("ADD", irradiance, nodes.vector("SCALE", lit, scale=visibility[number % 3]))
@@ -293,28 +340,36 @@ def _corner_coordinates(nodes, layout, grid):
     return {"Texel": nodes.combine(column, row, 0.0), "Fraction": nodes.combine(*fraction)}
 
 
-def _irradiance_weights(nodes, normal, lmax):
-    """Sockets (or a constant for band 0) A_l Y_k(n), k < (lmax+1)^2: irradiance = sum_k weight_k c_k."""
+def _irradiance_weights(nodes, normal, lmax, preview_lmax):
+    """Sockets (or a constant for band 0) A_l Y_k(n) of the previewed coefficients k of an order-``lmax``
+    volume (``preview_coefficients``): irradiance = sum_k weight_k c_k."""
     axes = nodes.separate(normal)
-    count = sh.coeff_count(lmax)
+    indices = preview_coefficients(lmax, preview_lmax)
+    products = {}  # factors -> socket: each product is one multiply onto its prefix's
+
+    def product(factors):
+        if factors not in products:
+            products[factors] = (axes[factors[0]] if len(factors) == 1
+                                 else nodes.math("MULTIPLY", product(factors[:-1]), axes[factors[-1]]))
+        return products[factors]
+
     polynomials = [None]  # the constant 1
-    for polynomial in BASIS_POLYNOMIALS[1:count]:
+    for polynomial in BASIS_POLYNOMIALS[1:len(indices)]:
         value = None
         for coefficient, factors in polynomial:
-            term = axes[factors[0]]
-            for axis in factors[1:]:
-                term = nodes.math("MULTIPLY", term, axes[axis])
+            term = product(factors)
             if value is None:
                 value = term if coefficient == 1.0 else nodes.math("MULTIPLY", term, coefficient)
             else:
                 value = nodes.math("MULTIPLY_ADD", term, coefficient, value)
         polynomials.append(value)
-    lobe = sh.cosine_lobe(lmax)[sh.degree_order(lmax)[0]]
+    top = min(lmax, preview_lmax)
+    lobe = sh.cosine_lobe(top)[sh.degree_order(top)[0][indices]]
     weights = []
-    for k, row in enumerate(basis_weights(lmax)):
+    for i, row in enumerate(basis_weights(lmax, preview_lmax)):
         weight = 0.0
         for j in np.flatnonzero(row):  # j = 0, the constant, comes first
-            scale = float(lobe[k] * row[j])
+            scale = float(lobe[i] * row[j])
             weight = weight + scale if j == 0 else nodes.math("MULTIPLY_ADD", polynomials[j], scale, weight)
         weights.append(weight)
     return weights
