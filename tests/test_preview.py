@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from sh_probes_addon import preview_atlas, sh
+from sh_probes_addon import preview_atlas, sh, visibility_grid
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -71,20 +71,38 @@ def _lamps():
     ]
 
 
-def synthetic_volume(lmax=2, with_lamps=True, resolution=RESOLUTION):
+def synthetic_volume(lmax=2, with_lamps=True, resolution=RESOLUTION, refinement=(1, 1, 1)):
+    """The smooth field on a sheared grid with five on-the-fly lamps of random visibility; with a
+    ``refinement``, on the finer visibility grid, each lamp's visibility also steps sharply between two
+    probes (``stepped_visibility``)."""
     world_from_grid = _volume_matrix() @ local_from_grid(resolution, 1.0)
     indices = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1).reshape(-1, 3)
     positions = indices @ world_from_grid[:3, :3].T + world_from_grid[:3, 3]
     coefficients, gradients = _field(positions, lmax)
     lamps = _lamps() if with_lamps else []
     rng = np.random.default_rng(3)
+    fine = visibility_grid.fine_resolution(resolution, refinement)
+    visibility = rng.uniform(0.3, 1.0, (len(lamps),) + fine)
+    if tuple(refinement) != (1, 1, 1):
+        visibility *= stepped_visibility(len(lamps), fine)
     return ProbeVolume(
         resolution, world_from_grid, lmax,
         coefficients.reshape(resolution + coefficients.shape[1:]),
         gradients.reshape(resolution + gradients.shape[1:]),
-        lamps=lamps,
-        lamp_visibility=rng.uniform(0.3, 1.0, (len(lamps),) + resolution),
+        lamps=lamps, lamp_visibility=visibility, visibility_refinement=refinement,
     )
+
+
+def stepped_visibility(lamp_count, fine):
+    """(lamp_count,) + fine factors: lamp n dark (0.1) on one side of a plane of fine nodes along axis
+    n mod 2, the plane just past the middle of the lattice, so the step lies between two probes' nodes."""
+    nodes = np.moveaxis(np.indices(fine), 0, -1)
+    factors = np.ones((lamp_count,) + tuple(fine))
+    for number in range(lamp_count):
+        axis = number % 2
+        dark = nodes[..., axis] >= fine[axis] // 2 + 1 if number % 4 < 2 else nodes[..., axis] < fine[axis] // 2
+        factors[number][dark] = 0.1
+    return factors
 
 
 def _scene(bpy):
@@ -162,7 +180,7 @@ def _relative_error(image, mask, truth):
 
 
 @pytest.mark.render
-@pytest.mark.parametrize("lmax", [2, 1])
+@pytest.mark.parametrize("lmax", [4, 2, 1])
 def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
     from sh_probes_addon.blender import preview
 
@@ -186,6 +204,15 @@ def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
     with_gradients = volume.irradiance(points, normals, use_gradients=True)
     without = volume.irradiance(points, normals, use_gradients=False)
     assert np.max(np.abs(with_gradients - without) / without) > 0.05
+    if lmax == 4:  # band 4 changes the picture by far more than the tolerance
+        assert np.max(_band_4_share(volume, points, normals)) > 1e-2
+
+
+def _band_4_share(volume, points, normals):
+    """|band 4's irradiance| / |E| per pixel: what a preview of bands 0-2 alone would miss."""
+    band = sh.degree_order(4)[0] == 4
+    part = sh.irradiance(np.where(band[:, None], volume.sample(points), 0.0), normals)
+    return np.max(np.abs(part), axis=1) / np.max(np.abs(volume.irradiance(points, normals)), axis=1)
 
 
 def _pixel_difference(image, reference):
@@ -209,20 +236,52 @@ def _eevee(bpy):
 
 @pytest.mark.render
 @pytest.mark.slow
-def test_eevee_preview_matches_irradiance(blender, tmp_path):
-    """EEVEE shows ProbeVolume.irradiance as closely as Cycles does, up to its half-float film (2^-11)."""
+@pytest.mark.parametrize("lmax", [2, 4])
+def test_eevee_preview_matches_irradiance(blender, tmp_path, lmax):
+    """EEVEE shows ProbeVolume.irradiance as closely as Cycles does, up to its half-float film (2^-11),
+    at order 2 and at order 4 (bands 0-2 and 4)."""
     from sh_probes_addon.blender import preview
 
     scene, objects = _scene(blender)
-    volume = synthetic_volume(2)
+    volume = synthetic_volume(lmax)
     mask, points, normals = _pixel_hits(blender, scene)
     preview.apply_preview(objects, volume, "Volume")
     image = _render(blender, scene, tmp_path / "eevee.exr", _eevee(blender))
     truth = volume.irradiance(points, normals) / math.pi
     error = _pixel_difference(image[mask], truth)
-    _print_summary("EEVEE vs irradiance", error, f"mean ratio {np.mean(image[mask] / truth):.5f}")
+    _print_summary(f"EEVEE vs irradiance, order {lmax}", error, f"mean ratio {np.mean(image[mask] / truth):.5f}")
     assert np.percentile(error, 99) < 0.005, np.percentile(error, 99)
     assert error.max() < 0.01, error.max()
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("engine", ["CYCLES", pytest.param("EEVEE", marks=pytest.mark.slow)])
+def test_preview_reads_a_visibility_grid_finer_than_the_probes(blender, tmp_path, engine):
+    """Refinement (3, 2, 1): each lamp's visibility steps sharply between two probes on the 9 x 8 x 2 grid.
+    Both engines show ProbeVolume.irradiance per pixel; the same lamps with their visibility at the probes
+    alone (refinement 1) differ by far more, so a wrong mapping onto the fine grid fails."""
+    from sh_probes_addon.blender import preview
+
+    scene, objects = _scene(blender)
+    volume = synthetic_volume(2, refinement=(3, 2, 1))
+    mask, points, normals = _pixel_hits(blender, scene)
+    preview.apply_preview(objects, volume, "Volume")
+    # Two tiles (five lamps, three a tile) of 9 x 8 nodes and their borders, two slices.
+    assert blender.data.images["SH Probes Visibility: Volume"].size[:] == (2 * (9 + 2), (8 + 2) * 2)
+    engine = _eevee(blender) if engine == "EEVEE" else engine
+    image = _render(blender, scene, tmp_path / "refined.exr", engine)
+    truth = volume.irradiance(points, normals) / math.pi
+    error = _pixel_difference(image[mask], truth)
+    _print_summary(f"{engine} vs irradiance, visibility refinement (3, 2, 1)", error)
+    coarse = ProbeVolume(volume.resolution, volume.world_from_grid, volume.lmax, volume.coefficients,
+                         volume.gradients, lamps=volume.lamps,
+                         lamp_visibility=volume.visibility_at(volume.probe_positions()))
+    assert np.percentile(_pixel_difference(coarse.irradiance(points, normals) / math.pi, truth), 90) > 0.05
+    if engine == "CYCLES":
+        assert error.max() < 1e-4, error.max()
+    else:
+        assert np.percentile(error, 99) < 0.005, np.percentile(error, 99)
+        assert error.max() < 0.01, error.max()
 
 
 def _shadow_scene(bpy):
@@ -302,8 +361,10 @@ def test_group_is_rebuilt_in_place_and_materials_come_back(blender):
     objects = [two_slots, bare, shared]
     before = {obj.name: _slots(obj) for obj in objects}
 
-    material = preview.apply_preview(objects, synthetic_volume(2), "Volume")
+    material = preview.apply_preview(objects, synthetic_volume(2, refinement=(3, 2, 1)), "Volume")
     tree = bpy.data.node_groups[preview_graph.preview_name("Volume")]
+    assert "SH Probes Visibility: Volume" in bpy.data.images  # the finer visibility grid's own atlas
+    assert "SH Probes Visibility Lookup: Volume" in bpy.data.node_groups
     assert tree.name == "SH Probes Preview: Volume"
     inputs = [(item.name, item.socket_type) for item in tree.interface.items_tree if item.in_out == "INPUT"]
     outputs = [item.name for item in tree.interface.items_tree if item.in_out == "OUTPUT"]
@@ -324,8 +385,11 @@ def test_group_is_rebuilt_in_place_and_materials_come_back(blender):
     image = bpy.data.images["SH Probes Atlas: Volume"]
     assert tuple(image.size) != old_size
     assert tuple(image.size) == (preview_atlas.atlas_layout(higher).width, preview_atlas.atlas_layout(higher).height)
-    assert preview_atlas.atlas_layout(higher).coefficient_count == 9  # order 3 previews bands 0-2, and says so
-    assert "bands 3-3 are not previewed" in tree.description
+    assert preview_atlas.atlas_layout(higher).coefficient_count == 9  # order 3: bands 0-2, band 3 adds nothing
+    assert "bands 0, 1, 2 of a volume of order 3 (bands above 2 add no irradiance)" in tree.description
+    # Refinement 1: the visibility is back in the main atlas, the finer grid's datablocks are gone.
+    assert "SH Probes Visibility: Volume" not in bpy.data.images
+    assert "SH Probes Visibility Lookup: Volume" not in bpy.data.node_groups
     group_nodes = [node for node in material.node_tree.nodes if node.type == "GROUP"]
     assert [node.node_tree for node in group_nodes] == [tree]
 
@@ -347,13 +411,13 @@ def test_operators_apply_and_remove_the_preview_of_the_active_volume(addon):
     bpy.context.scene.collection.objects.link(volume_object)
     volume_object.sh_probes.is_volume = True
     assert not bpy.ops.sh_probes.apply_preview.poll()  # no bake yet
-    props.store_volume(volume_object, synthetic_volume(3, with_lamps=False, resolution=(2, 2, 2)))
+    props.store_volume(volume_object, synthetic_volume(6, with_lamps=False, resolution=(2, 2, 2)))
     cube.select_set(True)
     bpy.context.view_layer.objects.active = volume_object
     assert bpy.ops.sh_probes.apply_preview.poll()
     assert bpy.ops.sh_probes.apply_preview() == {"FINISHED"}
     assert cube.material_slots[0].material.name == preview_graph.preview_name("Probes")
-    assert "not previewed" in bpy.data.node_groups[preview_graph.preview_name("Probes")].description
+    assert "bands not previewed: 6" in bpy.data.node_groups[preview_graph.preview_name("Probes")].description
     bpy.context.view_layer.objects.active = cube
     assert bpy.ops.sh_probes.remove_preview() == {"FINISHED"}
     assert [slot.material for slot in cube.material_slots] == [own]

@@ -168,7 +168,7 @@ def build_preview(volume, volume_object_name, preview_lmax=PREVIEW_LMAX):
     note = f"SH bands {', '.join(map(str, bands))} of a volume of order {volume.lmax}"
     omitted = omitted_bands(volume.lmax, preview_lmax)
     if omitted:
-        note += f": bands {', '.join(map(str, omitted))} are not previewed"
+        note += f"; bands not previewed: {', '.join(map(str, omitted))}"
     elif volume.lmax > bands[-1]:
         note += f" (bands above {bands[-1]} add no irradiance)"
     tree.description = f"Interpolated probe lighting of {volume_object_name}. {note}."
