@@ -1,7 +1,8 @@
 """What the preview material costs: EEVEE's uniform block, and frame times against a plain diffuse frame.
 
-Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2] [--lamps 0 1 5 8]
-       .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--repeats 5]
+Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2 4] [--lamps 0 1 5 8]
+       .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--orders 2 4] [--repeats 5]
+       .venv/bin/python benchmarks/preview_cost.py build [--orders 1 2 4] [--repeats 5]
 
 Both use a volume of a 3 x 4 x 2 grid with gradients and on-the-fly lamps of every kind in turn (point,
 sphere, spot, sun, rectangle, disc, ...; a round area lamp is 64 edges of node graph): only the graph's
@@ -17,9 +18,12 @@ enough to pass the limit on their own. The block then is SIZE - PAD_TEXTURES PAD
 and lamp count, with the limit.
 
 ``frames``: a plane and a smooth sphere seen from above (FRAME_SIZE pixels, FRAME_SAMPLES samples), once
-with the preview material (order 2, 5 lamps) and once with a plain white diffuse material lit by the
-world only; each rendered once (EEVEE compiles its shaders then; that frame's time is printed), then
-``--repeats`` times: the median frame times and their ratio, per engine.
+with a plain white diffuse material lit by the world only and once with the preview material of each
+order (5 lamps); each rendered once (EEVEE compiles its shaders then; that frame's time is printed), then
+``--repeats`` times: the median frame times and their ratio, per engine and order.
+
+``build``: seconds ``apply_preview`` takes to (re)build the node group, its inner groups and atlas per
+order (5 lamps), median of ``--repeats`` rebuilds after a first build, and the main group's node count.
 """
 
 import argparse
@@ -189,7 +193,7 @@ def frame_seconds(scene, engine, repeats, directory):
     return seconds[0], seconds[1:]
 
 
-def frames(engines, repeats):
+def frames(engines, orders, repeats):
     scene, objects = frames_scene()
     white = plain_material()
     rows = []
@@ -199,19 +203,41 @@ def frames(engines, repeats):
             for obj in objects:
                 obj.data.materials.clear()
                 obj.data.materials.append(white)
-            plain_first, plain = frame_seconds(scene, engine, repeats, directory)
-            preview.apply_preview(objects, volume(2, 5), "Volume")
-            preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
-            preview.remove_preview(objects)
-            print(f"{engine}: plain {plain_first:.2f}, then {plain}; preview {preview_first:.2f}, then {previewed}",
-                  flush=True)
-            plain, previewed = statistics.median(plain), statistics.median(previewed)
-            rows.append([engine, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}", f"{previewed:.2f}",
-                         f"{previewed / plain:.2f}"])
-    print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, median of {repeats} after a "
-          f"first frame, Blender {bpy.app.version_string}")
-    print(common.markdown_table(["engine", "first frame s (plain / preview)", "plain diffuse s",
-                                 "preview s (order 2, 5 lamps)", "ratio"], rows))
+            plain_first, plain_seconds = frame_seconds(scene, engine, repeats, directory)
+            print(f"{engine}: plain {plain_first:.2f}, then {plain_seconds}", flush=True)
+            plain = statistics.median(plain_seconds)
+            for lmax in orders:
+                preview.apply_preview(objects, volume(lmax, 5), "Volume")
+                preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
+                preview.remove_preview(objects)
+                print(f"{engine}, order {lmax}: preview {preview_first:.2f}, then {previewed}", flush=True)
+                previewed = statistics.median(previewed)
+                rows.append([engine, lmax, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}",
+                             f"{previewed:.2f}", f"{previewed / plain:.2f}"])
+    print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, 5 lamps, median of {repeats} "
+          f"after a first frame, Blender {bpy.app.version_string}")
+    print(common.markdown_table(["engine", "order", "first frame s (plain / preview)", "plain diffuse s", "preview s",
+                                 "ratio"], rows))
+
+
+def build(orders, repeats):
+    common.fresh_scene()
+    bpy.ops.mesh.primitive_plane_add(size=2.0)
+    plane = bpy.context.object
+    rows = []
+    for lmax in orders:
+        probes = volume(lmax, 5)
+        seconds = []
+        for _ in range(repeats + 1):
+            started = time.perf_counter()
+            preview.apply_preview([plane], probes, "Volume")
+            seconds.append(time.perf_counter() - started)
+        node_count = len(bpy.data.node_groups[preview.preview_name("Volume")].nodes)
+        print(f"order {lmax}: first {seconds[0]:.2f} s, then {seconds[1:]}, {node_count} nodes", flush=True)
+        rows.append([lmax, f"{seconds[0]:.2f}", f"{statistics.median(seconds[1:]):.2f}", node_count])
+    print(f"\nBuilding the preview (5 lamps, gradients), median of {repeats} rebuilds, "
+          f"Blender {bpy.app.version_string}")
+    print(common.markdown_table(["order", "first build s", "rebuild s", "main group nodes"], rows))
 
 
 def uniforms(orders, lamp_counts):
@@ -229,15 +255,21 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     uniform_parser = commands.add_parser("uniforms", help="EEVEE's uniform block against order and lamps")
-    uniform_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2])
+    uniform_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
     uniform_parser.add_argument("--lamps", nargs="+", type=int, default=[0, 1, 5, 8])
     uniform_parser.add_argument("--one", nargs=2, type=int, help=argparse.SUPPRESS)
     frame_parser = commands.add_parser("frames", help="frame times against a plain diffuse frame")
     frame_parser.add_argument("--engines", nargs="+", choices=["CYCLES", "EEVEE"], default=["CYCLES", "EEVEE"])
+    frame_parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
     frame_parser.add_argument("--repeats", type=int, default=5)
+    build_parser = commands.add_parser("build", help="seconds to build the node group per order")
+    build_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
+    build_parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     if args.command == "frames":
-        frames(args.engines, args.repeats)
+        frames(args.engines, args.orders, args.repeats)
+    elif args.command == "build":
+        build(args.orders, args.repeats)
     elif args.one:
         measure_one(*args.one)
     else:
