@@ -1,6 +1,6 @@
 """What the preview material costs: EEVEE's uniform block, and frame times against a plain diffuse frame.
 
-Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2 4] [--lamps 0 1 5 8]
+Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2 4] [--lamps 0 1 5 8] [--refinements 1 2]
        .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--orders 2 4] [--repeats 5]
        .venv/bin/python benchmarks/preview_cost.py build [--orders 1 2 4] [--repeats 5]
 
@@ -14,8 +14,8 @@ shader whose block passes the GPU's limit (64 KB in software GL) and names both 
 ("Uniform block node_tree too big (SIZE/LIMIT)"). So each measurement renders, in its own Blender
 process, the preview on a small plane with a known pad added to the material: PAD_TEXTURES image
 textures with a texture mapping, PAD_BYTES each (measured: SIZE grows by exactly that per texture),
-enough to pass the limit on their own. The block then is SIZE - PAD_TEXTURES PAD_BYTES. Printed per order
-and lamp count, with the limit.
+enough to pass the limit on their own. The block then is SIZE - PAD_TEXTURES PAD_BYTES. Printed per order,
+lamp count and visibility refinement (2: the lamps' visibility in its own atlas), with the limit.
 
 ``frames``: a plane and a smooth sphere seen from above (FRAME_SIZE pixels, FRAME_SAMPLES samples), once
 with a plain white diffuse material lit by the world only and once with the preview material of each
@@ -53,12 +53,13 @@ FRAME_SAMPLES = 4
 TOO_BIG = re.compile(r"Uniform block node_tree too big \((\d+)/(\d+)\)")
 
 
-def volume(lmax, lamp_count):
+def volume(lmax, lamp_count, refinement=1):
     """A ProbeVolume with gradients and ``lamp_count`` on-the-fly lamps (point, sphere, spot, sun,
-    rectangle, disc, ...); only the graph's structure matters here, not the values."""
+    rectangle, disc, ...) whose visibility grid is ``refinement`` times finer than the probes' (its own
+    atlas and lookup when above 1); only the graph's structure matters here, not the values."""
     from mathutils import Euler, Matrix
 
-    from sh_probes_addon import sh
+    from sh_probes_addon import sh, visibility_grid
     from sh_probes_addon.lamps import Lamp
     from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -83,9 +84,10 @@ def volume(lmax, lamp_count):
     resolution = (3, 4, 2)
     count = sh.coeff_count(lmax)
     coefficients = np.ones(resolution + (count, 3))
+    fine = visibility_grid.fine_resolution(resolution, refinement)
     return ProbeVolume(resolution, local_from_grid(resolution, 1.0), lmax, coefficients,
-                       np.zeros(resolution + (3, count, 3)), lamps=lamps,
-                       lamp_visibility=np.ones((lamp_count,) + resolution) if lamps else None)
+                       np.zeros(resolution + (3, count, 3)), lamps=lamps, visibility_refinement=refinement,
+                       lamp_visibility=np.ones((lamp_count,) + fine) if lamps else None)
 
 
 def _colour_mix(nodes, a, b, factor):
@@ -134,23 +136,25 @@ def top_camera(scene, width):
     scene.camera = camera
 
 
-def measure_one(lmax, lamp_count):
+def measure_one(lmax, lamp_count, refinement):
     """In this process: render the padded preview in EEVEE (4 x 4 pixels); EEVEE prints the block size."""
     scene = common.fresh_scene()
     bpy.ops.mesh.primitive_plane_add(size=2.0)
     plane = bpy.context.object
     top_camera(scene, 2.0)
     scene.render.resolution_x = scene.render.resolution_y = 4
-    add_pad(preview.apply_preview([plane], volume(lmax, lamp_count), "Volume"), PAD_TEXTURES)
+    add_pad(preview.apply_preview([plane], volume(lmax, lamp_count, refinement), "Volume"),
+            PAD_TEXTURES)
     scene.render.engine = eevee_engine()
     scene.eevee.taa_render_samples = 1
     scene.render.filepath = os.path.join(os.environ.get("TMPDIR", "/tmp"), "sh_probes_eevee_uniforms.png")
     bpy.ops.render.render(write_still=True)
 
 
-def block_size(lmax, lamp_count):
+def block_size(lmax, lamp_count, refinement):
     """(block bytes, limit bytes) of the preview of an order-``lmax`` volume with ``lamp_count`` lamps."""
-    command = [sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count)]
+    command = [sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count),
+               str(refinement)]
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     sizes = TOO_BIG.findall(result.stdout + result.stderr)
     if not sizes:
@@ -240,15 +244,18 @@ def build(orders, repeats):
     print(common.markdown_table(["order", "first build s", "rebuild s", "main group nodes"], rows))
 
 
-def uniforms(orders, lamp_counts):
+def uniforms(orders, lamp_counts, refinements):
     rows = []
     for lmax in orders:
         for lamp_count in lamp_counts:
-            size, limit = block_size(lmax, lamp_count)
-            rows.append([lmax, lamp_count, size, f"{100.0 * size / limit:.1f}%"])
-            print(f"order {lmax}, {lamp_count} lamps: {size} bytes of {limit}", flush=True)
+            for refinement in refinements if lamp_count else [1]:
+                size, limit = block_size(lmax, lamp_count, refinement)
+                rows.append([lmax, lamp_count, refinement, size, f"{100.0 * size / limit:.1f}%"])
+                print(f"order {lmax}, {lamp_count} lamps, refinement {refinement}: {size} bytes of {limit}",
+                      flush=True)
     print(f"\nEEVEE's node_tree uniform block of the preview material (gradients on), Blender {bpy.app.version_string}")
-    print(common.markdown_table(["order", "on-the-fly lamps", "block bytes", "share of the limit"], rows))
+    print(common.markdown_table(["order", "on-the-fly lamps", "visibility refinement", "block bytes",
+                                 "share of the limit"], rows))
 
 
 def main(argv=None):
@@ -257,7 +264,8 @@ def main(argv=None):
     uniform_parser = commands.add_parser("uniforms", help="EEVEE's uniform block against order and lamps")
     uniform_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
     uniform_parser.add_argument("--lamps", nargs="+", type=int, default=[0, 1, 5, 8])
-    uniform_parser.add_argument("--one", nargs=2, type=int, help=argparse.SUPPRESS)
+    uniform_parser.add_argument("--refinements", nargs="+", type=int, default=[1, 2])
+    uniform_parser.add_argument("--one", nargs=3, type=int, help=argparse.SUPPRESS)
     frame_parser = commands.add_parser("frames", help="frame times against a plain diffuse frame")
     frame_parser.add_argument("--engines", nargs="+", choices=["CYCLES", "EEVEE"], default=["CYCLES", "EEVEE"])
     frame_parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
@@ -273,7 +281,7 @@ def main(argv=None):
     elif args.one:
         measure_one(*args.one)
     else:
-        uniforms(args.orders, args.lamps)
+        uniforms(args.orders, args.lamps, args.refinements)
 
 
 if __name__ == "__main__":

@@ -418,6 +418,9 @@ def test_operators_apply_and_remove_the_preview_of_the_active_volume(addon):
     assert bpy.ops.sh_probes.apply_preview() == {"FINISHED"}
     assert cube.material_slots[0].material.name == preview_graph.preview_name("Probes")
     assert "bands not previewed: 6" in bpy.data.node_groups[preview_graph.preview_name("Probes")].description
+    assert bpy.ops.sh_probes.apply_preview(band_4=False) == {"FINISHED"}  # the faster bands 0-2 preview
+    assert "bands not previewed: 4, 6" in bpy.data.node_groups[preview_graph.preview_name("Probes")].description
+    assert bpy.data.images[preview_graph.ATLAS_PREFIX + "Probes"].size[0] == 9 * 5 * (2 + 2)  # 9 coefficients
     bpy.context.view_layer.objects.active = cube
     assert bpy.ops.sh_probes.remove_preview() == {"FINISHED"}
     assert [slot.material for slot in cube.material_slots] == [own]

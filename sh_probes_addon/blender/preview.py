@@ -9,14 +9,14 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..errors import SHProbesError
-from ..preview_atlas import omitted_bands, preview_bands
+from ..preview_atlas import PREVIEW_LMAX, omitted_bands, preview_bands
 from . import props
 from .compat import node_tree
 from .node_builder import NodeBuilder, socket
 from .operators import poll_object_mode, poll_volume
 from .preview_graph import build_preview, preview_name
 
-__all__ = ["preview_material", "apply_preview", "remove_preview", "has_preview", "classes"]
+__all__ = ["preview_material", "apply_preview", "preview_lmax", "remove_preview", "has_preview", "classes"]
 
 BACKUP_KEY = "sh_probes_preview"  # per object: the material slots as they were before the preview
 MATERIAL_OBJECT_TYPES = {"MESH", "CURVE", "SURFACE", "META", "FONT"}
@@ -94,13 +94,14 @@ def _restore(obj):
     del obj[BACKUP_KEY]
 
 
-def apply_preview(objects, volume, volume_object_name, use_gradients=True, exposure=0.0):
+def apply_preview(objects, volume, volume_object_name, use_gradients=True, exposure=0.0, band_4=True):
     """Show ``volume``'s preview on ``objects`` (those that take materials); returns the preview material.
 
     Builds or rebuilds the node group in place. Each object's material slots are stored the first time,
-    so ``remove_preview`` restores them exactly however often the preview is re-applied.
+    so ``remove_preview`` restores them exactly however often the preview is re-applied. ``band_4`` False
+    previews bands 0-2 alone, at the cost of an order-2 preview (docs/preview.md, "Cost and structure").
     """
-    tree = build_preview(volume, volume_object_name)
+    tree = build_preview(volume, volume_object_name, preview_lmax(band_4))
     material = preview_material(volume_object_name, tree, use_gradients, exposure)
     for obj in objects:
         if obj.type in MATERIAL_OBJECT_TYPES:
@@ -117,6 +118,11 @@ def remove_preview(objects):
 
 
 # --- Operators -------------------------------------------------------------------------------------
+
+
+def preview_lmax(band_4):
+    """The highest band a preview evaluates, with or without band 4."""
+    return PREVIEW_LMAX if band_4 else 2
 
 
 def _preview_targets(context):
@@ -141,6 +147,12 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
     )
     exposure: FloatProperty(name="Exposure", description="Preview brightness in stops", default=0.0,
                             soft_min=-10.0, soft_max=10.0)
+    band_4: BoolProperty(
+        name="Band 4",
+        description="Evaluate SH band 4 of volumes of order 4 and above (with it the preview is the whole "
+                    "irradiance up to order 5); off: bands 0-2 only, which renders faster",
+        default=True,
+    )
 
     @classmethod
     def poll(cls, context):
@@ -162,12 +174,12 @@ class SH_PROBES_OT_apply_preview(bpy.types.Operator):
             volume = props.stored_volume(volume_object)
             if volume is None:
                 raise SHProbesError(f"the volume {volume_object.name!r} has no bake yet")
-            apply_preview(targets, volume, volume_object.name, self.use_gradients, self.exposure)
+            apply_preview(targets, volume, volume_object.name, self.use_gradients, self.exposure, self.band_4)
         except SHProbesError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
-        if omitted_bands(volume.lmax):
-            shown = ", ".join(map(str, preview_bands(volume.lmax)))
+        if omitted_bands(volume.lmax, preview_lmax(self.band_4)):
+            shown = ", ".join(map(str, preview_bands(volume.lmax, preview_lmax(self.band_4))))
             self.report({"WARNING"}, f"The preview shows SH bands {shown} of this order-{volume.lmax} volume")
         self.report({"INFO"}, f"Previewing {volume_object.name} on {len(targets)} object(s)")
         return {"FINISHED"}
