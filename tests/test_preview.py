@@ -272,11 +272,14 @@ def test_preview_reads_a_visibility_grid_finer_than_the_probes(blender, tmp_path
     image = _render(blender, scene, tmp_path / "refined.exr", engine)
     truth = volume.irradiance(points, normals) / math.pi
     error = _pixel_difference(image[mask], truth)
-    _print_summary(f"{engine} vs irradiance, visibility refinement (3, 2, 1)", error)
     coarse = ProbeVolume(volume.resolution, volume.world_from_grid, volume.lmax, volume.coefficients,
                          volume.gradients, lamps=volume.lamps,
                          lamp_visibility=volume.visibility_at(volume.probe_positions()))
-    assert np.percentile(_pixel_difference(coarse.irradiance(points, normals) / math.pi, truth), 90) > 0.05
+    coarse_error = _pixel_difference(coarse.irradiance(points, normals) / math.pi, truth)
+    _print_summary(f"{engine} vs irradiance, visibility refinement (3, 2, 1)", error,
+                   f"(visibility at the probes alone: p90 {np.percentile(coarse_error, 90):.2e}, "
+                   f"max {coarse_error.max():.2e})")
+    assert np.percentile(coarse_error, 90) > 0.05
     if engine == "CYCLES":
         assert error.max() < 1e-4, error.max()
     else:
