@@ -205,7 +205,9 @@ def test_cycles_preview_matches_irradiance(blender, tmp_path, lmax):
     without = volume.irradiance(points, normals, use_gradients=False)
     assert np.max(np.abs(with_gradients - without) / without) > 0.05
     if lmax == 4:  # band 4 changes the picture by far more than the tolerance
-        assert np.max(_band_4_share(volume, points, normals)) > 1e-2
+        share = _band_4_share(volume, points, normals)
+        print(f"band 4's share of E: median {np.median(share):.2e}, max {share.max():.2e}")
+        assert share.max() > 1e-2
 
 
 def _band_4_share(volume, points, normals):
