@@ -1,7 +1,8 @@
 """What the preview material costs: EEVEE's uniform block, and frame times against a plain diffuse frame.
 
 Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2 4] [--lamps 0 1 5 8] [--refinements 1 2]
-       .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--orders 2 4] [--repeats 5]
+       .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--orders 2 4] [--refinements 1 2]
+           [--repeats 5]
        .venv/bin/python benchmarks/preview_cost.py build [--orders 1 2 4] [--repeats 5]
 
 Both use a volume of a 3 x 4 x 2 grid with gradients and on-the-fly lamps of every kind in turn (point,
@@ -19,8 +20,8 @@ lamp count and visibility refinement (2: the lamps' visibility in its own atlas)
 
 ``frames``: a plane and a smooth sphere seen from above (FRAME_SIZE pixels, FRAME_SAMPLES samples), once
 with a plain white diffuse material lit by the world only and once with the preview material of each
-order (5 lamps); each rendered once (EEVEE compiles its shaders then; that frame's time is printed), then
-``--repeats`` times: the median frame times and their ratio, per engine and order.
+order and visibility refinement (5 lamps); each rendered once (EEVEE compiles its shaders then; that
+frame's time is printed), then ``--repeats`` times: the median frame times and their ratio.
 
 ``build``: seconds ``apply_preview`` takes to (re)build the node group, its inner groups and atlas per
 order (5 lamps), median of ``--repeats`` rebuilds after a first build, and the main group's node count.
@@ -197,7 +198,7 @@ def frame_seconds(scene, engine, repeats, directory):
     return seconds[0], seconds[1:]
 
 
-def frames(engines, orders, repeats):
+def frames(engines, orders, refinements, repeats):
     scene, objects = frames_scene()
     white = plain_material()
     rows = []
@@ -211,17 +212,19 @@ def frames(engines, orders, repeats):
             print(f"{engine}: plain {plain_first:.2f}, then {plain_seconds}", flush=True)
             plain = statistics.median(plain_seconds)
             for lmax in orders:
-                preview.apply_preview(objects, volume(lmax, 5), "Volume")
-                preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
-                preview.remove_preview(objects)
-                print(f"{engine}, order {lmax}: preview {preview_first:.2f}, then {previewed}", flush=True)
-                previewed = statistics.median(previewed)
-                rows.append([engine, lmax, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}",
-                             f"{previewed:.2f}", f"{previewed / plain:.2f}"])
+                for refinement in refinements:
+                    preview.apply_preview(objects, volume(lmax, 5, refinement), "Volume")
+                    preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
+                    preview.remove_preview(objects)
+                    print(f"{engine}, order {lmax}, refinement {refinement}: preview {preview_first:.2f}, "
+                          f"then {previewed}", flush=True)
+                    previewed = statistics.median(previewed)
+                    rows.append([engine, lmax, refinement, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}",
+                                 f"{previewed:.2f}", f"{previewed / plain:.2f}"])
     print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, 5 lamps, median of {repeats} "
           f"after a first frame, Blender {bpy.app.version_string}")
-    print(common.markdown_table(["engine", "order", "first frame s (plain / preview)", "plain diffuse s", "preview s",
-                                 "ratio"], rows))
+    print(common.markdown_table(["engine", "order", "visibility refinement", "first frame s (plain / preview)",
+                                 "plain diffuse s", "preview s", "ratio"], rows))
 
 
 def build(orders, repeats):
@@ -269,13 +272,14 @@ def main(argv=None):
     frame_parser = commands.add_parser("frames", help="frame times against a plain diffuse frame")
     frame_parser.add_argument("--engines", nargs="+", choices=["CYCLES", "EEVEE"], default=["CYCLES", "EEVEE"])
     frame_parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
+    frame_parser.add_argument("--refinements", nargs="+", type=int, default=[1])
     frame_parser.add_argument("--repeats", type=int, default=5)
     build_parser = commands.add_parser("build", help="seconds to build the node group per order")
     build_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
     build_parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     if args.command == "frames":
-        frames(args.engines, args.orders, args.repeats)
+        frames(args.engines, args.orders, args.refinements, args.repeats)
     elif args.command == "build":
         build(args.orders, args.repeats)
     elif args.one:
