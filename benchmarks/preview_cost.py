@@ -21,7 +21,8 @@ lamp count and visibility refinement (2: the lamps' visibility in its own atlas)
 ``frames``: a plane and a smooth sphere seen from above (FRAME_SIZE pixels, FRAME_SAMPLES samples), once
 with a plain white diffuse material lit by the world only and once with the preview material of each
 order and visibility refinement (5 lamps); each rendered once (EEVEE compiles its shaders then; that
-frame's time is printed), then ``--repeats`` times: the median frame times and their ratio.
+frame's time is printed), then ``--repeats`` times: the median frame times (wall clock and this process's
+CPU seconds) and their ratios.
 
 ``build``: seconds ``apply_preview`` takes to (re)build the node group, its inner groups and atlas per
 order (5 lamps), median of ``--repeats`` rebuilds after a first build, and the main group's node count.
@@ -189,13 +190,19 @@ def plain_material():
 
 
 def frame_seconds(scene, engine, repeats, directory):
-    """Seconds of the warm-up frame (EEVEE compiles the material's shaders then) and of ``repeats`` more."""
+    """(wall, CPU) seconds of the warm-up frame (EEVEE compiles the material's shaders then) and of
+    ``repeats`` more. CPU seconds are this process's, render threads included: on a machine shared with
+    other work they move far less than the wall clock."""
     seconds = []
     for number in range(repeats + 1):
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         render(scene, engine, FRAME_SIZE, FRAME_SAMPLES, directory, f"frame{number}")
-        seconds.append(time.perf_counter() - started)
+        seconds.append((time.perf_counter() - started, time.process_time() - started_cpu))
     return seconds[0], seconds[1:]
+
+
+def _medians(seconds):
+    return tuple(statistics.median(column) for column in zip(*seconds))
 
 
 def frames(engines, orders, refinements, repeats):
@@ -209,22 +216,24 @@ def frames(engines, orders, refinements, repeats):
                 obj.data.materials.clear()
                 obj.data.materials.append(white)
             plain_first, plain_seconds = frame_seconds(scene, engine, repeats, directory)
-            print(f"{engine}: plain {plain_first:.2f}, then {plain_seconds}", flush=True)
-            plain = statistics.median(plain_seconds)
+            print(f"{engine}: plain {plain_first}, then {plain_seconds}", flush=True)
+            plain, plain_cpu = _medians(plain_seconds)
             for lmax in orders:
                 for refinement in refinements:
                     preview.apply_preview(objects, volume(lmax, 5, refinement), "Volume")
                     preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
                     preview.remove_preview(objects)
-                    print(f"{engine}, order {lmax}, refinement {refinement}: preview {preview_first:.2f}, "
+                    print(f"{engine}, order {lmax}, refinement {refinement}: preview {preview_first}, "
                           f"then {previewed}", flush=True)
-                    previewed = statistics.median(previewed)
-                    rows.append([engine, lmax, refinement, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}",
-                                 f"{previewed:.2f}", f"{previewed / plain:.2f}"])
+                    wall, cpu = _medians(previewed)
+                    rows.append([engine, lmax, refinement, f"{plain_first[0]:.1f} / {preview_first[0]:.1f}",
+                                 f"{plain:.2f} / {plain_cpu:.2f}", f"{wall:.2f} / {cpu:.2f}", f"{wall / plain:.2f}",
+                                 f"{cpu / plain_cpu:.2f}"])
     print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, 5 lamps, median of {repeats} "
           f"after a first frame, Blender {bpy.app.version_string}")
-    print(common.markdown_table(["engine", "order", "visibility refinement", "first frame s (plain / preview)",
-                                 "plain diffuse s", "preview s", "ratio"], rows))
+    print(common.markdown_table(["engine", "order", "visibility refinement", "first frame wall s (plain / preview)",
+                                 "plain diffuse s (wall / CPU)", "preview s (wall / CPU)", "wall ratio", "CPU ratio"],
+                                rows))
 
 
 def build(orders, repeats):
@@ -236,15 +245,17 @@ def build(orders, repeats):
         probes = volume(lmax, 5)
         seconds = []
         for _ in range(repeats + 1):
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.process_time()
             preview.apply_preview([plane], probes, "Volume")
-            seconds.append(time.perf_counter() - started)
+            seconds.append((time.perf_counter() - started, time.process_time() - started_cpu))
         node_count = len(bpy.data.node_groups[preview.preview_name("Volume")].nodes)
-        print(f"order {lmax}: first {seconds[0]:.2f} s, then {seconds[1:]}, {node_count} nodes", flush=True)
-        rows.append([lmax, f"{seconds[0]:.2f}", f"{statistics.median(seconds[1:]):.2f}", node_count])
+        print(f"order {lmax}: first {seconds[0]} s, then {seconds[1:]}, {node_count} nodes", flush=True)
+        wall, cpu = _medians(seconds[1:])
+        rows.append([lmax, f"{seconds[0][0]:.2f} / {seconds[0][1]:.2f}", f"{wall:.2f} / {cpu:.2f}", node_count])
     print(f"\nBuilding the preview (5 lamps, gradients), median of {repeats} rebuilds, "
           f"Blender {bpy.app.version_string}")
-    print(common.markdown_table(["order", "first build s", "rebuild s", "main group nodes"], rows))
+    print(common.markdown_table(["order", "first build s (wall / CPU)", "rebuild s (wall / CPU)", "main group nodes"],
+                                rows))
 
 
 def uniforms(orders, lamp_counts, refinements):
