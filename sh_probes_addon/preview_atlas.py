@@ -113,14 +113,15 @@ def grid_gradients(volume):
 def atlas_pixels(volume, preview_lmax=PREVIEW_LMAX):
     """The atlas of ``volume`` as (layout, pixels (height, width, 4) float32), rows bottom to top."""
     layout = atlas_layout(volume, preview_lmax)
-    _check_size(layout, "use fewer probes or a lower SH order for the preview")
+    _check_size(layout, "use fewer probes, or preview without band 4 or with a lower SH order")
     count = layout.coefficient_count
+    previewed = preview_coefficients(volume.lmax, preview_lmax)
     tiles = {}  # column -> (nx, ny, nz, 3)
-    coefficients = volume.coefficients[..., preview_coefficients(volume.lmax, preview_lmax), :].astype(np.float64)
+    coefficients = volume.coefficients[..., previewed, :].astype(np.float64)
     for k in range(count):
         tiles[("c", k)] = coefficients[..., k, :]
     if layout.with_gradients:
-        half_gradients = 0.5 * grid_gradients(volume)[..., preview_coefficients(volume.lmax, preview_lmax), :]
+        half_gradients = 0.5 * grid_gradients(volume)[..., previewed, :]
         probe_grid = np.moveaxis(np.indices(layout.resolution, dtype=np.float64), 0, -1)
         offsets = coefficients - np.einsum("xyza,xyzakc->xyzkc", probe_grid, half_gradients)
         for k in range(count):
