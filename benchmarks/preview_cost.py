@@ -1,7 +1,9 @@
 """What the preview material costs: EEVEE's uniform block, and frame times against a plain diffuse frame.
 
-Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2] [--lamps 0 1 5 8]
-       .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--repeats 5]
+Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2 4] [--lamps 0 1 5 8] [--refinements 1 2]
+       .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--orders 2 4] [--refinements 1 2]
+           [--repeats 5]
+       .venv/bin/python benchmarks/preview_cost.py build [--orders 1 2 4] [--repeats 5]
 
 Both use a volume of a 3 x 4 x 2 grid with gradients and on-the-fly lamps of every kind in turn (point,
 sphere, spot, sun, rectangle, disc, ...; a round area lamp is 64 edges of node graph): only the graph's
@@ -13,13 +15,17 @@ shader whose block passes the GPU's limit (64 KB in software GL) and names both 
 ("Uniform block node_tree too big (SIZE/LIMIT)"). So each measurement renders, in its own Blender
 process, the preview on a small plane with a known pad added to the material: PAD_TEXTURES image
 textures with a texture mapping, PAD_BYTES each (measured: SIZE grows by exactly that per texture),
-enough to pass the limit on their own. The block then is SIZE - PAD_TEXTURES PAD_BYTES. Printed per order
-and lamp count, with the limit.
+enough to pass the limit on their own. The block then is SIZE - PAD_TEXTURES PAD_BYTES. Printed per order,
+lamp count and visibility refinement (2: the lamps' visibility in its own atlas), with the limit.
 
 ``frames``: a plane and a smooth sphere seen from above (FRAME_SIZE pixels, FRAME_SAMPLES samples), once
-with the preview material (order 2, 5 lamps) and once with a plain white diffuse material lit by the
-world only; each rendered once (EEVEE compiles its shaders then; that frame's time is printed), then
-``--repeats`` times: the median frame times and their ratio, per engine.
+with a plain white diffuse material lit by the world only and once with the preview material of each
+order and visibility refinement (5 lamps); each rendered once (EEVEE compiles its shaders then; that
+frame's time is printed), then ``--repeats`` times: the median frame times (wall clock and this process's
+CPU seconds) and their ratios.
+
+``build``: seconds ``apply_preview`` takes to (re)build the node group, its inner groups and atlas per
+order (5 lamps), median of ``--repeats`` rebuilds after a first build, and the main group's node count.
 """
 
 import argparse
@@ -49,12 +55,13 @@ FRAME_SAMPLES = 4
 TOO_BIG = re.compile(r"Uniform block node_tree too big \((\d+)/(\d+)\)")
 
 
-def volume(lmax, lamp_count):
+def volume(lmax, lamp_count, refinement=1):
     """A ProbeVolume with gradients and ``lamp_count`` on-the-fly lamps (point, sphere, spot, sun,
-    rectangle, disc, ...); only the graph's structure matters here, not the values."""
+    rectangle, disc, ...) whose visibility grid is ``refinement`` times finer than the probes' (its own
+    atlas and lookup when above 1); only the graph's structure matters here, not the values."""
     from mathutils import Euler, Matrix
 
-    from sh_probes_addon import sh
+    from sh_probes_addon import sh, visibility_grid
     from sh_probes_addon.lamps import Lamp
     from sh_probes_addon.volume import ProbeVolume, local_from_grid
 
@@ -79,9 +86,10 @@ def volume(lmax, lamp_count):
     resolution = (3, 4, 2)
     count = sh.coeff_count(lmax)
     coefficients = np.ones(resolution + (count, 3))
+    fine = visibility_grid.fine_resolution(resolution, refinement)
     return ProbeVolume(resolution, local_from_grid(resolution, 1.0), lmax, coefficients,
-                       np.zeros(resolution + (3, count, 3)), lamps=lamps,
-                       lamp_visibility=np.ones((lamp_count,) + resolution) if lamps else None)
+                       np.zeros(resolution + (3, count, 3)), lamps=lamps, visibility_refinement=refinement,
+                       lamp_visibility=np.ones((lamp_count,) + fine) if lamps else None)
 
 
 def _colour_mix(nodes, a, b, factor):
@@ -130,23 +138,25 @@ def top_camera(scene, width):
     scene.camera = camera
 
 
-def measure_one(lmax, lamp_count):
+def measure_one(lmax, lamp_count, refinement):
     """In this process: render the padded preview in EEVEE (4 x 4 pixels); EEVEE prints the block size."""
     scene = common.fresh_scene()
     bpy.ops.mesh.primitive_plane_add(size=2.0)
     plane = bpy.context.object
     top_camera(scene, 2.0)
     scene.render.resolution_x = scene.render.resolution_y = 4
-    add_pad(preview.apply_preview([plane], volume(lmax, lamp_count), "Volume"), PAD_TEXTURES)
+    add_pad(preview.apply_preview([plane], volume(lmax, lamp_count, refinement), "Volume"),
+            PAD_TEXTURES)
     scene.render.engine = eevee_engine()
     scene.eevee.taa_render_samples = 1
     scene.render.filepath = os.path.join(os.environ.get("TMPDIR", "/tmp"), "sh_probes_eevee_uniforms.png")
     bpy.ops.render.render(write_still=True)
 
 
-def block_size(lmax, lamp_count):
+def block_size(lmax, lamp_count, refinement):
     """(block bytes, limit bytes) of the preview of an order-``lmax`` volume with ``lamp_count`` lamps."""
-    command = [sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count)]
+    command = [sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count),
+               str(refinement)]
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     sizes = TOO_BIG.findall(result.stdout + result.stderr)
     if not sizes:
@@ -180,16 +190,22 @@ def plain_material():
 
 
 def frame_seconds(scene, engine, repeats, directory):
-    """Seconds of the warm-up frame (EEVEE compiles the material's shaders then) and of ``repeats`` more."""
+    """(wall, CPU) seconds of the warm-up frame (EEVEE compiles the material's shaders then) and of
+    ``repeats`` more. CPU seconds are this process's, render threads included: on a machine shared with
+    other work they move far less than the wall clock."""
     seconds = []
     for number in range(repeats + 1):
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         render(scene, engine, FRAME_SIZE, FRAME_SAMPLES, directory, f"frame{number}")
-        seconds.append(time.perf_counter() - started)
+        seconds.append((time.perf_counter() - started, time.process_time() - started_cpu))
     return seconds[0], seconds[1:]
 
 
-def frames(engines, repeats):
+def _medians(seconds):
+    return tuple(statistics.median(column) for column in zip(*seconds))
+
+
+def frames(engines, orders, refinements, repeats):
     scene, objects = frames_scene()
     white = plain_material()
     rows = []
@@ -199,49 +215,88 @@ def frames(engines, repeats):
             for obj in objects:
                 obj.data.materials.clear()
                 obj.data.materials.append(white)
-            plain_first, plain = frame_seconds(scene, engine, repeats, directory)
-            preview.apply_preview(objects, volume(2, 5), "Volume")
-            preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
-            preview.remove_preview(objects)
-            print(f"{engine}: plain {plain_first:.2f}, then {plain}; preview {preview_first:.2f}, then {previewed}",
-                  flush=True)
-            plain, previewed = statistics.median(plain), statistics.median(previewed)
-            rows.append([engine, f"{plain_first:.1f} / {preview_first:.1f}", f"{plain:.2f}", f"{previewed:.2f}",
-                         f"{previewed / plain:.2f}"])
-    print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, median of {repeats} after a "
-          f"first frame, Blender {bpy.app.version_string}")
-    print(common.markdown_table(["engine", "first frame s (plain / preview)", "plain diffuse s",
-                                 "preview s (order 2, 5 lamps)", "ratio"], rows))
+            plain_first, plain_seconds = frame_seconds(scene, engine, repeats, directory)
+            print(f"{engine}: plain {plain_first}, then {plain_seconds}", flush=True)
+            plain, plain_cpu = _medians(plain_seconds)
+            for lmax in orders:
+                for refinement in refinements:
+                    preview.apply_preview(objects, volume(lmax, 5, refinement), "Volume")
+                    preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
+                    preview.remove_preview(objects)
+                    print(f"{engine}, order {lmax}, refinement {refinement}: preview {preview_first}, "
+                          f"then {previewed}", flush=True)
+                    wall, cpu = _medians(previewed)
+                    rows.append([engine, lmax, refinement, f"{plain_first[0]:.1f} / {preview_first[0]:.1f}",
+                                 f"{plain:.2f} / {plain_cpu:.2f}", f"{wall:.2f} / {cpu:.2f}", f"{wall / plain:.2f}",
+                                 f"{cpu / plain_cpu:.2f}"])
+    print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, 5 lamps, median of {repeats} "
+          f"after a first frame, Blender {bpy.app.version_string}")
+    print(common.markdown_table(["engine", "order", "visibility refinement", "first frame wall s (plain / preview)",
+                                 "plain diffuse s (wall / CPU)", "preview s (wall / CPU)", "wall ratio", "CPU ratio"],
+                                rows))
 
 
-def uniforms(orders, lamp_counts):
+def build(orders, repeats):
+    common.fresh_scene()
+    bpy.ops.mesh.primitive_plane_add(size=2.0)
+    plane = bpy.context.object
+    rows = []
+    for lmax in orders:
+        probes = volume(lmax, 5)
+        seconds = []
+        for _ in range(repeats + 1):
+            started, started_cpu = time.perf_counter(), time.process_time()
+            preview.apply_preview([plane], probes, "Volume")
+            seconds.append((time.perf_counter() - started, time.process_time() - started_cpu))
+        node_count = len(bpy.data.node_groups[preview.preview_name("Volume")].nodes)
+        print(f"order {lmax}: first {seconds[0]} s, then {seconds[1:]}, {node_count} nodes", flush=True)
+        wall, cpu = _medians(seconds[1:])
+        rows.append([lmax, f"{seconds[0][0]:.2f} / {seconds[0][1]:.2f}", f"{wall:.2f} / {cpu:.2f}", node_count])
+    print(f"\nBuilding the preview (5 lamps, gradients), median of {repeats} rebuilds, "
+          f"Blender {bpy.app.version_string}")
+    print(common.markdown_table(["order", "first build s (wall / CPU)", "rebuild s (wall / CPU)", "main group nodes"],
+                                rows))
+
+
+def uniforms(orders, lamp_counts, refinements):
     rows = []
     for lmax in orders:
         for lamp_count in lamp_counts:
-            size, limit = block_size(lmax, lamp_count)
-            rows.append([lmax, lamp_count, size, f"{100.0 * size / limit:.1f}%"])
-            print(f"order {lmax}, {lamp_count} lamps: {size} bytes of {limit}", flush=True)
+            for refinement in refinements if lamp_count else [1]:
+                size, limit = block_size(lmax, lamp_count, refinement)
+                rows.append([lmax, lamp_count, refinement, size, f"{100.0 * size / limit:.1f}%"])
+                print(f"order {lmax}, {lamp_count} lamps, refinement {refinement}: {size} bytes of {limit}",
+                      flush=True)
     print(f"\nEEVEE's node_tree uniform block of the preview material (gradients on), Blender {bpy.app.version_string}")
-    print(common.markdown_table(["order", "on-the-fly lamps", "block bytes", "share of the limit"], rows))
+    print(common.markdown_table(["order", "on-the-fly lamps", "visibility refinement", "block bytes",
+                                 "share of the limit"], rows))
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     uniform_parser = commands.add_parser("uniforms", help="EEVEE's uniform block against order and lamps")
-    uniform_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2])
+    uniform_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
     uniform_parser.add_argument("--lamps", nargs="+", type=int, default=[0, 1, 5, 8])
-    uniform_parser.add_argument("--one", nargs=2, type=int, help=argparse.SUPPRESS)
+    uniform_parser.add_argument("--refinements", nargs="+", type=int, default=[1, 2])
+    uniform_parser.add_argument("--one", nargs=3, type=int, help=argparse.SUPPRESS)
     frame_parser = commands.add_parser("frames", help="frame times against a plain diffuse frame")
     frame_parser.add_argument("--engines", nargs="+", choices=["CYCLES", "EEVEE"], default=["CYCLES", "EEVEE"])
+    frame_parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
+    frame_parser.add_argument("--refinements", nargs="+", type=int, default=[1])
     frame_parser.add_argument("--repeats", type=int, default=5)
+    build_parser = commands.add_parser("build", help="seconds to build the node group per order")
+    build_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
+    build_parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     if args.command == "frames":
-        frames(args.engines, args.repeats)
+        frames(args.engines, args.orders, args.refinements, args.repeats)
+    elif args.command == "build":
+        build(args.orders, args.repeats)
     elif args.one:
         measure_one(*args.one)
     else:
-        uniforms(args.orders, args.lamps)
+        uniforms(args.orders, args.lamps, args.refinements)
 
 
 if __name__ == "__main__":
