@@ -84,7 +84,7 @@ def percent(value):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES)
+    parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES + scenes.MORE_SCENES)
     parser.add_argument("--tolerances", nargs="+", type=float, default=[0.03])
     parser.add_argument("--truth-samples", type=int, default=1024)
     parser.add_argument("--truth-cache", help="a folder to keep each scene's truth in between runs")

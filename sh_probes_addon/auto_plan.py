@@ -1,6 +1,6 @@
 """Auto quality for one bake, bpy-free: ``AutoPlan`` makes the decisions (capture, samples, order,
-gradients, zonal model, lamp storage, window, surface error) from ``quality``'s estimates and leaves
-them as data in its report; ``auto_sentences`` alone writes the report's sentences from that data.
+gradients, zonal model, lamp storage, visibility refinement, window, surface error) from ``quality``'s
+estimates and leaves them as data in its report; ``auto_sentences`` alone writes the report's sentences from that data.
 docs/quality.md explains every decision.
 """
 
@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import sh, surface_error, validity
+from . import sh, surface_error, validity, visibility_grid
 from .capture import COPIES, noise_estimate, project
 from .errors import BakeError
 from .lamps import add_shadowed_lamps
@@ -25,11 +25,14 @@ from .quality import (
     NOISE_AIM,
     TRUNCATION_FLOOR,
     TRUNCATION_MARGIN,
+    VISIBILITY_NODES_MAX,
+    VISIBILITY_SHARE,
     choose_order,
     error_budget,
     gradient_decision,
     irradiance_noise_gain,
     neighbour_errors,
+    refinement_candidates,
     resolution_bound,
     resolution_cap,
     resolution_for,
@@ -84,7 +87,8 @@ class AutoPlan:
         values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
                       gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC",
                       capture_resolution=settings.capture_resolution + settings.capture_resolution % 2,
-                      lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode)
+                      lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode,
+                      visibility_refinement=(1, 1, 1))  # Auto chooses the refinement from the check probes
         self.working_settings = BakeSettings.from_dict(values)
         self.distant = None  # set by the bake: the world's SH when the volume sees only distant light
         self.samples_used = []  # (capture resolution, samples per copy), one entry per render
@@ -192,10 +196,13 @@ class AutoPlan:
                 gradient += slope
         return coefficients, gradient
 
-    def decide(self, volume, checks=None):
+    def decide(self, volume, checks=None, node_visibility=None):
         """The volume Auto keeps: the order, gradients and zonal model chosen from ``volume`` (baked
         at the working settings), the user's window applied last. Fills ``report``; with ``checks``
-        (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``)."""
+        (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``), and with
+        ``node_visibility`` too (``Bake.node_visibility``: (probes, refinement) -> the visibility
+        (volume.lamps, n, kx ky kz) at their blocks' nodes) the visibility refinement of the lamps left
+        on the fly (``choose_visibility``)."""
         report, settings = self.report, self.settings
         view = self.check_view(volume, checks)
         baked = None
@@ -258,7 +265,11 @@ class AutoPlan:
             gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
             backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, noise=volume.noise,
             lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
+            visibility_refinement=volume.visibility_refinement,
         )
+        if view is not None and kept.lamps and node_visibility is not None:
+            rows = np.flatnonzero(~baked) if baked is not None else np.arange(len(view.lamps))
+            kept = self.choose_visibility(kept, view, rows, node_visibility)
         self.check_surfaces(kept, view, baked)
         self._write_sentences()
         return kept.replace(metadata=dict(volume.metadata, auto=report))
@@ -302,7 +313,7 @@ class AutoPlan:
         current = float(np.median(view.errors(truncated(volume, AUTO_MAX_ORDER))))
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
-            seen = volume.lamp_visibility[row].reshape(-1).astype(np.float64)
+            seen = volume.visibility_at(positions)[row]
             coefficients, gradients = add_shadowed_lamps(
                 volume.coefficients.reshape(-1, count, 3).astype(np.float64),
                 None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3),
@@ -323,6 +334,56 @@ class AutoPlan:
         baked = np.ones(len(lamps), dtype=bool)
         baked[remaining] = False
         return volume, baked
+
+    def choose_visibility(self, volume, view, rows, node_visibility):
+        """``volume`` with the on-the-fly lamps' visibility grid at the cheapest refinement of
+        ``quality.refinement_candidates`` (one k for every axis) whose interpolated visibility adds an
+        RMS surface error of at most VISIBILITY_SHARE x T at the check probes of ``view``, against the
+        check probes' own shadow rays (``surface_error.visibility_errors``); else the candidate with the
+        least. ``rows`` are ``volume.lamps`` as rows of ``view.lamps`` (the rows ``node_visibility``
+        returns). A trial casts shadow rays at the blocks around the check points only; the chosen
+        refinement then at every probe's block. No renders. Fills the report's ``visibility``."""
+        checks, lamps = view.checks, volume.lamps
+        total, resolution = int(np.prod(volume.resolution)), volume.resolution
+        exact = checks.visibility[rows]
+        grid = volume.grid_coordinates(checks.points)
+        own = volume.visibility_refinement
+        blocks = {own: (visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1),
+                        np.ones(total, dtype=bool))}  # per refinement: blocks (lamps, probes, K), probes filled
+
+        def with_blocks(refinement, flat):
+            """``volume`` at ``refinement``, the blocks of probes ``flat`` cast (the others' nodes stay 1)."""
+            field, done = blocks.setdefault(refinement, (np.ones((len(lamps), total, int(np.prod(refinement)))),
+                                                         np.zeros(total, dtype=bool)))
+            needed = flat[~done[flat]]
+            if needed.size:
+                field[:, needed] = np.asarray(node_visibility(needed, refinement))[rows]
+                done[needed] = True
+            fine = visibility_grid.fine_from_blocks(field.reshape((len(lamps),) + resolution + field.shape[-1:]),
+                                                    refinement)
+            return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
+
+        trials = []
+        target = VISIBILITY_SHARE * self.settings.tolerance
+        candidates, budget_capped = refinement_candidates(resolution)
+        for refinement in candidates:
+            owners = _corner_probes(grid, resolution, refinement)
+            seen = with_blocks(refinement, owners).visibility_at(checks.points)
+            errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
+            trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
+                           "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
+                           "nodes_per_lamp": total * int(np.prod(refinement))})
+            if trials[-1]["rms"] <= target:
+                break
+        met = trials[-1]["rms"] <= target
+        chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
+        refinement = tuple(chosen["refinement"])
+        kept = with_blocks(refinement, np.arange(total))
+        self.report["visibility"] = {
+            "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
+            "budget_capped": budget_capped,
+            "trials": trials}
+        return kept.replace(settings=dict(kept.settings, visibility_refinement=list(refinement)))
 
     def check_surfaces(self, volume, view, baked=None):
         """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of
@@ -374,6 +435,16 @@ class AutoPlan:
         cost = window_cost(coefficients[worst], windowed[worst])
         self.report["window"] = {"kind": settings.window, **{k: float(v) for k, v in cost.items()}}
         return windowed, gradients
+
+
+def _corner_probes(grid, resolution, refinement):
+    """The probes (flat numbers) whose blocks hold the trilinear corner nodes of probe grid coordinates
+    ``grid`` (n, 3) on the visibility grid of ``refinement``: the nodes an interpolation there reads."""
+    k = np.asarray(refinement)
+    fine = visibility_grid.fine_from_grid(grid, refinement)
+    owners = [np.ravel_multi_index((index // k).T, resolution)
+              for index, _ in visibility_grid.lattice_corners(fine, visibility_grid.fine_resolution(resolution, k))]
+    return np.unique(np.concatenate(owners)) if owners else np.zeros(0, dtype=np.int64)
 
 
 def auto_sentences(report, settings, distant_only=False):
@@ -428,6 +499,8 @@ def auto_sentences(report, settings, distant_only=False):
             f"instead of {sh.coeff_count(order)}; the file keeps full coefficients, set to their zonal part")
         if gradients_kept:
             modelled.append("zonal coefficients keep full gradients (the axis moves with position)")
+    if "visibility" in report:
+        _visibility_sentences(report["visibility"], tolerance, modelled, skipped)
     if "window" in report:
         window = report["window"]
         modelled.append(f"{window['kind']} window: irradiance minimum {window['min_after']:.3g}, "
@@ -461,6 +534,24 @@ def _resolution_sentences(section, modelled, skipped):
             f"capture resolutions above {resolution_cap(requested)} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
             f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "
             f"the resolution target {target:.3g}, and the order takes less of the tolerance")
+
+
+def _visibility_sentences(section, tolerance, modelled, skipped):
+    first, chosen = section["trials"][0], next(trial for trial in section["trials"]
+                                                if trial["refinement"] == section["chosen"])
+    shape = "x".join(map(str, section["chosen"]))
+    sentence = (f"shadow-visibility grid of the on-the-fly lamps ({', '.join(map(repr, section['lamps']))}) refined "
+                f"{shape} per probe cell: interpolated visibility adds an RMS surface error of {chosen['rms']:.3g} at "
+                f"the check probes (max {chosen['max']:.3g}) against their own shadow rays, {first['rms']:.3g} (max "
+                f"{first['max']:.3g}) at the probe grid; {chosen['nodes_per_lamp']} nodes per lamp, shadow rays only")
+    if section["met"]:
+        modelled.append(f"{sentence}, within {VISIBILITY_SHARE:g} x the tolerance ({section['target_rms']:.3g})")
+        return
+    modelled.append(sentence)
+    cap = (f"{VISIBILITY_NODES_MAX} nodes per lamp" if section["budget_capped"]
+           else f"{visibility_grid.MAX_REFINEMENT} per probe cell and axis")
+    skipped.append(f"the visibility target {section['target_rms']:.3g} (RMS, {VISIBILITY_SHARE:g} x the tolerance "
+                   f"{tolerance:g}): the finest refinement tried, capped at {cap}, leaves {chosen['rms']:.3g}")
 
 
 def _surface_sentences(estimate, tolerance, modelled, skipped):

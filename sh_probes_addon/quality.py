@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from . import sh
+from . import sh, visibility_grid
 from .capture import LUMINANCE, noise_estimate, project
 from .sh.checks import finite_array
 
@@ -42,6 +42,8 @@ __all__ = [
     "GRID_ROUNDS_MAX",
     "GRID_PROBES_FACTOR",
     "LAMP_BAKE_SLACK",
+    "VISIBILITY_SHARE",
+    "VISIBILITY_NODES_MAX",
     "error_budget",
     "shared_budget",
     "relative_irradiance_error",
@@ -65,6 +67,7 @@ __all__ = [
     "window_cost",
     "repair_non_finite",
     "truncated",
+    "refinement_candidates",
 ]
 
 AUTO_REFERENCE_ORDER = 16  # Auto bakes this many bands, measures the truncation error, then truncates
@@ -78,6 +81,8 @@ MAX_CAPTURE_RESOLUTION = 48  # ... and at most this (unless the request is finer
 MIN_SAMPLES_PER_COPY = 4  # fewer and Cycles samples every pixel at the same spot: copies alike, edges biased
 GRADIENT_GAIN = 0.5  # gradients stay when their Taylor prediction at least halves the neighbour error
 MAX_SAMPLE_FACTOR = 16  # adaptive sampling renders at most this many times the requested samples
+VISIBILITY_SHARE = 1.0  # on-the-fly lamps' interpolated visibility may add an RMS surface error of this x T
+VISIBILITY_NODES_MAX = 2**17  # visibility-grid nodes per on-the-fly lamp Auto casts shadow rays at, at most
 NOISE_AIM = 0.9  # adaptive sampling aims this far under the target: the two-copy estimate is itself noisy
 REJECT_NON_FINITE_FRACTION = 0.01  # a probe with more non-finite pixels than this is rejected, not repaired
 GRID_FACTOR_MAX = 2.0  # one grid refinement shrinks the spacing along an axis at most this much ...
@@ -495,3 +500,18 @@ def truncated(volume, order):
     count = sh.coeff_count(order)
     return volume.replace(lmax=order, coefficients=volume.coefficients[..., :count, :],
                           gradients=None if volume.gradients is None else volume.gradients[..., :count, :])
+
+
+def refinement_candidates(resolution, max_nodes=VISIBILITY_NODES_MAX):
+    """The visibility refinements Auto tries for a grid of ``resolution`` probes, cheapest first: one k
+    for every axis, 1, 2, 4, ... up to visibility_grid.MAX_REFINEMENT, while the visibility grid keeps
+    at most ``max_nodes`` nodes (refinement 1 always). Returns ([(k, k, k)], capped): ``capped`` when the
+    node budget, not MAX_REFINEMENT, stopped the list."""
+    probes = int(np.prod(resolution))
+    candidates, k = [(1, 1, 1)], 2
+    while k <= visibility_grid.MAX_REFINEMENT:
+        if probes * k**3 > max_nodes:
+            return candidates, True
+        candidates.append((k, k, k))
+        k *= 2
+    return candidates, False

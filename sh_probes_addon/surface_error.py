@@ -10,7 +10,8 @@ Auto estimates it from the bake itself: ``CHECK_PROBES`` check probes at random 
 (``check_positions``) are captured like any probe, and the volume's irradiance there
 (``ProbeVolume.irradiance``) is compared with the check probe's own (``check_irradiance``) over
 ``CHECK_NORMALS`` random normals each (``surface_errors``). The check probe's own noise adds in
-quadrature and is taken out (``surface_estimate``).
+quadrature and is taken out (``surface_estimate``). ``visibility_errors`` is the part the on-the-fly
+lamps' interpolated visibility adds, from which Auto chooses the visibility grid's refinement.
 """
 
 from typing import NamedTuple
@@ -32,6 +33,7 @@ __all__ = [
     "check_irradiance",
     "surface_errors",
     "surface_estimate",
+    "visibility_errors",
 ]
 
 CHECK_PROBES = 16  # check probes per bake
@@ -116,3 +118,15 @@ def surface_estimate(errors, own_noise):
         "median_raw": float(np.median(errors)),
         "check_noise_rms": float(np.sqrt(np.mean(noise**2))),
     }
+
+
+def visibility_errors(lamps, seen, exact, points, normals, truth):
+    """Relative irradiance errors (n, M) that on-the-fly ``lamps`` add at check ``points`` (n, 3) on
+    surfaces facing ``normals`` (n, M, 3) when their visibility there is ``seen`` (len(lamps), n), an
+    interpolation, instead of ``exact`` (len(lamps), n), against the irradiance ``truth`` (n, M, 3):
+    |sum_l (seen_l - exact_l) E_l(x, n)| / |truth|."""
+    truth = finite_array("truth", truth)
+    difference = check_irradiance(np.zeros((len(truth), 1, 3)), lamps,
+                                  np.asarray(seen, dtype=np.float64) - np.asarray(exact, dtype=np.float64),
+                                  points, normals)
+    return surface_errors(truth + difference, truth)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sh_probes_addon import auto_plan, environment, quality, sh, surface_error
+from sh_probes_addon import auto_plan, environment, quality, sh, surface_error, visibility_grid
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
@@ -156,3 +156,84 @@ def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):
     facing = kept.irradiance(np.array([[0.5, 0.5, -0.5]]), np.array([[0.0, 0.0, 1.0]]), include_lamps=False)
     np.testing.assert_allclose(facing[0], math.pi * 0.1 + 1.0, rtol=0.05)
     assert abs(facing[0, 0] - (math.pi * 0.1 + 1.0)) > 1e-3  # it is the truncated SH, not the lamp's closed form
+
+
+def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64, within_probes=False):
+    """An AutoPlan, its working volume and check probes for a box [-1, 1]^3 under a constant sky with an
+    on-the-fly sun whose visibility at world points is ``visibility_of(points)`` (n, 3) -> (n,); the
+    volume holds it at its probes (refinement 1), the check probes at their points, and the bake's
+    ``node_visibility`` callable casts it at the block nodes of the probes asked for (recorded in
+    ``asked``). ``within_probes`` keeps the check points between the outer probes (beyond them the
+    visibility is held, not interpolated)."""
+    settings = BakeSettings(resolution=resolution, quality="AUTO", tolerance=tolerance, gradient_mode="NONE",
+                            lamp_mode="ON_THE_FLY")
+    plan = auto_plan.AutoPlan(settings)
+    assert plan.working_settings.visibility_refinement == (1, 1, 1)  # Auto chooses it after the bake
+    world_from_grid = local_from_grid(resolution)
+    sky = environment.constant_environment((0.1, 0.1, 0.1), 16)
+    sun = Lamp("SUN", name="sun", power=1.0, angle=math.radians(0.5), matrix_world=np.eye(4), mode="ON_THE_FLY")
+    positions = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1) @ world_from_grid[:3, :3].T \
+        + world_from_grid[:3, 3]
+    volume = ProbeVolume(resolution, world_from_grid, 16, np.broadcast_to(sky, resolution + sky.shape),
+                         lamps=[sun], lamp_visibility=visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution),
+                         settings=plan.working_settings.to_dict())
+    points = surface_error.check_positions(world_from_grid, resolution, checks, rng)
+    if within_probes:
+        grid = volume.grid_coordinates(points)
+        points = points[np.all((grid >= 0.0) & (grid <= np.asarray(resolution) - 1.0), axis=1)]
+    check_probes = surface_error.CheckProbes(points, np.broadcast_to(sky, (len(points),) + sky.shape),
+                                             visibility_of(points)[None], np.zeros(len(points)))
+    asked = []
+
+    def node_visibility(flat, refinement):
+        asked.append((tuple(refinement), len(flat)))
+        grid = np.stack(np.unravel_index(flat, resolution), axis=-1)[:, None, :] + visibility_grid.block_offsets(
+            refinement)
+        nodes = grid.reshape(-1, 3) @ world_from_grid[:3, :3].T + world_from_grid[:3, 3]
+        return visibility_of(nodes).reshape(1, len(flat), -1)
+
+    return plan, volume, check_probes, node_visibility, asked
+
+
+def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_edge(rng):
+    """The sun's shadow edge at x = 0.1 (visible for x < 0.1) crosses a cell of the probe grid: trilinear
+    visibility between probes blurs it over the cell, which at the check points adds far more than the
+    tolerance. Auto refines the visibility grid to the cheapest k that meets VISIBILITY_SHARE x T there,
+    and the kept volume holds the step itself at every node of that grid."""
+    def step(points):
+        return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
+
+    plan, volume, checks, node_visibility, asked = sun_over_sky(step, rng, 0.03)
+    kept = plan.decide(volume, checks, node_visibility)
+    section = plan.report["visibility"]
+    refinement = kept.visibility_refinement
+    assert refinement[0] > 1 and section["met"] and list(refinement) == section["chosen"]
+    assert kept.settings["visibility_refinement"] == list(refinement)
+    assert kept.lamp_visibility.shape == (1,) + kept.visibility_resolution
+    np.testing.assert_array_equal(kept.lamp_visibility[0], step(kept.visibility_positions().reshape(-1, 3)).reshape(
+        kept.visibility_resolution))
+    # The closed form at the check points: the sun (1 W/m^2, shining down -z) over the sky's pi 0.1.
+    normals = plan.check_view(volume, checks).normals
+    cosine = np.maximum(normals[..., 2], 0.0)
+    truth = math.pi * 0.1 + step(checks.points)[:, None] * cosine
+    seen = kept.visibility_at(checks.points)[0]
+    errors = np.abs(seen - step(checks.points))[:, None] * cosine / truth
+    trial = next(trial for trial in section["trials"] if trial["refinement"] == section["chosen"])
+    assert trial["rms"] == pytest.approx(np.sqrt(np.mean(errors**2)), rel=1e-3)
+    assert trial["rms"] <= quality.VISIBILITY_SHARE * 0.03 < section["trials"][0]["rms"]
+    assert all(earlier["rms"] > section["target_rms"] for earlier in section["trials"][:-1])
+    for tried in {chosen for chosen, _ in asked}:  # each block's rays are cast once
+        assert sum(count for chosen, count in asked if chosen == tried) <= 16
+    assert any("shadow-visibility grid" in line for line in plan.report["modelled"])
+
+
+def test_auto_keeps_the_probe_grid_for_visibility_that_interpolates_exactly(rng):
+    """Visibility linear in position (a soft penumbra wider than the box) is what trilinear interpolation
+    reproduces: refinement 1 adds nothing at the check points, and no shadow ray is cast."""
+    def ramp(points):
+        return 0.5 + 0.3 * np.asarray(points)[:, 0] - 0.1 * np.asarray(points)[:, 2]
+
+    plan, volume, checks, node_visibility, asked = sun_over_sky(ramp, rng, 0.01, within_probes=True)
+    kept = plan.decide(volume, checks, node_visibility)
+    assert kept.visibility_refinement == (1, 1, 1) and not asked
+    assert len(checks.points) > 8 and plan.report["visibility"]["trials"][0]["rms"] < 1e-6

@@ -5,11 +5,12 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
   first is too coarse, and samples every group to the noise target;
 - ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto measures the error at
   surfaces once a grid is done;
-- ``refine_grid``: the volume Auto keeps and, while the surface error misses the tolerance, a finer grid
-  laid out for the next steps.
+- ``refine_grid``: the volume Auto keeps (its on-the-fly lamps' visibility refinement chosen from shadow
+  rays at the visibility grid's nodes, ``timed_node_visibility``) and, while the surface error misses the
+  tolerance, a finer grid laid out for the next steps.
 
 They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
-``report_progress``, ``prepared_renderer``, ``shadowed``).
+``report_progress``, ``prepared_renderer``, ``shadowed``, ``node_visibility``).
 """
 
 import dataclasses
@@ -33,7 +34,7 @@ class AutoRounds:
         auto = self.auto
         checks = self.bake_checks()
         volume = self.assemble()
-        self.kept = auto.decide(volume, checks)
+        self.kept = auto.decide(volume, checks, self.timed_node_visibility)
         surface = auto.report["surface"]
         requested = auto.settings if not self.grid_rounds else self.grid_rounds[0]["settings"]
         self.grid_rounds.append({"settings": auto.settings, "resolution": list(auto.settings.resolution),
@@ -62,6 +63,14 @@ class AutoRounds:
         self.report_progress(f"surface error {surface['median']:.3g} above the tolerance: baking a "
                              f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
         return True
+
+    def timed_node_visibility(self, flat, refinement):
+        """``Bake.node_visibility`` for Auto's choice of the visibility refinement, timed as the bake's lamps."""
+        started = time.perf_counter()
+        try:
+            return self.node_visibility(flat, refinement)
+        finally:
+            self.timer.add("lamps", started)
 
     def auto_captures(self, renderer, flat, positions, seed, survey, first, valid):
         """Auto's captures of a render batch after its first pass ``first``: [(probe numbers, layout,
