@@ -94,7 +94,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     headers = ("scene", "bake", "median", "p90", "max", "Auto est. median", "est. p90", "est. max",
-               "est. / measured median", "CPU s", "x default", "grid")
+               "est. / measured median", "CPU s", "x default", "grid", "visibility")
     rows = []
     for name in args.scenes:
         bench = scenes.build(name, common.fresh_scene())
@@ -105,14 +105,14 @@ def main(argv=None):
         volume = timing.run(bake_volume, bpy.context.scene, bench.volume, bench.settings).volume
         default_cpu = timing.cpu
         measured_row(rows, (name, "default", *map(percent, measured(volume, points, normals, truth, truth_noise)),
-                     "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-"))
+                     "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-", "-"))
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
             timing = common.Timing()
             volume = timing.run(bake_volume, bpy.context.scene, bench.volume, settings).volume
             measured_row(rows, (name, variant, *map(percent, measured(volume, points, normals, truth, truth_noise)),
                          "-", "-", "-", "-", f"{timing.cpu:.1f}", f"{timing.cpu / default_cpu:.2f}",
-                         "x".join(map(str, volume.resolution))))
+                         "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
             timing = common.Timing()
@@ -123,7 +123,8 @@ def main(argv=None):
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
                          f"{estimate['median'] / median:.2f}" if median > 0 else "-", f"{timing.cpu:.1f}",
-                         f"{timing.cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution))))
+                         f"{timing.cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
+                         "x".join(map(str, result.volume.visibility_refinement))))
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(truth_noise))} %", flush=True)
 

@@ -1,7 +1,7 @@
 """Auto quality for one bake, bpy-free: ``AutoPlan`` makes the decisions (capture, samples, order,
 gradients, zonal model, lamp storage, visibility refinement, window, surface error) from ``quality``'s
-estimates and leaves them as data in its report; ``auto_sentences`` alone writes the report's sentences from that data.
-docs/quality.md explains every decision.
+estimates and leaves them as data in its report; ``auto_sentences`` alone writes the report's sentences
+from that data. docs/quality.md explains every decision.
 """
 
 import math
@@ -539,11 +539,17 @@ def _resolution_sentences(section, modelled, skipped):
 def _visibility_sentences(section, tolerance, modelled, skipped):
     first, chosen = section["trials"][0], next(trial for trial in section["trials"]
                                                 if trial["refinement"] == section["chosen"])
-    shape = "x".join(map(str, section["chosen"]))
-    sentence = (f"shadow-visibility grid of the on-the-fly lamps ({', '.join(map(repr, section['lamps']))}) refined "
-                f"{shape} per probe cell: interpolated visibility adds an RMS surface error of {chosen['rms']:.3g} at "
-                f"the check probes (max {chosen['max']:.3g}) against their own shadow rays, {first['rms']:.3g} (max "
-                f"{first['max']:.3g}) at the probe grid; {chosen['nodes_per_lamp']} nodes per lamp, shadow rays only")
+    lamps = ", ".join(map(repr, section["lamps"]))
+    if chosen is first:
+        sentence = (f"shadow visibility of the on-the-fly lamps ({lamps}) on the probe grid (refinement 1): "
+                    f"interpolated, it adds an RMS surface error of {first['rms']:.3g} (max {first['max']:.3g}) at "
+                    "the check probes against their own shadow rays")
+    else:
+        sentence = (f"shadow-visibility grid of the on-the-fly lamps ({lamps}) refined "
+                    f"{'x'.join(map(str, section['chosen']))} per probe cell: interpolated visibility adds an RMS "
+                    f"surface error of {chosen['rms']:.3g} (max {chosen['max']:.3g}) at the check probes against their "
+                    f"own shadow rays, {first['rms']:.3g} (max {first['max']:.3g}) on the probe grid; "
+                    f"{chosen['nodes_per_lamp']} nodes per lamp, shadow rays only")
     if section["met"]:
         modelled.append(f"{sentence}, within {VISIBILITY_SHARE:g} x the tolerance ({section['target_rms']:.3g})")
         return

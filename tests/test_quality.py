@@ -463,6 +463,35 @@ def test_auto_bake_that_refines_its_grid_resumes_the_first_grid_from_the_checkpo
         assert (ours is None and theirs is None) or ours.tobytes() == theirs.tobytes(), name
     assert resumed.report["auto"] == truth.report["auto"]
 
+@pytest.mark.render
+def test_auto_bake_refines_the_visibility_grid_across_a_sun_shadow_edge(blender):
+    """A sun straight down and a roof over x > 0.1: the shadow edge is the plane x = 0.1, between the
+    2 x 1 x 1 grid's probes at x = -0.5 and 0.5, so visibility interpolated between them misses it at the
+    check points. Auto refines the visibility grid (shadow rays only): the kept volume holds the edge,
+    lit just left of it and shadowed just right, where the probe grid alone would blend the two."""
+    import scenes
+    from sh_probes_addon.blender.bake import bake_volume
+
+    scene = blender.context.scene
+    scenes.world(scene, (0.05, 0.05, 0.05), 1.0)
+    scenes.quad(scene, "floor", (0.0, 0.0, -1.5), (0.0, 0.0, 1.0), 6.0, scenes.material("grey"))
+    scenes.quad(scene, "roof", (1.6, 0.0, 1.5), (0.0, 0.0, -1.0), 3.0, scenes.material("grey"))
+    light = blender.data.lights.new("sun", 'SUN')
+    light.energy, light.angle = 3.0, math.radians(0.5)
+    scene.collection.objects.link(blender.data.objects.new("sun", light))  # identity: shining down -z
+    settings = BakeSettings(resolution=(2, 1, 1), quality="AUTO", tolerance=0.2, samples=8, capture_resolution=8,
+                            lamp_mode="ON_THE_FLY", gradient_mode="NONE")
+    result = bake_volume(scene, scenes.volume(scene), settings)
+    volume, section = result.volume, result.report["auto"]["visibility"]
+    assert volume.visibility_refinement[0] > 1 and section["met"] and section["trials"][0]["rms"] > 0.2
+    assert list(volume.visibility_refinement) == section["chosen"] == volume.settings["visibility_refinement"]
+    assert volume.lamp_visibility.shape == (1,) + volume.visibility_resolution
+    k = volume.visibility_refinement[0]
+    lit, shadowed = volume.visibility_at(np.array([[0.1 - 2.0 / k, 0.0, 0.0], [0.1 + 2.0 / k, 0.0, 0.0]]))[0]
+    assert lit == pytest.approx(1.0) and shadowed == pytest.approx(0.0)
+    assert any("shadow-visibility grid" in line for line in result.report["auto"]["modelled"])
+
+
 def card_scene(blender):
     """A dim room-sized floor under a small bright card: at 8 px the card's edges need a finer capture."""
     import scenes

@@ -175,7 +175,8 @@ def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64,
     positions = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1) @ world_from_grid[:3, :3].T \
         + world_from_grid[:3, 3]
     volume = ProbeVolume(resolution, world_from_grid, 16, np.broadcast_to(sky, resolution + sky.shape),
-                         lamps=[sun], lamp_visibility=visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution),
+                         lamps=[sun],
+                         lamp_visibility=visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution),
                          settings=plan.working_settings.to_dict())
     points = surface_error.check_positions(world_from_grid, resolution, checks, rng)
     if within_probes:
