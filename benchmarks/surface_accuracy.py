@@ -7,9 +7,10 @@ which measures the distance to the geometry itself), each with one uniform rando
 Cycles plane truth (``truth.plane_truth``). Per point the relative irradiance error |E - E_true| / |E_true|
 (RGB) with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's
 default settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error,
-Auto's reported estimate (median, p90, max), the ratio of the two medians, and the bake's CPU seconds.
+Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU seconds, the
+kept grid and the on-the-fly lamps' visibility refinement Auto chose.
 
-Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor] [--tolerances 0.03]
+Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
 """
 
 import argparse
