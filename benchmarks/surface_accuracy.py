@@ -125,7 +125,8 @@ def main(argv=None):
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
                          f"{estimate['median'] / median:.2f}" if median > 0 else "-", f"{timing.cpu:.1f}",
                          f"{timing.cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
-                         "x".join(map(str, result.volume.visibility_refinement))))
+                         f"{'x'.join(map(str, result.volume.visibility_refinement))} "
+                         f"({len(result.volume.lamps)} on the fly)"))
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(truth_noise))} %", flush=True)
 
