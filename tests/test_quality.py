@@ -544,3 +544,12 @@ def test_cli_quality_flags_reach_the_settings(blender):
                               "--quality", "auto", "--tolerance", "0.02"])
     settings = bake_command.settings_from_args(None, args, None)
     assert settings.quality == "AUTO" and settings.tolerance == 0.02
+
+
+def test_visibility_refinement_candidates_keep_to_the_node_budget():
+    """One k for every axis, doubling from 1 to visibility_grid.MAX_REFINEMENT, while the grid's nodes
+    (probes x k^3) stay within the budget; a grid that the budget stops says so."""
+    assert quality.refinement_candidates((4, 4, 3)) == ([(1, 1, 1), (2, 2, 2), (4, 4, 4), (8, 8, 8)], False)
+    assert 48 * 8**3 <= quality.VISIBILITY_NODES_MAX
+    assert quality.refinement_candidates((8, 8, 6), max_nodes=384 * 64) == ([(1, 1, 1), (2, 2, 2), (4, 4, 4)], True)
+    assert quality.refinement_candidates((100, 100, 100), max_nodes=10) == ([(1, 1, 1)], True)
