@@ -449,7 +449,7 @@ def _corner_probes(grid, resolution, refinement):
 
 def auto_sentences(report, settings, distant_only=False):
     """The report's ``modelled`` and ``skipped`` sentences, written from its data sections alone: what
-    ``AutoPlan`` decided (lamps, resolution, samples, budget, order, gradients, zonal, window, surface,
+    ``AutoPlan`` decided (lamps, resolution, samples, budget, order, gradients, zonal, visibility, window, surface,
     grid), for the user's ``settings``; ``distant_only`` when the volume saw only distant light and
     nothing was rendered. Returns (modelled, skipped), in the order the decisions are taken."""
     modelled, skipped = [], []
