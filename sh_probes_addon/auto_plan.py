@@ -23,6 +23,7 @@ from .quality import (
     MAX_RESOLUTION_FACTOR,
     MAX_SAMPLE_FACTOR,
     NOISE_AIM,
+    SURFACE_P90_AIM,
     TRUNCATION_FLOOR,
     TRUNCATION_MARGIN,
     VISIBILITY_NODES_MAX,
@@ -207,7 +208,10 @@ class AutoPlan:
         view = self.check_view(volume, checks)
         baked = None
         if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
-            volume, baked = self.choose_lamp_storage(volume, view)
+            at_probes = volume.visibility_at(volume.probe_positions().reshape(-1, 3))  # a baked lamp's shadowing
+            if node_visibility is not None:  # on the fly is compared at the visibility refinement it would keep
+                volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
+            volume, baked = self.choose_lamp_storage(volume, view, at_probes)
         shape = volume.resolution
         flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
         valid = volume.probe_state.reshape(-1) != validity.INVALID
@@ -267,7 +271,7 @@ class AutoPlan:
             lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
             visibility_refinement=volume.visibility_refinement,
         )
-        if view is not None and kept.lamps and node_visibility is not None:
+        if view is not None and kept.lamps and node_visibility is not None and (baked is None or baked.any()):
             rows = np.flatnonzero(~baked) if baked is not None else np.arange(len(view.lamps))
             kept = self.choose_visibility(kept, view, rows, node_visibility)
         self.check_surfaces(kept, view, baked)
@@ -299,21 +303,29 @@ class AutoPlan:
         noise = irradiance_noise_gain(AUTO_REFERENCE_ORDER) * np.asarray(checks.noise, dtype=np.float64)
         return CheckView(checks, list(volume.lamps), normals, truth, noise)
 
-    def choose_lamp_storage(self, volume, view):
+    def choose_lamp_storage(self, volume, view, at_probes):
         """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
         instead unless keeping it on the fly lowers the surface-error median at the check probes (``view``)
-        by more than LAMP_BAKE_SLACK of the tolerance (a baked lamp costs the preview nothing). Both are
-        compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in order. Returns
-        (volume, baked (lamps,) bool); fills the report's ``lamps``."""
+        by more than LAMP_BAKE_SLACK of the tolerance, or their p90 by more than LAMP_BAKE_SLACK of
+        SURFACE_P90_AIM x the tolerance (a baked lamp costs the preview nothing; its shadow edges are the
+        SH's). Both are compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in
+        order. A baked lamp is shadowed by ``at_probes`` (lamps, probes), its visibility at each probe.
+        Returns (volume, baked (lamps,) bool); fills the report's ``lamps``."""
         lamps = list(volume.lamps)
         positions = volume.probe_positions().reshape(-1, 3)
         shape, count = volume.resolution, sh.coeff_count(volume.lmax)
         remaining = list(range(len(lamps)))  # the lamps of ``volume`` still on the fly, as numbers in ``lamps``
         entries = []
-        current = float(np.median(view.errors(truncated(volume, AUTO_MAX_ORDER))))
+        tolerance = self.settings.tolerance
+
+        def median_and_p90(trial):
+            errors = view.errors(truncated(trial, AUTO_MAX_ORDER))
+            return float(np.median(errors)), float(np.percentile(errors, 90))
+
+        current = median_and_p90(volume)
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
-            seen = volume.visibility_at(positions)[row]
+            seen = np.asarray(at_probes[number], dtype=np.float64)
             coefficients, gradients = add_shadowed_lamps(
                 volume.coefficients.reshape(-1, count, 3).astype(np.float64),
                 None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3),
@@ -323,10 +335,12 @@ class AutoPlan:
             trial = volume.replace(coefficients=coefficients.reshape(shape + (count, 3)), gradients=gradients,
                                    lamps=[volume.lamps[other] for other in rest],
                                    lamp_visibility=volume.lamp_visibility[rest] if rest else None)
-            error = float(np.median(view.errors(truncated(trial, AUTO_MAX_ORDER))))
-            choice = error <= current + LAMP_BAKE_SLACK * self.settings.tolerance
+            error = median_and_p90(trial)
+            choice = (error[0] <= current[0] + LAMP_BAKE_SLACK * tolerance
+                      and error[1] <= current[1] + LAMP_BAKE_SLACK * SURFACE_P90_AIM * tolerance)
             entries.append({"name": lamp.name, "kind": lamp.kind, "mode": "BAKED" if choice else "ON_THE_FLY",
-                            "surface_median_baked": error, "surface_median_on_the_fly": current})
+                            "surface_median_baked": error[0], "surface_median_on_the_fly": current[0],
+                            "surface_p90_baked": error[1], "surface_p90_on_the_fly": current[1]})
             if choice:
                 remaining.remove(number)
                 volume, current = trial, error
@@ -457,9 +471,10 @@ def auto_sentences(report, settings, distant_only=False):
     for entry in report.get("lamps", []):
         modelled.append(
             f"lamp {entry['name']!r} ({entry['kind']}) {entry['mode'].lower().replace('_', ' ')}: surface-error "
-            f"median at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} baked, "
-            f"{entry['surface_median_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more "
-            f"than {LAMP_BAKE_SLACK:g} x the tolerance)")
+            f"median / p90 at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} / "
+            f"{entry['surface_p90_baked']:.3g} baked, {entry['surface_median_on_the_fly']:.3g} / "
+            f"{entry['surface_p90_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more than "
+            f"{LAMP_BAKE_SLACK:g} x the tolerance in the median or {LAMP_BAKE_SLACK * SURFACE_P90_AIM:g} x in the p90)")
     if distant_only:
         modelled.append("distant light only (world and unshadowed lamps), projected analytically")
         skipped.append("rendering: the volume sees no geometry, so nothing occludes or bounces light")

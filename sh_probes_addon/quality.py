@@ -42,6 +42,7 @@ __all__ = [
     "GRID_ROUNDS_MAX",
     "GRID_PROBES_FACTOR",
     "LAMP_BAKE_SLACK",
+    "SURFACE_P90_AIM",
     "VISIBILITY_SHARE",
     "VISIBILITY_NODES_MAX",
     "error_budget",
@@ -89,6 +90,7 @@ GRID_FACTOR_MAX = 2.0  # one grid refinement shrinks the spacing along an axis a
 GRID_ROUNDS_MAX = 2  # ... at most this many times per bake ...
 GRID_PROBES_FACTOR = 8  # ... and to at most this many times the requested probes
 LAMP_BAKE_SLACK = 0.25  # Auto bakes a lamp unless on the fly lowers the surface error by more than this x T
+SURFACE_P90_AIM = 3.0  # ... or its p90 by this x as much: the p90 at surfaces is aimed at 3 T (issue 16)
 
 
 def _luminance(coefficients):

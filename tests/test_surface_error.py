@@ -158,7 +158,8 @@ def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):
     assert abs(facing[0, 0] - (math.pi * 0.1 + 1.0)) > 1e-3  # it is the truncated SH, not the lamp's closed form
 
 
-def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64, within_probes=False):
+def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64, within_probes=False,
+                 lamp_mode="ON_THE_FLY"):
     """An AutoPlan, its working volume and check probes for a box [-1, 1]^3 under a constant sky with an
     on-the-fly sun whose visibility at world points is ``visibility_of(points)`` (n, 3) -> (n,); the
     volume holds it at its probes (refinement 1), the check probes at their points, and the bake's
@@ -166,7 +167,7 @@ def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64,
     ``asked``). ``within_probes`` keeps the check points between the outer probes (beyond them the
     visibility is held, not interpolated)."""
     settings = BakeSettings(resolution=resolution, quality="AUTO", tolerance=tolerance, gradient_mode="NONE",
-                            lamp_mode="ON_THE_FLY")
+                            lamp_mode=lamp_mode)
     plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.visibility_refinement == (1, 1, 1)  # Auto chooses it after the bake
     world_from_grid = local_from_grid(resolution)
@@ -238,3 +239,20 @@ def test_auto_keeps_the_probe_grid_for_visibility_that_interpolates_exactly(rng)
     kept = plan.decide(volume, checks, node_visibility)
     assert kept.visibility_refinement == (1, 1, 1) and not asked
     assert len(checks.points) > 8 and plan.report["visibility"]["trials"][0]["rms"] < 1e-6
+
+
+def test_auto_keeps_a_sun_on_the_fly_when_baking_its_shadow_edge_raises_the_p90(rng):
+    """The same step-shadowed sun with the lamp storage Auto's: baked into the SH, its edge is blurred over a
+    probe cell whatever the visibility grid; on the fly, at the refinement Auto chooses for it first, the
+    edge stays sharp. The p90 at the check probes tells them apart, so the sun stays on the fly and the
+    kept volume carries the refined grid."""
+    def step(points):
+        return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
+
+    plan, volume, checks, node_visibility, _ = sun_over_sky(step, rng, 0.03, lamp_mode="AUTO")
+    kept = plan.decide(volume, checks, node_visibility)
+    entry = plan.report["lamps"][0]
+    assert entry["mode"] == "ON_THE_FLY" and [lamp.name for lamp in kept.lamps] == ["sun"]
+    assert entry["surface_p90_baked"] > entry["surface_p90_on_the_fly"] + (
+        quality.LAMP_BAKE_SLACK * quality.SURFACE_P90_AIM * 0.03)
+    assert kept.visibility_refinement[0] > 1 and plan.report["visibility"]["met"]
