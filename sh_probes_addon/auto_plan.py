@@ -212,6 +212,9 @@ class AutoPlan:
             if node_visibility is not None:  # on the fly is compared at the visibility refinement it would keep
                 volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
             volume, baked = self.choose_lamp_storage(volume, view, at_probes)
+            if not volume.lamps:  # every lamp baked: no visibility grid is left to refine
+                report.pop("visibility", None)
+                volume = volume.replace(lamp_visibility=None, visibility_refinement=(1, 1, 1))
         shape = volume.resolution
         flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
         valid = volume.probe_state.reshape(-1) != validity.INVALID
@@ -262,7 +265,7 @@ class AutoPlan:
             coefficients = zonal
 
         coefficients, gradients = self._window(coefficients, gradients)
-        kept_settings = dict(settings.to_dict(), lmax=order,
+        kept_settings = dict(settings.to_dict(), lmax=order, visibility_refinement=list(volume.visibility_refinement),
                              gradient_mode=self.working_settings.gradient_mode if gradients is not None else "NONE")
         kept = ProbeVolume(
             shape, volume.world_from_grid, order, coefficients.reshape(shape + (count, 3)),

@@ -256,3 +256,4 @@ def test_auto_keeps_a_sun_on_the_fly_when_baking_its_shadow_edge_raises_the_p90(
     assert entry["surface_p90_baked"] > entry["surface_p90_on_the_fly"] + (
         quality.LAMP_BAKE_SLACK * quality.SURFACE_P90_AIM * 0.03)
     assert kept.visibility_refinement[0] > 1 and plan.report["visibility"]["met"]
+    assert kept.settings["visibility_refinement"] == list(kept.visibility_refinement)
