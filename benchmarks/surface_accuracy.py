@@ -7,9 +7,10 @@ which measures the distance to the geometry itself), each with one uniform rando
 Cycles plane truth (``truth.plane_truth``). Per point the relative irradiance error |E - E_true| / |E_true|
 (RGB) with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's
 default settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error,
-Auto's reported estimate (median, p90, max), the ratio of the two medians, and the bake's CPU seconds.
+Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU seconds, the
+kept grid and the on-the-fly lamps' visibility refinement Auto chose.
 
-Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor] [--tolerances 0.03]
+Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
 """
 
 import argparse
@@ -84,7 +85,7 @@ def percent(value):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES)
+    parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES + scenes.MORE_SCENES)
     parser.add_argument("--tolerances", nargs="+", type=float, default=[0.03])
     parser.add_argument("--truth-samples", type=int, default=1024)
     parser.add_argument("--truth-cache", help="a folder to keep each scene's truth in between runs")
@@ -94,7 +95,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     headers = ("scene", "bake", "median", "p90", "max", "Auto est. median", "est. p90", "est. max",
-               "est. / measured median", "CPU s", "x default", "grid")
+               "est. / measured median", "CPU s", "x default", "grid", "visibility")
     rows = []
     for name in args.scenes:
         bench = scenes.build(name, common.fresh_scene())
@@ -105,14 +106,14 @@ def main(argv=None):
         volume = timing.run(bake_volume, bpy.context.scene, bench.volume, bench.settings).volume
         default_cpu = timing.cpu
         measured_row(rows, (name, "default", *map(percent, measured(volume, points, normals, truth, truth_noise)),
-                     "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-"))
+                     "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-", "-"))
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
             timing = common.Timing()
             volume = timing.run(bake_volume, bpy.context.scene, bench.volume, settings).volume
             measured_row(rows, (name, variant, *map(percent, measured(volume, points, normals, truth, truth_noise)),
                          "-", "-", "-", "-", f"{timing.cpu:.1f}", f"{timing.cpu / default_cpu:.2f}",
-                         "x".join(map(str, volume.resolution))))
+                         "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
             timing = common.Timing()
@@ -123,7 +124,9 @@ def main(argv=None):
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
                          f"{estimate['median'] / median:.2f}" if median > 0 else "-", f"{timing.cpu:.1f}",
-                         f"{timing.cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution))))
+                         f"{timing.cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
+                         f"{'x'.join(map(str, result.volume.visibility_refinement))} "
+                         f"({len(result.volume.lamps)} on the fly)"))
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(truth_noise))} %", flush=True)
 

@@ -1,7 +1,7 @@
 """Auto quality for one bake, bpy-free: ``AutoPlan`` makes the decisions (capture, samples, order,
-gradients, zonal model, lamp storage, window, surface error) from ``quality``'s estimates and leaves
-them as data in its report; ``auto_sentences`` alone writes the report's sentences from that data.
-docs/quality.md explains every decision.
+gradients, zonal model, lamp storage, visibility refinement, window, surface error) from ``quality``'s
+estimates and leaves them as data in its report; ``auto_sentences`` alone writes the report's sentences
+from that data. docs/quality.md explains every decision.
 """
 
 import math
@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import sh, surface_error, validity
+from . import sh, surface_error, validity, visibility_grid
 from .capture import COPIES, noise_estimate, project
 from .errors import BakeError
 from .lamps import add_shadowed_lamps
@@ -23,13 +23,17 @@ from .quality import (
     MAX_RESOLUTION_FACTOR,
     MAX_SAMPLE_FACTOR,
     NOISE_AIM,
+    SURFACE_P90_AIM,
     TRUNCATION_FLOOR,
     TRUNCATION_MARGIN,
+    VISIBILITY_NODES_MAX,
+    VISIBILITY_SHARE,
     choose_order,
     error_budget,
     gradient_decision,
     irradiance_noise_gain,
     neighbour_errors,
+    refinement_candidates,
     resolution_bound,
     resolution_cap,
     resolution_for,
@@ -84,7 +88,8 @@ class AutoPlan:
         values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
                       gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC",
                       capture_resolution=settings.capture_resolution + settings.capture_resolution % 2,
-                      lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode)
+                      lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode,
+                      visibility_refinement=(1, 1, 1))  # Auto chooses the refinement from the check probes
         self.working_settings = BakeSettings.from_dict(values)
         self.distant = None  # set by the bake: the world's SH when the volume sees only distant light
         self.samples_used = []  # (capture resolution, samples per copy), one entry per render
@@ -192,15 +197,24 @@ class AutoPlan:
                 gradient += slope
         return coefficients, gradient
 
-    def decide(self, volume, checks=None):
+    def decide(self, volume, checks=None, node_visibility=None):
         """The volume Auto keeps: the order, gradients and zonal model chosen from ``volume`` (baked
         at the working settings), the user's window applied last. Fills ``report``; with ``checks``
-        (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``)."""
+        (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``), and with
+        ``node_visibility`` too (``Bake.node_visibility``: (probes, refinement) -> the visibility
+        (volume.lamps, n, kx ky kz) at their blocks' nodes) the visibility refinement of the lamps left
+        on the fly (``choose_visibility``)."""
         report, settings = self.report, self.settings
         view = self.check_view(volume, checks)
         baked = None
         if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
-            volume, baked = self.choose_lamp_storage(volume, view)
+            at_probes = volume.visibility_at(volume.probe_positions().reshape(-1, 3))  # a baked lamp's shadowing
+            if node_visibility is not None:  # on the fly is compared at the visibility refinement it would keep
+                volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
+            volume, baked = self.choose_lamp_storage(volume, view, at_probes)
+            if not volume.lamps:  # every lamp baked: no visibility grid is left to refine
+                report.pop("visibility", None)
+                volume = volume.replace(lamp_visibility=None, visibility_refinement=(1, 1, 1))
         shape = volume.resolution
         flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
         valid = volume.probe_state.reshape(-1) != validity.INVALID
@@ -251,14 +265,18 @@ class AutoPlan:
             coefficients = zonal
 
         coefficients, gradients = self._window(coefficients, gradients)
-        kept_settings = dict(settings.to_dict(), lmax=order,
+        kept_settings = dict(settings.to_dict(), lmax=order, visibility_refinement=list(volume.visibility_refinement),
                              gradient_mode=self.working_settings.gradient_mode if gradients is not None else "NONE")
         kept = ProbeVolume(
             shape, volume.world_from_grid, order, coefficients.reshape(shape + (count, 3)),
             gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
             backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, noise=volume.noise,
             lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
+            visibility_refinement=volume.visibility_refinement,
         )
+        if view is not None and kept.lamps and node_visibility is not None and (baked is None or baked.any()):
+            rows = np.flatnonzero(~baked) if baked is not None else np.arange(len(view.lamps))
+            kept = self.choose_visibility(kept, view, rows, node_visibility)
         self.check_surfaces(kept, view, baked)
         self._write_sentences()
         return kept.replace(metadata=dict(volume.metadata, auto=report))
@@ -288,21 +306,29 @@ class AutoPlan:
         noise = irradiance_noise_gain(AUTO_REFERENCE_ORDER) * np.asarray(checks.noise, dtype=np.float64)
         return CheckView(checks, list(volume.lamps), normals, truth, noise)
 
-    def choose_lamp_storage(self, volume, view):
+    def choose_lamp_storage(self, volume, view, at_probes):
         """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
         instead unless keeping it on the fly lowers the surface-error median at the check probes (``view``)
-        by more than LAMP_BAKE_SLACK of the tolerance (a baked lamp costs the preview nothing). Both are
-        compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in order. Returns
-        (volume, baked (lamps,) bool); fills the report's ``lamps``."""
+        by more than LAMP_BAKE_SLACK of the tolerance, or their p90 by more than LAMP_BAKE_SLACK of
+        SURFACE_P90_AIM x the tolerance (a baked lamp costs the preview nothing; its shadow edges are the
+        SH's). Both are compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in
+        order. A baked lamp is shadowed by ``at_probes`` (lamps, probes), its visibility at each probe.
+        Returns (volume, baked (lamps,) bool); fills the report's ``lamps``."""
         lamps = list(volume.lamps)
         positions = volume.probe_positions().reshape(-1, 3)
         shape, count = volume.resolution, sh.coeff_count(volume.lmax)
         remaining = list(range(len(lamps)))  # the lamps of ``volume`` still on the fly, as numbers in ``lamps``
         entries = []
-        current = float(np.median(view.errors(truncated(volume, AUTO_MAX_ORDER))))
+        tolerance = self.settings.tolerance
+
+        def median_and_p90(trial):
+            errors = view.errors(truncated(trial, AUTO_MAX_ORDER))
+            return float(np.median(errors)), float(np.percentile(errors, 90))
+
+        current = median_and_p90(volume)
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
-            seen = volume.lamp_visibility[row].reshape(-1).astype(np.float64)
+            seen = np.asarray(at_probes[number], dtype=np.float64)
             coefficients, gradients = add_shadowed_lamps(
                 volume.coefficients.reshape(-1, count, 3).astype(np.float64),
                 None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3),
@@ -312,10 +338,12 @@ class AutoPlan:
             trial = volume.replace(coefficients=coefficients.reshape(shape + (count, 3)), gradients=gradients,
                                    lamps=[volume.lamps[other] for other in rest],
                                    lamp_visibility=volume.lamp_visibility[rest] if rest else None)
-            error = float(np.median(view.errors(truncated(trial, AUTO_MAX_ORDER))))
-            choice = error <= current + LAMP_BAKE_SLACK * self.settings.tolerance
+            error = median_and_p90(trial)
+            choice = (error[0] <= current[0] + LAMP_BAKE_SLACK * tolerance
+                      and error[1] <= current[1] + LAMP_BAKE_SLACK * SURFACE_P90_AIM * tolerance)
             entries.append({"name": lamp.name, "kind": lamp.kind, "mode": "BAKED" if choice else "ON_THE_FLY",
-                            "surface_median_baked": error, "surface_median_on_the_fly": current})
+                            "surface_median_baked": error[0], "surface_median_on_the_fly": current[0],
+                            "surface_p90_baked": error[1], "surface_p90_on_the_fly": current[1]})
             if choice:
                 remaining.remove(number)
                 volume, current = trial, error
@@ -323,6 +351,56 @@ class AutoPlan:
         baked = np.ones(len(lamps), dtype=bool)
         baked[remaining] = False
         return volume, baked
+
+    def choose_visibility(self, volume, view, rows, node_visibility):
+        """``volume`` with the on-the-fly lamps' visibility grid at the cheapest refinement of
+        ``quality.refinement_candidates`` (one k for every axis) whose interpolated visibility adds an
+        RMS surface error of at most VISIBILITY_SHARE x T at the check probes of ``view``, against the
+        check probes' own shadow rays (``surface_error.visibility_errors``); else the candidate with the
+        least. ``rows`` are ``volume.lamps`` as rows of ``view.lamps`` (the rows ``node_visibility``
+        returns). A trial casts shadow rays at the blocks around the check points only; the chosen
+        refinement then at every probe's block. No renders. Fills the report's ``visibility``."""
+        checks, lamps = view.checks, volume.lamps
+        total, resolution = int(np.prod(volume.resolution)), volume.resolution
+        exact = checks.visibility[rows]
+        grid = volume.grid_coordinates(checks.points)
+        own = volume.visibility_refinement
+        blocks = {own: (visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1),
+                        np.ones(total, dtype=bool))}  # per refinement: blocks (lamps, probes, K), probes filled
+
+        def with_blocks(refinement, flat):
+            """``volume`` at ``refinement``, the blocks of probes ``flat`` cast (the others' nodes stay 1)."""
+            field, done = blocks.setdefault(refinement, (np.ones((len(lamps), total, int(np.prod(refinement)))),
+                                                         np.zeros(total, dtype=bool)))
+            needed = flat[~done[flat]]
+            if needed.size:
+                field[:, needed] = np.asarray(node_visibility(needed, refinement))[rows]
+                done[needed] = True
+            fine = visibility_grid.fine_from_blocks(field.reshape((len(lamps),) + resolution + field.shape[-1:]),
+                                                    refinement)
+            return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
+
+        trials = []
+        target = VISIBILITY_SHARE * self.settings.tolerance
+        candidates, budget_capped = refinement_candidates(resolution)
+        for refinement in candidates:
+            owners = _corner_probes(grid, resolution, refinement)
+            seen = with_blocks(refinement, owners).visibility_at(checks.points)
+            errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
+            trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
+                           "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
+                           "nodes_per_lamp": total * int(np.prod(refinement))})
+            if trials[-1]["rms"] <= target:
+                break
+        met = trials[-1]["rms"] <= target
+        chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
+        refinement = tuple(chosen["refinement"])
+        kept = with_blocks(refinement, np.arange(total))
+        self.report["visibility"] = {
+            "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
+            "budget_capped": budget_capped,
+            "trials": trials}
+        return kept.replace(settings=dict(kept.settings, visibility_refinement=list(refinement)))
 
     def check_surfaces(self, volume, view, baked=None):
         """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of
@@ -376,9 +454,19 @@ class AutoPlan:
         return windowed, gradients
 
 
+def _corner_probes(grid, resolution, refinement):
+    """The probes (flat numbers) whose blocks hold the trilinear corner nodes of probe grid coordinates
+    ``grid`` (n, 3) on the visibility grid of ``refinement``: the nodes an interpolation there reads."""
+    k = np.asarray(refinement)
+    fine = visibility_grid.fine_from_grid(grid, refinement)
+    owners = [np.ravel_multi_index((index // k).T, resolution)
+              for index, _ in visibility_grid.lattice_corners(fine, visibility_grid.fine_resolution(resolution, k))]
+    return np.unique(np.concatenate(owners)) if owners else np.zeros(0, dtype=np.int64)
+
+
 def auto_sentences(report, settings, distant_only=False):
     """The report's ``modelled`` and ``skipped`` sentences, written from its data sections alone: what
-    ``AutoPlan`` decided (lamps, resolution, samples, budget, order, gradients, zonal, window, surface,
+    ``AutoPlan`` decided (lamps, resolution, samples, budget, order, gradients, zonal, visibility, window, surface,
     grid), for the user's ``settings``; ``distant_only`` when the volume saw only distant light and
     nothing was rendered. Returns (modelled, skipped), in the order the decisions are taken."""
     modelled, skipped = [], []
@@ -386,9 +474,10 @@ def auto_sentences(report, settings, distant_only=False):
     for entry in report.get("lamps", []):
         modelled.append(
             f"lamp {entry['name']!r} ({entry['kind']}) {entry['mode'].lower().replace('_', ' ')}: surface-error "
-            f"median at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} baked, "
-            f"{entry['surface_median_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more "
-            f"than {LAMP_BAKE_SLACK:g} x the tolerance)")
+            f"median / p90 at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} / "
+            f"{entry['surface_p90_baked']:.3g} baked, {entry['surface_median_on_the_fly']:.3g} / "
+            f"{entry['surface_p90_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more than "
+            f"{LAMP_BAKE_SLACK:g} x the tolerance in the median or {LAMP_BAKE_SLACK * SURFACE_P90_AIM:g} x in the p90)")
     if distant_only:
         modelled.append("distant light only (world and unshadowed lamps), projected analytically")
         skipped.append("rendering: the volume sees no geometry, so nothing occludes or bounces light")
@@ -428,6 +517,8 @@ def auto_sentences(report, settings, distant_only=False):
             f"instead of {sh.coeff_count(order)}; the file keeps full coefficients, set to their zonal part")
         if gradients_kept:
             modelled.append("zonal coefficients keep full gradients (the axis moves with position)")
+    if "visibility" in report:
+        _visibility_sentences(report["visibility"], tolerance, modelled, skipped)
     if "window" in report:
         window = report["window"]
         modelled.append(f"{window['kind']} window: irradiance minimum {window['min_after']:.3g}, "
@@ -461,6 +552,30 @@ def _resolution_sentences(section, modelled, skipped):
             f"capture resolutions above {resolution_cap(requested)} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
             f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "
             f"the resolution target {target:.3g}, and the order takes less of the tolerance")
+
+
+def _visibility_sentences(section, tolerance, modelled, skipped):
+    first, chosen = section["trials"][0], next(trial for trial in section["trials"]
+                                                if trial["refinement"] == section["chosen"])
+    lamps = ", ".join(map(repr, section["lamps"]))
+    if chosen is first:
+        sentence = (f"shadow visibility of the on-the-fly lamps ({lamps}) on the probe grid (refinement 1): "
+                    f"interpolated, it adds an RMS surface error of {first['rms']:.3g} (max {first['max']:.3g}) at "
+                    "the check probes against their own shadow rays")
+    else:
+        sentence = (f"shadow-visibility grid of the on-the-fly lamps ({lamps}) refined "
+                    f"{'x'.join(map(str, section['chosen']))} per probe cell: interpolated visibility adds an RMS "
+                    f"surface error of {chosen['rms']:.3g} (max {chosen['max']:.3g}) at the check probes against their "
+                    f"own shadow rays, {first['rms']:.3g} (max {first['max']:.3g}) on the probe grid; "
+                    f"{chosen['nodes_per_lamp']} nodes per lamp, shadow rays only")
+    if section["met"]:
+        modelled.append(f"{sentence}, within {VISIBILITY_SHARE:g} x the tolerance ({section['target_rms']:.3g})")
+        return
+    modelled.append(sentence)
+    cap = (f"{VISIBILITY_NODES_MAX} nodes per lamp" if section["budget_capped"]
+           else f"{visibility_grid.MAX_REFINEMENT} per probe cell and axis")
+    skipped.append(f"the visibility target {section['target_rms']:.3g} (RMS, {VISIBILITY_SHARE:g} x the tolerance "
+                   f"{tolerance:g}): the finest refinement tried, capped at {cap}, leaves {chosen['rms']:.3g}")
 
 
 def _surface_sentences(estimate, tolerance, modelled, skipped):
