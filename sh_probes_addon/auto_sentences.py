@@ -1,0 +1,168 @@
+"""The sentences of an Auto report, bpy-free: ``auto_sentences`` words what ``auto_plan.AutoPlan``
+decided, from the report's data sections alone (docs/quality.md)."""
+
+from . import sh, visibility_grid
+from .quality import (
+    AUTO_MAX_ORDER,
+    GRID_PROBES_FACTOR,
+    GRID_ROUNDS_MAX,
+    LAMP_BAKE_SLACK,
+    MAX_CAPTURE_RESOLUTION,
+    MAX_RESOLUTION_FACTOR,
+    MAX_SAMPLE_FACTOR,
+    NOISE_AIM,
+    SURFACE_P90_AIM,
+    TRUNCATION_FLOOR,
+    TRUNCATION_MARGIN,
+    VISIBILITY_NODES_MAX,
+    VISIBILITY_SHARE,
+    resolution_cap,
+)
+
+__all__ = ["auto_sentences"]
+
+
+def auto_sentences(report, settings, distant_only=False):
+    """The report's ``modelled`` and ``skipped`` sentences, written from its data sections alone: what
+    ``AutoPlan`` decided (lamps, resolution, samples, budget, order, gradients, zonal, visibility, window, surface,
+    grid), for the user's ``settings``; ``distant_only`` when the volume saw only distant light and
+    nothing was rendered. Returns (modelled, skipped), in the order the decisions are taken."""
+    modelled, skipped = [], []
+    tolerance = settings.tolerance
+    for entry in report.get("lamps", []):
+        modelled.append(
+            f"lamp {entry['name']!r} ({entry['kind']}) {entry['mode'].lower().replace('_', ' ')}: surface-error "
+            f"median / p90 at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} / "
+            f"{entry['surface_p90_baked']:.3g} baked, {entry['surface_median_on_the_fly']:.3g} / "
+            f"{entry['surface_p90_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more than "
+            f"{LAMP_BAKE_SLACK:g} x the tolerance in the median or {LAMP_BAKE_SLACK * SURFACE_P90_AIM:g} x in the p90)")
+    if distant_only:
+        modelled.append("distant light only (world and unshadowed lamps), projected analytically")
+        skipped.append("rendering: the volume sees no geometry, so nothing occludes or bounces light")
+    if "resolution" in report:
+        _resolution_sentences(report["resolution"], modelled, skipped)
+    if "samples" in report:
+        samples = report["samples"]
+        modelled.append(f"adaptive sampling: up to {samples['used_max']} samples per direction at capture "
+                        f"{samples['at_resolution']} to reach relative L00 noise {samples['noise_target_l00']:.3g}")
+        if samples["noise_max"] > samples["noise_target_l00"]:
+            skipped.append(
+                f"part of the noise target: {MAX_SAMPLE_FACTOR}x the requested rays left relative L00 noise "
+                f"{samples['noise_max']:.3g}; raise Samples to reach {samples['noise_target_l00']:.3g}")
+    if "budget" in report:
+        modelled.append(
+            f"error budget: truncation {report['truncation_target']:.3g} (order {AUTO_MAX_ORDER} leaves "
+            f"{report['budget']['truncation_needed_first_pass']:.3g} on the first pass; truncation keeps "
+            f"{TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the tolerance), noise and resolution "
+            f"{report['noise_target']:.3g} each")
+    order = report["order"]["chosen"]
+    needed = max((int(l) for l in report["order"]["per_probe_histogram"]), default=0)
+    if needed > order:
+        skipped.append(f"orders above {order}: the tolerance needs order {needed} "
+                       f"on some probes, above the highest supported order {AUTO_MAX_ORDER}")
+    modelled.append(f"SH order {order}: truncation error <= {report['order']['truncation_error_max']:.3g}"
+                    " (one order for the volume: the file stores a single order)")
+    if settings.gradient_mode == "FINITE_DIFFERENCE":
+        skipped.append("finite-difference renders: Auto differentiates the capture analytically "
+                       "(6 fewer renders per batch)")
+    gradients_kept = "gradients" in report and report["gradients"]["kept"]
+    if "gradients" in report:
+        (modelled if gradients_kept else skipped).append(f"gradients {report['gradients']['reason']}")
+    if report["zonal"]["zonal"]:
+        shared = report["zonal"]["shared_axis"] is not None
+        modelled.append(
+            f"zonal lighting ({'one axis' if shared else 'one axis per probe'}): {order + 1} values per channel "
+            f"instead of {sh.coeff_count(order)}; the file keeps full coefficients, set to their zonal part")
+        if gradients_kept:
+            modelled.append("zonal coefficients keep full gradients (the axis moves with position)")
+    if "visibility" in report:
+        _visibility_sentences(report["visibility"], tolerance, modelled, skipped)
+    if "window" in report:
+        window = report["window"]
+        modelled.append(f"{window['kind']} window: irradiance minimum {window['min_after']:.3g}, "
+                        f"peak lowered by {100.0 * window['peak_loss']:.2f}%")
+    surface = report.get("surface")
+    if "surface" in report:
+        _surface_sentences(surface, tolerance, modelled, skipped)
+    if "grid" in report:
+        _grid_sentences(report["grid"], surface, tolerance, modelled, skipped)
+    return modelled, skipped
+
+
+def _resolution_sentences(section, modelled, skipped):
+    requested, working, chosen = section["requested"], section["working"], section["chosen_max"]
+    target = section["target"]
+    if working != requested:
+        modelled.append(f"capture resolution {working} instead of {requested}: the resolution "
+                        "check bins pixels 2 x 2, which needs an even resolution")
+    first = (f"the first pass at capture {working} left a discretisation error up to "
+             f"{section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2, first order)")
+    if not section["probes_again"]:
+        modelled.append(f"capture resolution {working}: {first}, within the resolution target {target:.3g}")
+    else:
+        modelled.append(
+            f"capture resolution {chosen} for {section['probes_again']} probes: {first}, above the resolution "
+            f"target {target:.3g}, and error ~ 1 / R asks for {chosen}; measured again there: "
+            f"{section['error_max']:.3g}; the samples were spread over the finer pixels "
+            "(noise follows rays, not pixels)")
+    if any(record["capped"] for record in section["chunks"]) and section["error_max"] > target:
+        skipped.append(
+            f"capture resolutions above {resolution_cap(requested)} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
+            f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "
+            f"the resolution target {target:.3g}, and the order takes less of the tolerance")
+
+
+def _visibility_sentences(section, tolerance, modelled, skipped):
+    first, chosen = section["trials"][0], next(trial for trial in section["trials"]
+                                                if trial["refinement"] == section["chosen"])
+    lamps = ", ".join(map(repr, section["lamps"]))
+    if chosen is first:
+        sentence = (f"shadow visibility of the on-the-fly lamps ({lamps}) on the probe grid (refinement 1): "
+                    f"interpolated, it adds an RMS surface error of {first['rms']:.3g} (max {first['max']:.3g}) at "
+                    "the check probes against their own shadow rays")
+    else:
+        sentence = (f"shadow-visibility grid of the on-the-fly lamps ({lamps}) refined "
+                    f"{'x'.join(map(str, section['chosen']))} per probe cell: interpolated visibility adds an RMS "
+                    f"surface error of {chosen['rms']:.3g} (max {chosen['max']:.3g}) at the check probes against their "
+                    f"own shadow rays, {first['rms']:.3g} (max {first['max']:.3g}) on the probe grid; "
+                    f"{chosen['nodes_per_lamp']} nodes per lamp, shadow rays only")
+    if section["met"]:
+        modelled.append(f"{sentence}, within {VISIBILITY_SHARE:g} x the tolerance ({section['target_rms']:.3g})")
+        return
+    modelled.append(sentence)
+    cap = (f"{VISIBILITY_NODES_MAX} nodes per lamp" if section["budget_capped"]
+           else f"{visibility_grid.MAX_REFINEMENT} per probe cell and axis")
+    skipped.append(f"the visibility target {section['target_rms']:.3g} (RMS, {VISIBILITY_SHARE:g} x the tolerance "
+                   f"{tolerance:g}): the finest refinement tried, capped at {cap}, leaves {chosen['rms']:.3g}")
+
+
+def _surface_sentences(estimate, tolerance, modelled, skipped):
+    if estimate is None:
+        skipped.append("the surface-error estimate: no check probe could be placed at least the margin from geometry")
+        return
+    sentence = (f"surface error (relative irradiance at {estimate['points']} check probes at random points >= "
+                f"{estimate['margin']:.3g} m from geometry, {estimate['normals_per_point']} random normals each, "
+                f"interpolation included): median {estimate['median']:.3g}, p90 {estimate['p90']:.3g}, max "
+                f"{estimate['max']:.3g}; a probe at each point would leave {estimate['at_probe_median']:.3g}, "
+                f"interpolation adds {estimate['interpolation_median']:.3g} (medians)")
+    if estimate["met"]:
+        modelled.append(f"{sentence}; within the tolerance {tolerance:g}")
+    else:
+        skipped.append(f"the tolerance {tolerance:g} at surfaces: {sentence}")
+
+
+def _grid_sentences(grid, surface, tolerance, modelled, skipped):
+    if surface is not None and not surface["met"]:
+        skipped.append(
+            f"a finer grid: a probe at each check point would leave {surface['at_probe_median']:.3g} by itself "
+            "(order, noise, capture), which no grid removes" if surface["at_probe_median"] >= NOISE_AIM * tolerance
+            else f"finer grids: at most {GRID_ROUNDS_MAX} refinements and {GRID_PROBES_FACTOR}x the requested probes")
+    rounds = grid["rounds"]
+    if len(rounds) == 1:
+        return
+    history = ", ".join(f"{'x'.join(map(str, entry['resolution']))}: {entry['surface_median']:.3g}"
+                        for entry in rounds)
+    modelled.append(
+        f"probe grid {'x'.join(map(str, grid['chosen']))} instead of {'x'.join(map(str, grid['requested']))}: the "
+        f"surface error missed the tolerance, so the spacing shrank along the axes whose neighbours disagree most "
+        f"(surface-error median per grid: {history})")
