@@ -172,6 +172,10 @@ def test_inactive_settings_are_greyed_out(addon, volume_object):
     assert not panels.setting_is_active(settings, "window_width")
     settings.gradient_mode, settings.include_lamps, settings.window = 'FINITE_DIFFERENCE', True, 'LANCZOS'
     assert all(panels.setting_is_active(settings, name) for name in ("fd_step", "shadow_rays", "window_width"))
+    settings.quality = 'FIXED'
+    assert panels.setting_is_active(settings, "visibility_refinement")
+    settings.quality = 'AUTO'  # Auto chooses the refinement itself
+    assert not panels.setting_is_active(settings, "visibility_refinement")
 
 
 def test_object_panel_on_a_plain_empty_offers_the_checkbox_only(addon):

@@ -28,7 +28,9 @@ def setting_is_active(settings, name):
     """Whether a setting matters with the others as they are (inactive ones are drawn greyed out)."""
     if name == "fd_step":
         return settings.gradient_mode == 'FINITE_DIFFERENCE'
-    if name in ("lamp_mode", "shadow_rays", "visibility_refinement", "emissive_lamps"):
+    if name == "visibility_refinement":  # Auto chooses it
+        return settings.include_lamps and settings.quality != 'AUTO'
+    if name in ("lamp_mode", "shadow_rays", "emissive_lamps"):
         return settings.include_lamps
     if name == "window_width":
         return settings.window != 'NONE'

@@ -150,7 +150,7 @@ class SHProbesObjectSettings(bpy.types.PropertyGroup):
         description=(
             "Shadow-visibility nodes of the on-the-fly lamps per probe cell and axis: sharper shadow edges "
             "between probes for shadow rays only (each such lamp casts kx ky kz times its rays, and the volume "
-            "stores as many visibilities), no extra renders"
+            "stores as many visibilities), no extra renders. Auto quality chooses it itself"
         ),
         size=3, min=1, max=8, default=_DEFAULTS.visibility_refinement,
     )

@@ -98,7 +98,8 @@ def add_arguments(parser):
     light.add_argument("--visibility-refinement", type=int, nargs="+", metavar="K",
                        help="on-the-fly lamps' shadow-visibility nodes per probe cell: one K for every axis, or "
                             "KX KY KZ; each such lamp casts its shadow rays from KX KY KZ nodes per probe "
-                            "and the volume stores as many visibilities (no extra renders; docs/lamps.md)")
+                            "and the volume stores as many visibilities (no extra renders; docs/lamps.md); "
+                            "--quality auto chooses it itself")
     light.add_argument("--emissive-meshes", choices=sorted(EMISSIVE_MESH_CHOICES),
                        help="flat emissive rectangles and discs: area lamps evaluated like lamps (default), or "
                             "captured in the SH like any other surface")
