@@ -38,6 +38,7 @@ from sh_probes_addon.blender import bake as bake_module  # noqa: E402
 from sh_probes_truth.plane import plane_truth  # noqa: E402
 
 BOOTSTRAP = 4000
+CHECK_COUNTS = (16, 32, 64)  # check probes per bake, for the spread of the estimate
 HEIGHT_BANDS = (0.0, 0.4, 0.8, 1.6, 3.0)  # metres above the ground (z = 0 in every benchmark scene)
 
 
@@ -129,7 +130,22 @@ def main(argv=None):
     print(f"  estimate per check set ({len(every)} sets of 16)          "
           + " ".join(percent(value) for value in per_set))
     print(f"  estimate pooled over {len(check_points)} check points            {percent(np.median(pooled))}")
+    for count in CHECK_COUNTS:
+        drawn = [np.median(pooled[rng.choice(len(pooled), count, replace=False)]) for _ in range(BOOTSTRAP)]
+        within = np.mean(np.abs(np.log(np.asarray(drawn) / np.median(held))) <= np.log(1.5))
+        print(f"  estimate from {count:3d} of those points, 5-95%          {spread(drawn)}; "
+              f"within 1.5x of the measured median {within:.0%}")
 
+    # What stratifying the check points in height would buy: one point per 1/16 of the box's height.
+    matrix = np.asarray(bench.volume.matrix_world, dtype=np.float64)
+    local = (check_points - matrix[:3, 3]) @ np.linalg.inv(matrix[:3, :3]).T  # the box is [-1, 1]^3
+    slab = np.clip(((local[:, 2] + 1.0) * 8.0).astype(int), 0, 15)
+    if np.all(np.bincount(slab, minlength=16) > 0):
+        drawn = [np.median(pooled[[rng.choice(np.flatnonzero(slab == k)) for k in range(16)]])
+                 for _ in range(BOOTSTRAP // 4)]
+        within = np.mean(np.abs(np.log(np.asarray(drawn) / np.median(held))) <= np.log(1.5))
+        print(f"  16 stratified in height (one per 1/16), 5-95%      {spread(drawn)}; "
+              f"within 1.5x of the measured median {within:.0%}")
     print("(b) the points: count, check error (pooled normals), held-back error, medians by height band")
     for low, high in zip(HEIGHT_BANDS[:-1], HEIGHT_BANDS[1:]):
         in_check = (check_points[:, 2] >= low) & (check_points[:, 2] < high)
@@ -138,11 +154,10 @@ def main(argv=None):
         held_text = percent(np.median(held[in_held])) if in_held.any() else "-"
         print(f"  z {low:.1f}-{high:.1f} m: check {in_check.mean():5.0%} {check_text:>6}   "
               f"held-back {in_held.mean():5.0%} {held_text:>6}")
-    matrix = np.asarray(bench.volume.matrix_world, dtype=np.float64)
-    local = (check_points - matrix[:3, 3]) @ np.linalg.inv(matrix[:3, :3]).T
     fair = scenes.clear_of_meshes(bpy.context.scene, check_points, margin) & np.all(np.abs(local) <= 0.98, axis=1)
+    others = percent(np.median(pooled[~fair])) if (~fair).any() else "-"
     print(f"  check points keeping the held-back rule: {fair.sum()} of {len(fair)}, estimate there "
-          f"{percent(np.median(pooled[fair]))}, at the others {percent(np.median(pooled[~fair])) if (~fair).any() else '-'}")
+          f"{percent(np.median(pooled[fair]))}, at the others {others}")
 
     print("(d) the statistic over the check points")
     print(f"  pooled median over (point, normal)                {percent(np.median(pooled))}")
@@ -153,7 +168,7 @@ def main(argv=None):
 
     if args.plane_truth:
         print("(c) the check's truth against Cycles plane truth at the check points (one normal each)")
-        one = np.stack([v.normals[:, 0] for v in every]).reshape(-1, 3)
+        one = np.concatenate([v.normals[:, 0] for v in every])
         seen = np.concatenate([v.truth[:, 0] for v in every])
         plane, error = plane_truth(bpy.context.scene, check_points, one, samples=args.plane_samples, pixels=4,
                                    with_error=True)
@@ -165,6 +180,13 @@ def main(argv=None):
               f"(p90 {percent(np.percentile(check_vs_plane, 90))}; plane noise median {percent(np.median(noise))})")
         print(f"  volume against plane truth (held-back formula)    {percent(np.median(against_plane))}")
         print(f"  the estimate at the same points and normals       {percent(np.median(pooled[:, 0]))}")
+        for low, high in zip(HEIGHT_BANDS[:-1], HEIGHT_BANDS[1:]):
+            band = (check_points[:, 2] >= low) & (check_points[:, 2] < high)
+            if band.any():
+                print(f"  z {low:.1f}-{high:.1f} m: volume against plane truth "
+                      f"{percent(np.median(against_plane[band]))}, the estimate {percent(np.median(pooled[band, 0]))}, "
+                      f"check truth against plane truth "
+                      f"{percent(np.median(check_vs_plane[band]))}")
 
 
 if __name__ == "__main__":
