@@ -58,6 +58,14 @@ def measured(volume, points, normals, truth, truth_noise):
     return float(np.median(bake)), float(np.percentile(bake, 90)), float(bake.max())
 
 
+def timed_bake(bench, settings, held):
+    """Bake ``bench`` at ``settings``; returns the bake's result, its CPU seconds and (median, p90, max) of
+    the surface error at ``held`` = (points, normals, truth, truth_noise)."""
+    timing = common.Timing()
+    result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
+    return result, timing.cpu, measured(result.volume, *held)
+
+
 def parse_variant(text):
     """'resolution=8,8,6:lamp_mode=ON_THE_FLY' -> {'resolution': (8, 8, 6), 'lamp_mode': 'ON_THE_FLY'}."""
     values = {}
@@ -102,29 +110,26 @@ def main(argv=None):
         cache = args.truth_cache and os.path.join(args.truth_cache, f"{name}_{args.seed}_{args.truth_samples}.npz")
         points, normals, truth, truth_noise, margin = held_back(bench, np.random.default_rng(args.seed),
                                                                 args.truth_samples, cache)
-        timing = common.Timing()
-        volume = timing.run(bake_volume, bpy.context.scene, bench.volume, bench.settings).volume
-        default_cpu = timing.cpu
-        measured_row(rows, (name, "default", *map(percent, measured(volume, points, normals, truth, truth_noise)),
+        held = (points, normals, truth, truth_noise)
+        _, default_cpu, errors = timed_bake(bench, bench.settings, held)
+        measured_row(rows, (name, "default", *map(percent, errors),
                      "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-", "-"))
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
-            timing = common.Timing()
-            volume = timing.run(bake_volume, bpy.context.scene, bench.volume, settings).volume
-            measured_row(rows, (name, variant, *map(percent, measured(volume, points, normals, truth, truth_noise)),
-                         "-", "-", "-", "-", f"{timing.cpu:.1f}", f"{timing.cpu / default_cpu:.2f}",
+            result, cpu, errors = timed_bake(bench, settings, held)
+            volume = result.volume
+            measured_row(rows, (name, variant, *map(percent, errors),
+                         "-", "-", "-", "-", f"{cpu:.1f}", f"{cpu / default_cpu:.2f}",
                          "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
-            timing = common.Timing()
-            result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
-            median, p90, worst = measured(result.volume, points, normals, truth, truth_noise)
+            result, cpu, (median, p90, worst) = timed_bake(bench, settings, held)
             report = result.report["auto"]
             estimate = report["surface"] or {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
-                         f"{estimate['median'] / median:.2f}" if median > 0 else "-", f"{timing.cpu:.1f}",
-                         f"{timing.cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
+                         f"{estimate['median'] / median:.2f}" if median > 0 else "-", f"{cpu:.1f}",
+                         f"{cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
