@@ -52,6 +52,22 @@ def held_back(bench, rng, truth_samples, cache=None):
     return points, normals, truth, np.linalg.norm(error, axis=1) / np.linalg.norm(truth, axis=1), margin
 
 
+def add_truth_arguments(parser):
+    """The held-back points' options, shared with surface_tradeoff.py (same seed and cache, same points)."""
+    parser.add_argument("--truth-samples", type=int, default=1024)
+    parser.add_argument("--truth-cache", help="a folder to keep each scene's truth in between runs")
+    parser.add_argument("--seed", type=int, default=7)
+
+
+def scene_with_truth(name, args):
+    """Build scene ``name``; returns its BenchScene, (points, normals, truth, truth_noise) and the margin."""
+    bench = scenes.build(name, common.fresh_scene())
+    cache = args.truth_cache and os.path.join(args.truth_cache, f"{name}_{args.seed}_{args.truth_samples}.npz")
+    points, normals, truth, truth_noise, margin = held_back(bench, np.random.default_rng(args.seed),
+                                                            args.truth_samples, cache)
+    return bench, (points, normals, truth, truth_noise), margin
+
+
 def measured(volume, points, normals, truth, truth_noise):
     errors = surface_error.surface_errors(volume.irradiance(points, normals), truth)
     bake = np.sqrt(np.maximum(0.0, errors**2 - truth_noise**2))
@@ -95,22 +111,16 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES + scenes.MORE_SCENES)
     parser.add_argument("--tolerances", nargs="+", type=float, default=[0.03])
-    parser.add_argument("--truth-samples", type=int, default=1024)
-    parser.add_argument("--truth-cache", help="a folder to keep each scene's truth in between runs")
+    add_truth_arguments(parser)
     parser.add_argument("--variants", nargs="*", default=[],
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")
-    parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args(argv)
 
     headers = ("scene", "bake", "median", "p90", "max", "Auto est. median", "est. p90", "est. max",
                "est. / measured median", "CPU s", "x default", "grid", "visibility")
     rows = []
     for name in args.scenes:
-        bench = scenes.build(name, common.fresh_scene())
-        cache = args.truth_cache and os.path.join(args.truth_cache, f"{name}_{args.seed}_{args.truth_samples}.npz")
-        points, normals, truth, truth_noise, margin = held_back(bench, np.random.default_rng(args.seed),
-                                                                args.truth_samples, cache)
-        held = (points, normals, truth, truth_noise)
+        bench, held, margin = scene_with_truth(name, args)
         _, default_cpu, errors = timed_bake(bench, bench.settings, held)
         measured_row(rows, (name, "default", *map(percent, errors),
                      "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-", "-"))
@@ -133,7 +143,7 @@ def main(argv=None):
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
-              f"its relative noise median {percent(np.median(truth_noise))} %", flush=True)
+              f"its relative noise median {percent(np.median(held[3]))} %", flush=True)
 
     print(f"\nBlender {bpy.app.version_string}; errors in %, truth noise taken out per point; CPU seconds.\n")
     print(common.markdown_table(headers, rows))

@@ -21,10 +21,8 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (puts the repository on sys.path)
 
-import numpy as np  # noqa: E402
-
 from benchmarks import scenes  # noqa: E402
-from benchmarks.surface_accuracy import held_back, measured_row, percent, timed_bake  # noqa: E402
+from benchmarks.surface_accuracy import add_truth_arguments, measured_row, percent, scene_with_truth, timed_bake  # noqa: E402
 
 
 def sweep(settings, grid_scales, refinements, orders, samples):
@@ -64,18 +62,12 @@ def main(argv=None):
     parser.add_argument("--refinements", nargs="+", type=int, default=[1, 2, 4])
     parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
     parser.add_argument("--samples", nargs="+", type=int, default=[32, 64])
-    parser.add_argument("--truth-samples", type=int, default=1024)
-    parser.add_argument("--truth-cache", help="a folder to keep each scene's truth in between runs")
-    parser.add_argument("--seed", type=int, default=7)
+    add_truth_arguments(parser)
     args = parser.parse_args(argv)
 
     bake_rows, summary_rows = [], []
     for name in args.scenes:
-        bench = scenes.build(name, common.fresh_scene())
-        cache = args.truth_cache and os.path.join(args.truth_cache, f"{name}_{args.seed}_{args.truth_samples}.npz")
-        points, normals, truth, truth_noise, _ = held_back(bench, np.random.default_rng(args.seed),
-                                                           args.truth_samples, cache)
-        held = (points, normals, truth, truth_noise)
+        bench, held, _ = scene_with_truth(name, args)
         autos = {}
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
