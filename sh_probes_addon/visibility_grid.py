@@ -21,9 +21,9 @@ import numpy as np
 
 from .validity import relocation_offsets
 
-__all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "block_offsets",
-           "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate", "SURVEY_DIRECTIONS",
-           "node_spacing", "node_relocations"]
+__all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
+           "block_offsets", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
+           "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
 
@@ -55,12 +55,18 @@ def fine_from_grid(grid, refinement):
     return k * np.asarray(grid, dtype=np.float64) + 0.5 * (k - 1.0)
 
 
+def grid_from_fine(fine, refinement):
+    """Probe grid coordinates (..., 3) of visibility-grid coordinates ``fine`` (..., 3): the inverse of
+    ``fine_from_grid``, u = (v + 1/2) / k - 1/2."""
+    k = np.asarray(checked_refinement(refinement), dtype=np.float64)
+    return (np.asarray(fine, dtype=np.float64) + 0.5) / k - 0.5
+
+
 def block_offsets(refinement):
     """(kx ky kz, 3) float64: the nodes of a probe's block in probe grid units from the probe itself,
-    ((a + 1/2) / k - 1/2 per axis), in block order."""
-    k = checked_refinement(refinement)
-    axes = [(np.arange(count) + 0.5) / count - 0.5 for count in k]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    ((a + 1/2) / k - 1/2 per axis), in block order: probe 0's block."""
+    nodes = np.moveaxis(np.indices(checked_refinement(refinement), dtype=np.float64), 0, -1).reshape(-1, 3)
+    return grid_from_fine(nodes, refinement)
 
 
 def blocks_from_fine(field, refinement):

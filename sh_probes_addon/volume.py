@@ -204,8 +204,7 @@ class ProbeVolume:
     def visibility_positions(self):
         """World positions of the visibility grid's nodes, (kx nx, ky ny, kz nz, 3) float64."""
         fine = np.moveaxis(np.indices(self.visibility_resolution, dtype=np.float64), 0, -1)
-        k = np.asarray(self.visibility_refinement, dtype=np.float64)
-        grid = (fine - 0.5 * (k - 1.0)) / k
+        grid = visibility_grid.grid_from_fine(fine, self.visibility_refinement)
         return grid @ self.world_from_grid[:3, :3].T + self.world_from_grid[:3, 3]
 
     def grid_coordinates(self, points):
