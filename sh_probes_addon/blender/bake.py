@@ -478,8 +478,7 @@ class Bake(AutoRounds, ShadowRays):
         if self.lamps:
             visibility = self.shadowed(flat, positions)
             if not self.refined_visibility:  # the probes' own rays are the on-the-fly lamps' visibility grid
-                on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
-                self.lamp_visibility[:, flat, 0] = visibility[on_the_fly]
+                self.lamp_visibility[:, flat, 0] = visibility[self.on_the_fly_rows]
             coefficients, gradient = probe_batch.add_baked_lamps(
                 coefficients, gradient, self.lamps, visibility, positions, settings.lmax)
         started = self.timer.add("lamps", started)

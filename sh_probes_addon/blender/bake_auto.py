@@ -10,7 +10,7 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
   tolerance, a finer grid laid out for the next steps.
 
 They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
-``report_progress``, ``prepared_renderer``, ``shadowed``, ``node_visibility``).
+``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``node_visibility``).
 """
 
 import dataclasses
@@ -150,6 +150,5 @@ class AutoRounds:
         visibility = self.shadowed(total + np.arange(len(positions)), positions)
         coefficients, _ = probe_batch.add_baked_lamps(coefficients, None, self.lamps, visibility, positions,
                                                       settings.lmax)
-        on_the_fly = [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
         self.timer.add("lamps", started)
-        return surface_error.CheckProbes(positions, coefficients, visibility[on_the_fly], noise)
+        return surface_error.CheckProbes(positions, coefficients, visibility[self.on_the_fly_rows], noise)

@@ -21,6 +21,11 @@ class ShadowRays:
         """Whether on-the-fly lamps have their visibility cast at nodes of their own (refinement above 1)."""
         return bool(self.on_the_fly) and self.settings.visibility_refinement != (1, 1, 1)
 
+    @property
+    def on_the_fly_rows(self):
+        """The rows of ``shadowed``'s visibility that belong to the on-the-fly lamps, in ``on_the_fly``'s order."""
+        return [row for row, lamp in enumerate(self.lamps) if lamp.mode == "ON_THE_FLY"]
+
     def node_visibility(self, flat, refinement):
         """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
         the blocks of probes ``flat`` (n,) for ``refinement``, shadow rays hashed by node. A node stands at
@@ -61,7 +66,7 @@ class ShadowRays:
         directions = visibility_grid.SURVEY_DIRECTIONS
         origins = np.repeat(positions, len(directions), axis=0)
         distances, backfacing = occluders.first_hits(
-            origins, np.tile(directions, (len(positions), 1)), occluders.reach(origins))
+            origins, np.tile(directions, (len(positions), 1)), np.repeat(occluders.reach(positions), len(directions)))
         self.shadow_rays_cast["node_survey"] += len(origins)
         shape = (len(positions), len(directions))
         return visibility_grid.node_relocations(
