@@ -21,6 +21,9 @@ from .quality import (
     MAX_SAMPLE_FACTOR,
     SURFACE_P90_AIM,
     VISIBILITY_SHARE,
+    again_limit,
+    at_probe_target,
+    budget_statistic,
     choose_order,
     error_budget,
     gradient_decision,
@@ -34,7 +37,6 @@ from .quality import (
     shared_budget,
     truncated,
     truncation_errors,
-    truncation_targets,
     window_cost,
     zonal_fit,
 )
@@ -111,27 +113,30 @@ class AutoPlan:
         """After a render batch's first pass (``samples`` per copy, layout H x W, ``basis``): the
         probes to capture again, the resolution and the samples per copy to capture them with.
 
-        ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. When any valid
-        probe's ``resolution_bound`` exceeds the resolution target, every valid probe goes again, at
-        the resolution the worst needs (``resolution_for``), with the rays their worst noise needs
-        (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
+        ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. The valid probes'
+        ``resolution_bound`` must meet the resolution target in ``budget_statistic`` (median within it,
+        p90 within SURFACE_P90_AIM x it). When it does not, the valid probes above the ``again_limit``
+        go again, at the resolution the worst of them needs (``resolution_for``), with the rays that
+        their noise needs (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
         """
         mean, copy_a, copy_b = first
         resolution = int(height)  # a tile is R x R, a panorama R x 2R
+        valid = np.asarray(valid, dtype=bool)
         if not self.captures and np.any(valid):  # the first render batch shares out the budget
             truncation = truncation_errors(project(mean, basis))[:, AUTO_MAX_ORDER]
-            needed = float(truncation[np.asarray(valid, dtype=bool)].max())
+            needed = budget_statistic(truncation[valid])
             self._set_budget(*shared_budget(self.settings.tolerance, needed))
             self.report["budget"] = {"truncation_needed_first_pass": needed}
         errors = resolution_bound(copy_a, copy_b, height, width, basis)
         self.resolution_error[flat] = errors
-        # Every valid probe goes once any needs to: near a sub-pixel emitter the estimate of a coarse
-        # capture is itself seed-dependent, and read 2-3x under the error on sphere_light's probes just
-        # below the target; the finer capture is measured again (record_capture) and that decides.
-        valid = np.asarray(valid, dtype=bool)
-        again = valid & bool(np.any(valid & (errors > self.resolution_target)))
-        worst = float(errors[valid].max()) if np.any(valid) else 0.0
+        counted = errors[valid]
+        limit = again_limit(counted, self.resolution_target)
+        again = valid & (errors > limit)
+        worst = float(counted.max()) if counted.size else 0.0
         record = {"probes": int(len(flat)), "again": int(np.count_nonzero(again)), "error_max": worst,
+                  "error_median": float(np.median(counted)) if counted.size else 0.0,
+                  "error_p90": float(np.percentile(counted, 90)) if counted.size else 0.0,
+                  "limit": limit if math.isfinite(limit) else None,
                   "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}
         self.captures.append(record)
         if not np.any(again):
@@ -140,10 +145,10 @@ class AutoPlan:
         if chosen == resolution:  # the cap is the resolution already: more pixels are not allowed
             record["capped"] = True
             return np.zeros_like(again), resolution, int(samples)
-        noise = float(noise_estimate(copy_a[again], copy_b[again], solid_angles).max())
+        noise = budget_statistic(noise_estimate(copy_a[again], copy_b[again], solid_angles))
         spread = samples_at_resolution(noise, samples, resolution, chosen, self.noise_target_l00,
                                        self.max_rays())
-        record.update(resolution=chosen, capped=capped, samples_per_copy=spread, noise_max=noise)
+        record.update(resolution=chosen, capped=capped, samples_per_copy=spread, noise_level=noise)
         return again, chosen, spread
 
     def record_capture(self, flat, copy_a, copy_b, height, width, basis):
@@ -216,15 +221,23 @@ class AutoPlan:
             noise = volume.noise.reshape(-1)[valid]
             report["samples"] = {"requested": settings.samples, "used_max": COPIES * finest[1],
                                  "at_resolution": finest[0], "noise_target_l00": self.noise_target_l00,
+                                 "noise_level": budget_statistic(noise),
                                  "noise_max": float(noise.max()) if noise.size else 0.0}
         report.update(truncation_target=self.truncation_target, noise_target=self.noise_target,
                       resolution_target=self.resolution_target)
-        targets = truncation_targets(settings.tolerance, self.noise_target, self.resolution_error)
-        order, per_probe, errors = choose_order(flat, targets[:, None], mask=valid)
+        # What a probe's noise and capture leave whatever the order (they add to truncation in quadrature).
+        floor = np.hypot(irradiance_noise_gain(AUTO_REFERENCE_ORDER) * volume.noise.reshape(-1).astype(np.float64),
+                         self.resolution_error)
+        target = at_probe_target(settings.tolerance)
+        order, needed, per_probe, errors, at_probe = choose_order(flat, target, floor, mask=valid)
         counts = np.bincount(per_probe[valid], minlength=errors.shape[-1])
+        chosen_error = at_probe[valid, order] if np.any(valid) else np.zeros(1)
         report["order"] = {
             "chosen": order,
-            "truncation_target_min": float(targets[valid].min()) if np.any(valid) else self.truncation_target,
+            "needed": needed,
+            "target": target,
+            "at_probe_median": float(np.median(chosen_error)),
+            "at_probe_p90": float(np.percentile(chosen_error, 90)),
             "per_probe_histogram": {str(l): int(n) for l, n in enumerate(counts) if n},
             "truncation_error_max": float(errors[valid, order].max()) if np.any(valid) else 0.0,
             "truncation_error_by_order_max": [float(e) for e in (errors[valid].max(axis=0) if np.any(valid)
@@ -247,9 +260,9 @@ class AutoPlan:
                 gradients = grid_gradients.reshape(-1, 3, count, 3)
 
         axis, zonal, residual = zonal_fit(coefficients)
-        # The zonal model may use what truncation left of the model budget (the two add in quadrature).
-        combined = np.hypot(residual, errors[:, order])
-        zonal_ok = bool(np.all(combined[valid] <= targets[valid])) if np.any(valid) else False
+        # The zonal residual adds to the at-probe error in quadrature and must leave it within the target.
+        combined = np.hypot(residual, at_probe[:, order])
+        zonal_ok = bool(budget_statistic(combined[valid]) <= target) if np.any(valid) else False
         report["zonal"] = {"zonal": zonal_ok, "residual_max": float(residual[valid].max()) if np.any(valid) else 0.0}
         if zonal_ok:
             shared = bool(np.all(np.abs(axis[valid] @ axis[valid][0]) >= 1.0 - 1e-6))
@@ -421,14 +434,21 @@ class AutoPlan:
         self.report["surface"] = estimate
 
     def _record_resolution(self, valid):
-        """The report's ``resolution`` section, from ``captures``."""
+        """The report's ``resolution`` section, from ``captures`` (the first pass's median and p90 are the
+        highest of any render batch's) and the probes' resolution errors at their final capture."""
         requested, working = self.settings.capture_resolution, self.working_settings.capture_resolution
         errors = self.resolution_error[valid]
         again = [record for record in self.captures if record["again"]]
         chosen = max((record["resolution"] for record in again), default=working)
+        first = {key: max((record[key] for record in self.captures), default=0.0)
+                 for key in ("error_max", "error_median", "error_p90")}
         section = {"requested": requested, "working": working, "chosen_max": chosen,
                    "target": self.resolution_target, "probes_again": sum(record["again"] for record in again),
-                   "error_max_first": max((record["error_max"] for record in self.captures), default=0.0),
+                   "limit": min((record["limit"] for record in again), default=None),
+                   "error_max_first": first["error_max"], "error_median_first": first["error_median"],
+                   "error_p90_first": first["error_p90"],
+                   "error_max_again": max((record.get("error_max_after", 0.0) for record in again), default=0.0),
+                   "error_level": budget_statistic(errors),
                    "error_max": float(errors.max()) if errors.size else 0.0, "chunks": self.captures}
         self.report["resolution"] = section
 

@@ -3,6 +3,7 @@ decided, from the report's data sections alone (docs/quality.md)."""
 
 from . import sh, visibility_grid
 from .quality import (
+    AT_PROBE_SHARE,
     AUTO_MAX_ORDER,
     GRID_PROBES_FACTOR,
     GRID_ROUNDS_MAX,
@@ -44,24 +45,31 @@ def auto_sentences(report, settings, distant_only=False):
     if "samples" in report:
         samples = report["samples"]
         modelled.append(f"adaptive sampling: up to {samples['used_max']} samples per direction at capture "
-                        f"{samples['at_resolution']} to reach relative L00 noise {samples['noise_target_l00']:.3g}")
-        if samples["noise_max"] > samples["noise_target_l00"]:
+                        f"{samples['at_resolution']} to bring the probes' relative L00 noise to "
+                        f"{samples['noise_target_l00']:.3g} (median, p90 within {SURFACE_P90_AIM:g}x): "
+                        f"{samples['noise_level']:.3g} (max {samples['noise_max']:.3g})")
+        if samples["noise_level"] > samples["noise_target_l00"]:
             skipped.append(
                 f"part of the noise target: {MAX_SAMPLE_FACTOR}x the requested rays left relative L00 noise "
-                f"{samples['noise_max']:.3g}; raise Samples to reach {samples['noise_target_l00']:.3g}")
+                f"{samples['noise_level']:.3g} (median, or p90 / {SURFACE_P90_AIM:g}); raise Samples to reach "
+                f"{samples['noise_target_l00']:.3g}")
     if "budget" in report:
         modelled.append(
-            f"error budget: truncation {report['truncation_target']:.3g} (order {AUTO_MAX_ORDER} leaves "
-            f"{report['budget']['truncation_needed_first_pass']:.3g} on the first pass; truncation keeps "
-            f"{TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the tolerance), noise and resolution "
-            f"{report['noise_target']:.3g} each")
-    order = report["order"]["chosen"]
-    needed = max((int(l) for l in report["order"]["per_probe_histogram"]), default=0)
-    if needed > order:
-        skipped.append(f"orders above {order}: the tolerance needs order {needed} "
-                       f"on some probes, above the highest supported order {AUTO_MAX_ORDER}")
-    modelled.append(f"SH order {order}: truncation error <= {report['order']['truncation_error_max']:.3g}"
-                    " (one order for the volume: the file stores a single order)")
+            f"error budget at the probes: {AT_PROBE_SHARE:g}x the tolerance in the median over probes (the p90 within "
+            f"{SURFACE_P90_AIM:g}x that; interpolation keeps the rest), truncation {report['truncation_target']:.3g} "
+            f"(order {AUTO_MAX_ORDER} leaves {report['budget']['truncation_needed_first_pass']:.3g} on the first "
+            f"pass; truncation keeps {TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the probes' share), "
+            f"noise and resolution {report['noise_target']:.3g} each")
+    section = report["order"]
+    order = section["chosen"]
+    level = (f"median {section['at_probe_median']:.3g}, p90 {section['at_probe_p90']:.3g} against "
+             f"{section['target']:.3g} (p90 {SURFACE_P90_AIM * section['target']:.3g})")
+    if section["needed"] > order:
+        skipped.append(f"orders above {order}, the highest supported: at order {order} the probes' own error "
+                       f"(truncation, noise and capture) leaves {level}")
+    modelled.append(f"SH order {order}: the probes' own error (truncation, noise and capture in quadrature) "
+                    f"{level}; truncation error <= {section['truncation_error_max']:.3g} at every probe "
+                    "(one order for the volume: the file stores a single order)")
     if settings.gradient_mode == "FINITE_DIFFERENCE":
         skipped.append("finite-difference renders: Auto differentiates the capture analytically "
                        "(6 fewer renders per batch)")
@@ -95,21 +103,26 @@ def _resolution_sentences(section, modelled, skipped):
     if working != requested:
         modelled.append(f"capture resolution {working} instead of {requested}: the resolution "
                         "check bins pixels 2 x 2, which needs an even resolution")
-    first = (f"the first pass at capture {working} left a discretisation error up to "
-             f"{section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2, first order)")
+    first = (f"the first pass at capture {working} left a discretisation error of median "
+             f"{section['error_median_first']:.3g}, p90 {section['error_p90_first']:.3g} (the render batch with "
+             f"the most), max {section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2, "
+             "first order)")
     if not section["probes_again"]:
-        modelled.append(f"capture resolution {working}: {first}, within the resolution target {target:.3g}")
+        modelled.append(f"capture resolution {working}: {first}, within the resolution target {target:.3g} "
+                        f"(median; p90 within {SURFACE_P90_AIM:g}x)")
     else:
         modelled.append(
             f"capture resolution {chosen} for {section['probes_again']} probes: {first}, above the resolution "
-            f"target {target:.3g}, and error ~ 1 / R asks for {chosen}; measured again there: "
-            f"{section['error_max']:.3g}; the samples were spread over the finer pixels "
+            f"target {target:.3g} (median; p90 within {SURFACE_P90_AIM:g}x), so the probes above "
+            f"{section['limit']:.3g} went again, and error ~ 1 / R asks for {chosen}; measured again there: "
+            f"{section['error_max_again']:.3g} at most; the samples were spread over the finer pixels "
             "(noise follows rays, not pixels)")
-    if any(record["capped"] for record in section["chunks"]) and section["error_max"] > target:
+    if any(record["capped"] for record in section["chunks"]) and section["error_level"] > target:
         skipped.append(
             f"capture resolutions above {resolution_cap(requested)} (the cap: {MAX_RESOLUTION_FACTOR}x the request or "
-            f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays up to {section['error_max']:.3g} against "
-            f"the resolution target {target:.3g}, and the order takes less of the tolerance")
+            f"{MAX_CAPTURE_RESOLUTION}): the discretisation error stays at {section['error_level']:.3g} (median, or "
+            f"p90 / {SURFACE_P90_AIM:g}; max {section['error_max']:.3g}) against the resolution target "
+            f"{target:.3g}, and the order takes less of the tolerance")
 
 
 def _visibility_sentences(section, tolerance, modelled, skipped):

@@ -9,11 +9,17 @@ Parseval's theorem for the cosine-convolved difference ``delta`` divided by the 
 pi c_00 / sqrt(4 pi) of the probe (both over sqrt(4 pi)), on Rec. 709 luminance. A Dirac sun has
 err 0.144 at order 2 and 0.032 at order 8; a constant sky has 0 at every order.
 
-The tolerance is split in quadrature into three shares: truncation, noise and the capture's
-resolution, so truncation^2 + resolution^2 + noise^2 <= tolerance^2. Before anything is rendered the
-shares are fixed (``error_budget``); after the first pass, truncation keeps only what the highest
-order needs and noise and resolution share the rest (``shared_budget``); a probe's truncation target
-is what the noise target and its measured resolution error leave (``truncation_targets``).
+The tolerance T bounds the median of the error at surfaces between probes (its p90 is aimed at
+SURFACE_P90_AIM x T). A probe's own error (truncation, noise, the capture's resolution) reaches a
+surface through interpolation, so what counts is the distribution of the per-probe errors, not their
+worst: ``budget_statistic`` is max(median, p90 / SURFACE_P90_AIM), at most a target exactly when the
+median is and the p90 is within SURFACE_P90_AIM times it. The at-probe errors get AT_PROBE_SHARE x T
+(in quadrature, interpolation gets the rest), split in quadrature into three shares, so truncation^2 +
+resolution^2 + noise^2 <= (AT_PROBE_SHARE T)^2 in that statistic. Before anything is rendered the
+shares are fixed (``error_budget``); after the first pass, truncation keeps only what the highest order
+needs and noise and resolution share the rest (``shared_budget``); the order is the lowest whose
+at-probe error, truncation in quadrature with each probe's measured noise and resolution error, meets
+the at-probe target (``choose_order``).
 """
 
 import math
@@ -45,16 +51,19 @@ __all__ = [
     "SURFACE_P90_AIM",
     "VISIBILITY_SHARE",
     "VISIBILITY_NODES_MAX",
+    "AT_PROBE_SHARE",
+    "budget_statistic",
+    "at_probe_target",
     "error_budget",
     "shared_budget",
     "relative_irradiance_error",
     "truncation_errors",
-    "truncation_targets",
     "binned",
     "resolution_errors",
     "resolution_bound",
     "resolution_cap",
     "resolution_for",
+    "again_limit",
     "samples_at_resolution",
     "choose_order",
     "irradiance_noise_gain",
@@ -73,7 +82,8 @@ __all__ = [
 
 AUTO_REFERENCE_ORDER = 16  # Auto bakes this many bands, measures the truncation error, then truncates
 AUTO_MAX_ORDER = 8  # the UI's and the preview's highest order
-NOISE_SHARE = 0.5  # noise may use this fraction of the tolerance
+AT_PROBE_SHARE = 0.5  # the probes' own errors may use this fraction of T at surfaces, interpolation the rest
+NOISE_SHARE = 0.5  # noise may use this fraction of the at-probe target
 RESOLUTION_SHARE = 0.5  # the capture's discretisation may use this fraction (docs/quality.md, "Error budget")
 TRUNCATION_MARGIN = 1.5  # after the first pass truncation keeps this times what AUTO_MAX_ORDER leaves ...
 TRUNCATION_FLOOR = 0.25  # ... and at least this fraction of the tolerance
@@ -105,34 +115,43 @@ def _band_energies(luminance):
     return np.stack([np.sum(luminance[..., l == band] ** 2, axis=-1) for band in range(lmax + 1)], axis=-1)
 
 
-def error_budget(tolerance):
-    """(truncation, noise, resolution) targets of a tolerance: noise NOISE_SHARE of it, resolution
-    RESOLUTION_SHARE, truncation the rest in quadrature."""
+def budget_statistic(errors):
+    """What per-probe errors (n,) add up to at surfaces, in one number to hold against a target:
+    max(median, p90 / SURFACE_P90_AIM). It is at most a target exactly when the median is and the p90
+    is within SURFACE_P90_AIM times it, the two things T promises at surfaces; 0 for no probes."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if not errors.size:
+        return 0.0
+    return float(max(np.median(errors), np.percentile(errors, 90) / SURFACE_P90_AIM))
+
+
+def at_probe_target(tolerance):
+    """The share of a tolerance the probes' own errors may use (``budget_statistic``): AT_PROBE_SHARE x T."""
     tolerance = float(tolerance)
     if not tolerance > 0.0:
         raise ValueError(f"tolerance must be > 0, got {tolerance}")
-    noise, resolution = NOISE_SHARE * tolerance, RESOLUTION_SHARE * tolerance
-    return math.sqrt(tolerance**2 - noise**2 - resolution**2), noise, resolution
+    return AT_PROBE_SHARE * tolerance
+
+
+def error_budget(tolerance):
+    """(truncation, noise, resolution) targets of a tolerance's ``at_probe_target``: noise NOISE_SHARE of
+    it, resolution RESOLUTION_SHARE, truncation the rest in quadrature."""
+    at_probe = at_probe_target(tolerance)
+    noise, resolution = NOISE_SHARE * at_probe, RESOLUTION_SHARE * at_probe
+    return math.sqrt(at_probe**2 - noise**2 - resolution**2), noise, resolution
 
 
 def shared_budget(tolerance, truncation_needed):
     """(truncation, noise, resolution) targets once a first pass has measured ``truncation_needed``,
-    the worst probe's truncation error at AUTO_MAX_ORDER: truncation keeps TRUNCATION_MARGIN times
-    that, at least TRUNCATION_FLOOR of the tolerance and at most its ``error_budget`` share; noise and
-    resolution split what is left equally. More samples and pixels cost render time, a higher order
-    only storage, so the order takes no more of the tolerance than it needs."""
+    the ``budget_statistic`` of the probes' truncation errors at AUTO_MAX_ORDER: truncation keeps
+    TRUNCATION_MARGIN times that, at least TRUNCATION_FLOOR of the at-probe target and at most its
+    ``error_budget`` share; noise and resolution split what is left equally. More samples and pixels
+    cost render time, a higher order only storage, so the order takes no more than it needs."""
     fixed, _, _ = error_budget(tolerance)
-    tolerance = float(tolerance)
-    truncation = min(fixed, max(TRUNCATION_FLOOR * tolerance, TRUNCATION_MARGIN * float(truncation_needed)))
-    rest = math.sqrt((tolerance**2 - truncation**2) / 2.0)
+    at_probe = at_probe_target(tolerance)
+    truncation = min(fixed, max(TRUNCATION_FLOOR * at_probe, TRUNCATION_MARGIN * float(truncation_needed)))
+    rest = math.sqrt((at_probe**2 - truncation**2) / 2.0)
     return truncation, rest, rest
-
-
-def truncation_targets(tolerance, noise, resolution_error):
-    """Per probe, the truncation target that the noise target and the measured resolution error (n,)
-    leave of the tolerance: sqrt(t^2 - noise^2 - resolution_error^2), 0 when nothing is left."""
-    left = float(tolerance) ** 2 - noise**2 - np.square(np.asarray(resolution_error, dtype=np.float64))
-    return np.sqrt(np.maximum(left, 0.0))
 
 
 def relative_irradiance_error(delta, reference):
@@ -173,19 +192,24 @@ def truncation_errors(coefficients):
                      where=mean[..., None] > 0.0)
 
 
-def choose_order(coefficients, target, max_order=AUTO_MAX_ORDER, mask=None):
-    """The lowest order whose truncation error stays under ``target`` for every probe.
+def choose_order(coefficients, target, floor=0.0, max_order=AUTO_MAX_ORDER, mask=None):
+    """The lowest order whose at-probe error meets ``target`` in ``budget_statistic`` over the probes.
 
-    coefficients (n, K, 3) at the reference order; ``mask`` (n,) bool selects the probes that count
-    (valid ones). Returns (order, per_probe_orders (n,), errors (n, L+1)); order is capped at
-    ``max_order`` (per_probe_orders are not, so the report can say what the cap cost).
+    coefficients (n, K, 3) at the reference order; a probe's at-probe error at order L is its truncation
+    error in quadrature with ``floor`` (n,) or scalar, what its noise and capture leave whatever the
+    order; ``mask`` (n,) bool selects the probes that count (valid ones). Returns (order, needed, per-probe
+    orders (n,), truncation errors (n, L+1), at-probe errors (n, L+1)): ``needed`` is the lowest order
+    meeting the target (the reference order when none does), ``order`` that capped at ``max_order``; a
+    probe's order is the lowest at which it alone meets the target, for the report.
     """
     errors = truncation_errors(coefficients)
-    meets = errors <= target
+    at_probe = np.sqrt(errors**2 + np.square(np.asarray(floor, dtype=np.float64)).reshape(-1, 1))
+    meets = at_probe <= target
     per_probe = np.where(np.any(meets, axis=-1), np.argmax(meets, axis=-1), errors.shape[-1] - 1)
-    counted = per_probe if mask is None else per_probe[np.asarray(mask, dtype=bool)]
-    order = int(min(max_order, counted.max() if counted.size else 0))
-    return order, per_probe, errors
+    counted = at_probe if mask is None else at_probe[np.asarray(mask, dtype=bool)]
+    levels = np.array([budget_statistic(counted[:, order]) for order in range(errors.shape[-1])])
+    needed = int(np.argmax(levels <= target)) if np.any(levels <= target) else errors.shape[-1] - 1
+    return min(int(max_order), needed), needed, per_probe, errors, at_probe
 
 
 def binned(images, height, width):
@@ -256,6 +280,17 @@ def resolution_for(error, resolution, target, requested=None):
     return max(int(resolution), min(wanted, cap)), wanted > cap
 
 
+def again_limit(errors, target):
+    """The resolution bound above which a probe is captured again, from the bounds ``errors`` (n,) of the
+    probes that count: inf when their ``budget_statistic`` meets ``target`` already; ``target`` when their
+    median misses it (every probe above it goes); else SURFACE_P90_AIM x ``target``, the p90 aim: only
+    the tail above it goes, which brings the p90 within the aim and leaves the median as it is."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if budget_statistic(errors) <= target:
+        return math.inf
+    return float(target) if np.median(errors) > target else SURFACE_P90_AIM * float(target)
+
+
 def samples_at_resolution(noise, samples, resolution, new_resolution, target, max_rays):
     """Samples per copy at ``new_resolution`` for a probe whose relative noise is ``noise`` with
     ``samples`` per copy at ``resolution``.
@@ -291,7 +326,7 @@ def sample_to_target(render, first, samples, solid_angles, target, max_samples):
 
     ``render(samples, number)`` renders the batch again with independent samples (pass ``number``)
     and returns (mean, copy_a, copy_b), each (n, P, 3); ``first`` is that triple at ``samples``.
-    The worst probe's noise (``capture.noise_estimate``) sets the extra samples; passes combine
+    The ``budget_statistic`` of the probes' noise (``capture.noise_estimate``) sets the extra samples; passes combine
     weighted by their sample counts, copy by copy, so the copies stay independent.
     Returns ((mean, copy_a, copy_b), total samples, noise (n,)).
     """
@@ -300,8 +335,7 @@ def sample_to_target(render, first, samples, solid_angles, target, max_samples):
     noise = noise_estimate(copy_a, copy_b, solid_angles)
     number = 0
     while True:
-        worst = float(np.max(noise)) if noise.size else 0.0
-        wanted = samples_for_noise(worst, total, target, max_samples)
+        wanted = samples_for_noise(budget_statistic(noise), total, target, max_samples)
         if wanted <= total:
             break
         number += 1

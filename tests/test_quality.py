@@ -67,15 +67,34 @@ def test_a_dirac_alone_meets_its_closed_form_and_a_smooth_sky_has_no_tail():
     assert errors[0] > 0.05 and np.all(errors[1:] == 0.0)
 
 
-def test_choose_order_is_the_lowest_meeting_the_target_and_counts_valid_probes_only():
-    probes = np.stack([sun_and_sky(16, sky=0.3), sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.0)])
-    target = quality.truncation_targets(0.02, 0.01, [0.0])[0]  # no resolution error: sqrt(t^2 - (t/2)^2) = 0.0173
-    order, per_probe, errors = quality.choose_order(probes, target, mask=[True, True, False])
-    assert errors[0, order] <= target < errors[0, order - 2]
-    assert per_probe[1] < per_probe[0] == order == 4
-    assert per_probe[2] == 14  # a bare Dirac needs order 14 for 0.0173 (0.0186 at 12), above the cap of 8
-    capped, _, _ = quality.choose_order(probes, target)
-    assert capped == quality.AUTO_MAX_ORDER
+def test_choose_order_meets_the_median_and_the_p90_aim_not_the_worst_probe():
+    """Order 1 leaves 0.0149 on a sun over a bright sky (3.0), order 2 0.0303 and order 4 0.0151 over a sky
+    of 0.3, a bare Dirac 0.0451 at 6 and 0.0316 at 8 (docs/quality.md's table). Against 0.0173: the median
+    decides when most probes need more, the p90 / 3 when a tail of them does, and one outlier alone does
+    not count (per probe max, as before, it asked for order 14, capped at 8)."""
+    bright, dim, dirac = sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.3), grey(sh.directional(SUN_DIRECTION, 16))
+    target = 0.0173
+    order, needed, per_probe, errors, at_probe = quality.choose_order(np.stack([bright] * 19 + [dirac]), target)
+    assert order == needed == 1 and per_probe[-1] == 14 and errors[0, 1] < target < errors[0, 0]
+    np.testing.assert_allclose(at_probe, errors)  # no floor: the at-probe error is truncation's
+    order, *_ = quality.choose_order(np.stack([dim] * 11 + [bright] * 9), target)
+    assert order == 4  # the median probe is a dim-sky one: 0.0303 at order 2
+    order, *_ = quality.choose_order(np.stack([bright] * 17 + [dirac] * 3), target)
+    assert order == 6  # the p90 is a Dirac's: 0.0451 / 3 <= 0.0173 < 0.0722 / 3 at order 4
+    # The mask: the tail is invalid, so the bright probes alone count.
+    order, *_ = quality.choose_order(np.stack([bright] * 17 + [dirac] * 3), target, mask=[True] * 17 + [False] * 3)
+    assert order == 1
+    # A floor (noise and capture) that misses the target at every order: the reference order is needed, capped.
+    order, needed, _, _, at_probe = quality.choose_order(np.stack([bright] * 3), target, floor=[0.0, 0.02, 0.02])
+    assert order == quality.AUTO_MAX_ORDER and needed == 16 and at_probe[1, 16] == pytest.approx(0.02, rel=1e-3)
+
+
+def test_budget_statistic_is_the_median_or_a_third_of_the_p90():
+    assert quality.budget_statistic([]) == 0.0
+    assert quality.budget_statistic([0.01] * 7) == pytest.approx(0.01)
+    assert quality.budget_statistic(0.01 * np.arange(10)) == pytest.approx(0.045)  # median over p90 / 3 = 0.027
+    # A tail of one in ten: the median is 0.001, the p90 (linear between the ninth and tenth) 0.1009.
+    assert quality.budget_statistic([0.001] * 9 + [1.0]) == pytest.approx(0.1009 / quality.SURFACE_P90_AIM)
 
 
 def test_relative_error_is_parseval_of_the_irradiance_difference(rng):
@@ -89,30 +108,26 @@ def test_relative_error_is_parseval_of_the_irradiance_difference(rng):
     assert quality.relative_irradiance_error(delta, reference) == pytest.approx(direct, rel=1e-3)
 
 
-def test_error_budget_splits_the_tolerance_in_quadrature():
+def test_error_budget_splits_the_probes_share_of_the_tolerance_in_quadrature():
     truncation, noise, resolution = quality.error_budget(0.02)
-    assert noise == pytest.approx(0.01) and resolution == pytest.approx(0.01)
-    assert math.sqrt(truncation**2 + noise**2 + resolution**2) == pytest.approx(0.02)
+    assert quality.at_probe_target(0.02) == pytest.approx(0.01) == quality.AT_PROBE_SHARE * 0.02
+    assert noise == pytest.approx(0.005) and resolution == pytest.approx(0.005)
+    assert math.sqrt(truncation**2 + noise**2 + resolution**2) == pytest.approx(0.01)
     with pytest.raises(ValueError):
         quality.error_budget(0.0)
-    # Truncation takes what the noise target and the measured resolution error leave: all of the model's
-    # share without one, the fixed share at the resolution target, nothing once the tolerance is used up.
-    targets = quality.truncation_targets(0.02, noise, [0.0, resolution, 0.5 * resolution, 0.03])
-    np.testing.assert_allclose(targets, [math.sqrt(0.02**2 - 0.01**2), truncation,
-                                         math.sqrt(0.02**2 - 0.01**2 - 0.005**2), 0.0])
 
 
 def test_shared_budget_gives_truncation_only_what_the_highest_order_needs():
-    """After the first pass: truncation keeps 1.5x what order 8 leaves, within [t/4, the fixed share];
-    noise and resolution split the rest equally, and the three still add up to t in quadrature."""
-    t = 0.05
+    """After the first pass: truncation keeps 1.5x what order 8 leaves, within [a/4, the fixed share] of the
+    probes' share a = t/2; noise and resolution split the rest equally, and the three add up to a in quadrature."""
+    t, share = 0.05, 0.025
     fixed = quality.error_budget(t)
-    for needed, truncation in ((0.0, 0.25 * t), (0.01, 0.015), (0.03, fixed[0]), (1.0, fixed[0])):
+    for needed, truncation in ((0.0, 0.25 * share), (0.006, 0.009), (0.03, fixed[0]), (1.0, fixed[0])):
         shares = quality.shared_budget(t, needed)
         assert shares[0] == pytest.approx(truncation) and shares[1] == shares[2]
-        assert math.sqrt(sum(share**2 for share in shares)) == pytest.approx(t)
+        assert math.sqrt(sum(value**2 for value in shares)) == pytest.approx(share)
     np.testing.assert_allclose(quality.shared_budget(t, 1.0), fixed)  # the cap is the fixed split itself
-    assert quality.shared_budget(t, 0.01)[1] == pytest.approx(math.sqrt((t**2 - 0.015**2) / 2))  # 0.0337 > t / 2
+    assert quality.shared_budget(t, 0.006)[1] == pytest.approx(math.sqrt((share**2 - 0.009**2) / 2))
 
 
 CAP_AXIS = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
@@ -218,11 +233,13 @@ def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
     assert quality.samples_at_resolution(1.0, 16, 12, 24, target, 16 * 16 * 144) == 64  # the ray ceiling
 
 
-def test_auto_plan_captures_every_valid_probe_again_once_one_is_too_coarse():
-    """A render chunk of three probes at 12 px: a small cap (too coarse), a smooth sky (fine), and an invalid
-    probe with the same cap (does not count). Both valid probes go again, at the resolution the cap's estimate
-    asks; a later chunk of smooth skies alone stays at 12 px."""
-    settings = BakeSettings(resolution=(5, 1, 1), quality="AUTO", tolerance=0.02, samples=32, capture_resolution=12)
+def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
+    """Render chunks at 12 px of a small cap (too coarse: bound 0.0155 against the resolution target 0.0017 at
+    T = 0.005), smooth skies (exact) and an invalid probe with the cap (does not count). Where the median
+    misses the target, every probe above the target goes again (the cap, not the sky: the old rule sent every
+    valid probe); where only the p90 misses 3x it, the probes above 3x go; where a lone cap among nine skies
+    leaves the median and the p90 within, nothing goes again although the cap misses the target."""
+    settings = BakeSettings(resolution=(20, 1, 1), quality="AUTO", tolerance=0.005, samples=32, capture_resolution=12)
     plan = auto_plan.AutoPlan(settings)
     cap, sky = cap_capture(12, 0.15)[0], np.full((144, 3), CAP_SKY)
     copies = np.stack([cap, sky, cap])
@@ -231,21 +248,29 @@ def test_auto_plan_captures_every_valid_probe_again_once_one_is_too_coarse():
     again, resolution, samples = plan.choose_capture(
         np.arange(3), (copies, copies, copies), 12, 12, basis, solid_angles, [True, True, False], 16)
     expected = quality.resolution_bound(copies, copies, 12, 12, basis)
-    assert expected[0] > plan.resolution_target > expected[1] and expected[1] < 1e-12
-    assert again.tolist() == [True, True, False]
-    assert (resolution, False) == quality.resolution_for(expected[0], 12, plan.resolution_target)
-    assert samples == math.ceil(16 * 12**2 / resolution**2)  # noiseless copies: the first pass's rays, spread
+    target = plan.resolution_target
+    assert expected[0] / 2 > target and expected[1] < 1e-12  # the median of the two valid probes misses
+    assert again.tolist() == [True, False, False] and plan.captures[0]["limit"] == target
+    assert (resolution, True) == quality.resolution_for(expected[0], 12, target)  # capped at 4 x 12
+    # Noiseless copies: the first pass's rays, spread, at least MIN_SAMPLES_PER_COPY a pixel.
+    assert samples == max(quality.MIN_SAMPLES_PER_COPY, math.ceil(16 * 12**2 / resolution**2))
     np.testing.assert_allclose(plan.resolution_error[:3], expected)
-    fine = np.stack([cap_capture(resolution, 0.15)[0], np.full((resolution**2, 3), CAP_SKY)])
-    plan.record_capture(np.array([0, 1]), fine, fine, resolution, resolution,
+    fine = cap_capture(resolution, 0.15)
+    plan.record_capture(np.array([0]), fine, fine, resolution, resolution,
                         capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER))
-    assert plan.resolution_error[0] < plan.resolution_target and plan.resolution_error[1] < 1e-12
+    assert plan.resolution_error[0] < expected[0] * 12 / resolution * 1.5
     assert plan.captures[0]["error_max_after"] == plan.resolution_error[0]
-    skies = np.stack([sky, sky])
-    again, kept, _ = plan.choose_capture(np.arange(3, 5), (skies, skies, skies), 12, 12, basis, solid_angles,
-                                         [True, True], 16)
-    assert not again.any() and kept == 12 and plan.captures[1]["again"] == 0
-    np.testing.assert_allclose(plan.resolution_error[[2, 3, 4]], [expected[2], 0.0, 0.0], atol=1e-12)
+    # Four skies and the cap: median 0, p90 0.6 x 0.0155 = 0.0093 > 3 x 0.0017; the cap alone goes again.
+    chunk = np.stack([sky] * 4 + [cap])
+    again, _, _ = plan.choose_capture(np.arange(3, 8), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
+                                      [True] * 5, 16)
+    assert again.tolist() == [False] * 4 + [True] and plan.captures[1]["limit"] == quality.SURFACE_P90_AIM * target
+    # Nine skies and the cap: p90 0.00155, a third of it under the target; nothing goes again.
+    chunk = np.stack([sky] * 9 + [cap])
+    again, kept, _ = plan.choose_capture(np.arange(8, 18), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
+                                         [True] * 10, 16)
+    assert not again.any() and kept == 12 and plan.captures[2]["again"] == 0
+    assert plan.resolution_error[17] == pytest.approx(expected[0]) and expected[0] > target
 
 
 def test_irradiance_noise_gain_matches_monte_carlo_on_a_tile(rng):
@@ -264,8 +289,8 @@ def test_irradiance_noise_gain_matches_monte_carlo_on_a_tile(rng):
 
 
 def test_adaptive_sampling_reaches_the_noise_target(rng):
-    """A chunk whose pixels carry noise 1/sqrt(samples): the loop adds independent passes until the worst
-    probe meets the target, with the 1/sqrt law predicting the count."""
+    """A chunk whose pixels carry noise 1/sqrt(samples): the loop adds independent passes until the probes'
+    ``budget_statistic`` meets the target, with the 1/sqrt law predicting the count."""
     pixels, weights = 256, np.full(256, 4.0 * np.pi / 256)
 
     def render(samples, number=0):
@@ -274,18 +299,37 @@ def test_adaptive_sampling_reaches_the_noise_target(rng):
         return 0.5 * (a + b), a, b
 
     first = render(8)
-    start = capture.noise_estimate(first[1], first[2], weights).max()
+    start = quality.budget_statistic(capture.noise_estimate(first[1], first[2], weights))
     target = start / 4.0
     calls = []
     (mean, a, b), total, noise = quality.sample_to_target(
         lambda samples, number: calls.append(samples) or render(samples, number), first, 8, weights, target, 4096)
-    assert noise.max() <= target
+    assert quality.budget_statistic(noise) <= target
     assert 8 * 16 <= total <= 8 * 32  # about (4 / NOISE_AIM)^2 = 20 times the first pass
     assert calls[0] == quality.samples_for_noise(start, 8, target, 4096) - 8
     np.testing.assert_allclose(mean, 0.5 * (a + b))
     assert quality.samples_for_noise(0.01, 10, 0.02, 100) == 10
     assert quality.samples_for_noise(1.0, 10, 0.01, 100) == 100
     assert quality.samples_for_noise(0.02, 10, 0.01, 1000) == math.ceil(40 / quality.NOISE_AIM**2)
+
+
+def test_adaptive_sampling_follows_the_median_not_one_noisy_probe(rng):
+    """Ten probes, one ten times noisier: the median sets the samples (twice the target's noise needs about
+    (2 / NOISE_AIM)^2 = 5x the first pass), and the outlier is left above the target; sampling to the worst
+    probe, as before, would have asked for 500x (capped at 4096 / 8)."""
+    pixels, weights = 256, np.full(256, 4.0 * np.pi / 256)
+    scale = np.array([10.0] + [1.0] * 9)[:, None, None]
+
+    def render(samples, number=0):
+        sigma = 0.5 * scale / math.sqrt(samples)
+        a, b = (1.0 + sigma * rng.standard_normal((10, pixels, 1)) * np.ones(3) for _ in range(2))
+        return 0.5 * (a + b), a, b
+
+    first = render(8)
+    noise = capture.noise_estimate(first[1], first[2], weights)
+    target = 0.5 * float(np.median(noise))
+    _, total, noise = quality.sample_to_target(render, first, 8, weights, target, 4096)
+    assert total <= 8 * 10 and quality.budget_statistic(noise) <= target < noise[0]
 
 
 def linear_volume(gradient_scale, rng, noise=0.0, shape=(3, 3, 2)):
@@ -340,7 +384,7 @@ def test_zonal_fit_recovers_axis_and_rejects_non_zonal_lighting(rng):
 def test_auto_plan_on_distant_sun_and_sky(rng):
     """Auto on a 2x2x2 volume of distant light: order from the truncation error, no gradients (the light
     does not change), zonal about the sun, and the user's window applied last with its cost reported."""
-    settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.02, window="MIN_RINGING")
+    settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.03, window="MIN_RINGING")
     plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.lmax == quality.AUTO_REFERENCE_ORDER and plan.working_settings.window == "NONE"
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")  # light arrives from +Z
@@ -354,10 +398,12 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
                         gradients=gradients.reshape(2, 2, 2, 3, -1, 3), settings=plan.working_settings.to_dict())
     kept = plan.decide(baked)
     report = plan.report
-    assert kept.lmax == report["order"]["chosen"] == 8  # a point-like sun over a dim sky: 0.0145 at order 8
-    # Nothing was rendered, so no resolution error: truncation gets the whole model share, 0.0173.
-    assert report["order"]["truncation_error_max"] <= report["order"]["truncation_target_min"] == pytest.approx(
-        math.sqrt(0.02**2 - 0.01**2))
+    # A point-like sun over a dim sky: 0.0145 at order 8, 0.0207 at 6. Nothing was rendered, so no noise or
+    # resolution error: the at-probe error is truncation's, against the probes' share t / 2 = 0.015.
+    assert kept.lmax == report["order"]["chosen"] == 8
+    assert report["order"]["at_probe_median"] == pytest.approx(report["order"]["truncation_error_max"])
+    assert report["order"]["truncation_error_max"] <= report["order"]["target"] == pytest.approx(0.015)
+    assert report["order"]["truncation_error_by_order_max"][6] > 0.015
     assert kept.gradients is None and report["gradients"]["kept"] is False
     assert report["zonal"]["zonal"] and report["zonal"]["shared_axis"] == pytest.approx([0.0, 0.0, 1.0])
     # The sky lifts the sun's ringing lobe above zero, so min-ringing has nothing to remove and costs nothing.
@@ -401,12 +447,13 @@ def test_auto_bake_of_a_world_only_scene_renders_nothing(blender):
     assert result.report["renders"] == 0 and result.report["rendered_rays"] == 0
     assert "no geometry" in report["distant_light"]
     order = result.volume.lmax
-    assert order == report["order"]["chosen"] == 4  # a Dirac sun over the sky: 0.0325 at order 4 <= 0.0433
+    # A Dirac sun over the sky: 0.0325 at order 4, 0.0203 at 6, against the probes' share 0.025 of t = 0.05.
+    assert order == report["order"]["chosen"] == 6
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")
     expected = sun.sh(np.zeros((1, 3)), order)[0] + environment.constant_environment((0.2, 0.3, 0.5), order)
     np.testing.assert_allclose(result.volume.coefficients[0, 0, 0], expected, rtol=1e-6, atol=1e-7)
     assert result.volume.gradients is None and report["zonal"]["zonal"]
-    assert result.report["settings"]["lmax"] == 4 and result.report["settings"]["quality"] == "AUTO"
+    assert result.report["settings"]["lmax"] == 6 and result.report["settings"]["quality"] == "AUTO"
 
 
 @pytest.mark.render
@@ -419,7 +466,7 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     result = bake_volume(scene, volume_object, settings)
     report = result.report["auto"]
     assert result.report["renders"] >= 2 and "geometry ('floor')" in report["distant_light"]
-    assert report["samples"]["noise_max"] <= report["samples"]["noise_target_l00"]
+    assert report["samples"]["noise_level"] <= report["samples"]["noise_target_l00"]
     # The card's edges are too coarse at 8 px (estimate 0.25 against 0.025, measured): Auto captures again at
     # the cap, 4 x 8 = 32, where the measured estimate (0.031) is within the first-order prediction 0.25 / 4.
     resolution = report["resolution"]
@@ -430,7 +477,7 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     # Its rays are what the noise needs, spread over 16x the pixels (one pass at 8 px needed 758 per direction).
     assert report["samples"]["used_max"] * 32**2 <= quality.MAX_SAMPLE_FACTOR * 64 * 8**2
     assert result.volume.lmax == report["order"]["chosen"] <= quality.AUTO_MAX_ORDER
-    assert report["order"]["truncation_error_max"] <= math.sqrt(0.05**2 - report["noise_target"] ** 2)
+    assert report["order"]["at_probe_median"] <= report["order"]["target"] or report["order"]["needed"] > 8
     assert report["modelled"] and "gradients" in report
     # Between the floor and the card light changes fast: the surface error at 2 x 1 x 1 (0.26 measured) misses
     # the tolerance, so Auto bakes finer grids, refining the axes of one probe too (the gradients see them).
