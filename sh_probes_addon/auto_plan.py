@@ -35,6 +35,7 @@ from .quality import (
     sample_to_target,
     samples_at_resolution,
     shared_budget,
+    surface_noise_gain,
     truncated,
     truncation_errors,
     window_cost,
@@ -93,7 +94,7 @@ class AutoPlan:
 
     def _set_budget(self, truncation, noise, resolution):
         self.truncation_target, self.noise_target, self.resolution_target = truncation, noise, resolution
-        self.noise_target_l00 = noise / irradiance_noise_gain(AUTO_REFERENCE_ORDER)
+        self.noise_target_l00 = noise / surface_noise_gain(AUTO_REFERENCE_ORDER)
 
     def max_rays(self):
         """Rays per copy and probe adaptive sampling may spend: MAX_SAMPLE_FACTOR x the requested
@@ -225,8 +226,8 @@ class AutoPlan:
                                  "noise_max": float(noise.max()) if noise.size else 0.0}
         report.update(truncation_target=self.truncation_target, noise_target=self.noise_target,
                       resolution_target=self.resolution_target)
-        # What a probe's noise and capture leave whatever the order (they add to truncation in quadrature).
-        floor = np.hypot(irradiance_noise_gain(AUTO_REFERENCE_ORDER) * volume.noise.reshape(-1).astype(np.float64),
+        # What a probe's noise (as interpolation leaves it) and capture leave whatever the order (in quadrature).
+        floor = np.hypot(surface_noise_gain(AUTO_REFERENCE_ORDER) * volume.noise.reshape(-1).astype(np.float64),
                          self.resolution_error)
         target = at_probe_target(settings.tolerance)
         order, needed, per_probe, errors, at_probe = choose_order(flat, target, floor, mask=valid)

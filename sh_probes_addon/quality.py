@@ -52,6 +52,7 @@ __all__ = [
     "VISIBILITY_SHARE",
     "VISIBILITY_NODES_MAX",
     "AT_PROBE_SHARE",
+    "INTERPOLATED_NOISE",
     "budget_statistic",
     "at_probe_target",
     "error_budget",
@@ -67,6 +68,7 @@ __all__ = [
     "samples_at_resolution",
     "choose_order",
     "irradiance_noise_gain",
+    "surface_noise_gain",
     "samples_for_noise",
     "sample_to_target",
     "neighbour_errors",
@@ -82,7 +84,8 @@ __all__ = [
 
 AUTO_REFERENCE_ORDER = 16  # Auto bakes this many bands, measures the truncation error, then truncates
 AUTO_MAX_ORDER = 8  # the UI's and the preview's highest order
-AT_PROBE_SHARE = 0.5  # the probes' own errors may use this fraction of T at surfaces, interpolation the rest
+AT_PROBE_SHARE = 0.7  # the probes' own errors may use this fraction of T at surfaces, interpolation the rest
+INTERPOLATED_NOISE = (2.0 / 3.0) ** 1.5  # RMS of a probe's independent noise left between probes (trilinear)
 NOISE_SHARE = 0.5  # noise may use this fraction of the at-probe target
 RESOLUTION_SHARE = 0.5  # the capture's discretisation may use this fraction (docs/quality.md, "Error budget")
 TRUNCATION_MARGIN = 1.5  # after the first pass truncation keeps this times what AUTO_MAX_ORDER leaves ...
@@ -310,6 +313,15 @@ def irradiance_noise_gain(lmax):
     lobe = sh.cosine_lobe(lmax)
     band = np.arange(lmax + 1)
     return float(math.sqrt(np.sum((2.0 * band + 1.0) * (lobe / lobe[0]) ** 2)))
+
+
+def surface_noise_gain(lmax):
+    """G_s with RMS irradiance noise at surfaces between probes = G_s x the probes' relative L00 noise:
+    ``irradiance_noise_gain`` times INTERPOLATED_NOISE. The noise is independent from probe to probe, and
+    trilinear weights w average a cell's eight to sqrt(sum w^2) of one; over points uniform in the cell
+    E[sum w^2] = E[(1 - t)^2 + t^2]^3 = (2/3)^3. Truncation and resolution errors are alike in neighbouring
+    probes and keep their size between them."""
+    return irradiance_noise_gain(lmax) * INTERPOLATED_NOISE
 
 
 def samples_for_noise(noise, samples, target, max_samples):

@@ -110,19 +110,21 @@ def test_relative_error_is_parseval_of_the_irradiance_difference(rng):
 
 def test_error_budget_splits_the_probes_share_of_the_tolerance_in_quadrature():
     truncation, noise, resolution = quality.error_budget(0.02)
-    assert quality.at_probe_target(0.02) == pytest.approx(0.01) == quality.AT_PROBE_SHARE * 0.02
-    assert noise == pytest.approx(0.005) and resolution == pytest.approx(0.005)
-    assert math.sqrt(truncation**2 + noise**2 + resolution**2) == pytest.approx(0.01)
+    share = quality.AT_PROBE_SHARE * 0.02
+    assert quality.at_probe_target(0.02) == pytest.approx(share) and share < 0.02
+    assert noise == pytest.approx(share / 2) and resolution == pytest.approx(share / 2)
+    assert math.sqrt(truncation**2 + noise**2 + resolution**2) == pytest.approx(share)
     with pytest.raises(ValueError):
         quality.error_budget(0.0)
 
 
 def test_shared_budget_gives_truncation_only_what_the_highest_order_needs():
     """After the first pass: truncation keeps 1.5x what order 8 leaves, within [a/4, the fixed share] of the
-    probes' share a = t/2; noise and resolution split the rest equally, and the three add up to a in quadrature."""
-    t, share = 0.05, 0.025
+    probes' share a; noise and resolution split the rest equally, and the three add up to a in quadrature."""
+    t = 0.05
+    share = quality.AT_PROBE_SHARE * t
     fixed = quality.error_budget(t)
-    for needed, truncation in ((0.0, 0.25 * share), (0.006, 0.009), (0.03, fixed[0]), (1.0, fixed[0])):
+    for needed, truncation in ((0.0, 0.25 * share), (0.006, 0.009), (0.04, fixed[0]), (1.0, fixed[0])):
         shares = quality.shared_budget(t, needed)
         assert shares[0] == pytest.approx(truncation) and shares[1] == shares[2]
         assert math.sqrt(sum(value**2 for value in shares)) == pytest.approx(share)
@@ -332,6 +334,24 @@ def test_adaptive_sampling_follows_the_median_not_one_noisy_probe(rng):
     assert total <= 8 * 10 and quality.budget_statistic(noise) <= target < noise[0]
 
 
+def test_interpolation_leaves_the_surface_noise_gain_of_independent_probe_noise(rng):
+    """Independent L00 noise at every probe of 6x6x6 volumes: its RMS irradiance noise at points uniform in
+    the probes' box, over the same at the probes (irradiance_noise_gain), is INTERPOLATED_NOISE = 0.544."""
+    shape, count = (6, 6, 6), sh.coeff_count(2)
+    between, at_probes = [], []
+    for _ in range(6):
+        noise = np.zeros(shape + (count, 3))
+        noise[..., 0, :] = rng.standard_normal(shape + (1,))
+        volume = ProbeVolume(shape, local_from_grid(shape, 2.0), 2, noise)
+        corners = volume.probe_positions().reshape(-1, 3)
+        points = corners.min(axis=0) + rng.random((5000, 3)) * (corners.max(axis=0) - corners.min(axis=0))
+        between.append(volume.irradiance(points, np.tile([0.0, 0.0, 1.0], (len(points), 1)))[:, 0])
+        at_probes.append(volume.irradiance(corners, np.tile([0.0, 0.0, 1.0], (len(corners), 1)))[:, 0])
+    ratio = math.sqrt(np.mean(np.square(between)) / np.mean(np.square(at_probes)))
+    assert ratio == pytest.approx(quality.INTERPOLATED_NOISE, rel=0.06)
+    assert quality.surface_noise_gain(16) == pytest.approx(1.633 * 0.5443, rel=1e-3)
+
+
 def linear_volume(gradient_scale, rng, noise=0.0, shape=(3, 3, 2)):
     """A volume whose lighting is c0 + G x exactly, gradients G plus ``noise`` times a random field."""
     lmax = 2
@@ -384,7 +404,7 @@ def test_zonal_fit_recovers_axis_and_rejects_non_zonal_lighting(rng):
 def test_auto_plan_on_distant_sun_and_sky(rng):
     """Auto on a 2x2x2 volume of distant light: order from the truncation error, no gradients (the light
     does not change), zonal about the sun, and the user's window applied last with its cost reported."""
-    settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.03, window="MIN_RINGING")
+    settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.025, window="MIN_RINGING")
     plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.lmax == quality.AUTO_REFERENCE_ORDER and plan.working_settings.window == "NONE"
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")  # light arrives from +Z
@@ -399,11 +419,11 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
     kept = plan.decide(baked)
     report = plan.report
     # A point-like sun over a dim sky: 0.0145 at order 8, 0.0207 at 6. Nothing was rendered, so no noise or
-    # resolution error: the at-probe error is truncation's, against the probes' share t / 2 = 0.015.
+    # resolution error: the at-probe error is truncation's, against the probes' share 0.7 t = 0.0175.
     assert kept.lmax == report["order"]["chosen"] == 8
     assert report["order"]["at_probe_median"] == pytest.approx(report["order"]["truncation_error_max"])
-    assert report["order"]["truncation_error_max"] <= report["order"]["target"] == pytest.approx(0.015)
-    assert report["order"]["truncation_error_by_order_max"][6] > 0.015
+    assert report["order"]["truncation_error_max"] <= report["order"]["target"] == pytest.approx(0.0175)
+    assert report["order"]["truncation_error_by_order_max"][6] > 0.0175
     assert kept.gradients is None and report["gradients"]["kept"] is False
     assert report["zonal"]["zonal"] and report["zonal"]["shared_axis"] == pytest.approx([0.0, 0.0, 1.0])
     # The sky lifts the sun's ringing lobe above zero, so min-ringing has nothing to remove and costs nothing.
@@ -447,13 +467,13 @@ def test_auto_bake_of_a_world_only_scene_renders_nothing(blender):
     assert result.report["renders"] == 0 and result.report["rendered_rays"] == 0
     assert "no geometry" in report["distant_light"]
     order = result.volume.lmax
-    # A Dirac sun over the sky: 0.0325 at order 4, 0.0203 at 6, against the probes' share 0.025 of t = 0.05.
-    assert order == report["order"]["chosen"] == 6
+    # A Dirac sun over the sky: 0.0325 at order 4, 0.0722 at 2, against the probes' share 0.035 of t = 0.05.
+    assert order == report["order"]["chosen"] == 4
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")
     expected = sun.sh(np.zeros((1, 3)), order)[0] + environment.constant_environment((0.2, 0.3, 0.5), order)
     np.testing.assert_allclose(result.volume.coefficients[0, 0, 0], expected, rtol=1e-6, atol=1e-7)
     assert result.volume.gradients is None and report["zonal"]["zonal"]
-    assert result.report["settings"]["lmax"] == 6 and result.report["settings"]["quality"] == "AUTO"
+    assert result.report["settings"]["lmax"] == 4 and result.report["settings"]["quality"] == "AUTO"
 
 
 @pytest.mark.render
