@@ -30,7 +30,7 @@ from .quality import (
     irradiance_noise_gain,
     neighbour_errors,
     refinement_candidates,
-    resolution_bound,
+    resolution_errors,
     resolution_for,
     sample_to_target,
     samples_at_resolution,
@@ -115,7 +115,7 @@ class AutoPlan:
         probes to capture again, the resolution and the samples per copy to capture them with.
 
         ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. The valid probes'
-        ``resolution_bound`` must meet the resolution target in ``budget_statistic`` (median within it,
+        ``resolution_errors`` must meet the resolution target in ``budget_statistic`` (median within it,
         p90 within SURFACE_P90_AIM x it). When it does not, the valid probes above the ``again_limit``
         go again, at the resolution the worst of them needs (``resolution_for``), with the rays that
         their noise needs (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
@@ -128,7 +128,8 @@ class AutoPlan:
             needed = budget_statistic(truncation[valid])
             self._set_budget(*shared_budget(self.settings.tolerance, needed))
             self.report["budget"] = {"truncation_needed_first_pass": needed}
-        errors = resolution_bound(copy_a, copy_b, height, width, basis)
+        # The estimates, their noise taken out: a probe's is noisy, the median and p90 over probes are not.
+        errors, _ = resolution_errors(copy_a, copy_b, height, width, basis)
         self.resolution_error[flat] = errors
         counted = errors[valid]
         limit = again_limit(counted, self.resolution_target)
@@ -154,7 +155,7 @@ class AutoPlan:
 
     def record_capture(self, flat, copy_a, copy_b, height, width, basis):
         """The resolution errors of probes captured again (``flat``), measured at their new capture."""
-        errors = resolution_bound(copy_a, copy_b, height, width, basis)
+        errors, _ = resolution_errors(copy_a, copy_b, height, width, basis)
         self.resolution_error[flat] = errors
         record = self.captures[-1]
         record["error_max_after"] = max(record.get("error_max_after", 0.0), float(errors.max()))

@@ -61,7 +61,6 @@ __all__ = [
     "truncation_errors",
     "binned",
     "resolution_errors",
-    "resolution_bound",
     "resolution_cap",
     "resolution_for",
     "again_limit",
@@ -251,13 +250,6 @@ def resolution_errors(copy_a, copy_b, height, width, basis):
     signal = relative_irradiance_error(coarse_change, reference)
     noise = relative_irradiance_error(noise_change, reference)
     return np.sqrt(np.maximum(signal**2 - noise**2, 0.0)), noise
-
-
-def resolution_bound(copy_a, copy_b, height, width, basis):
-    """What Auto takes as a probe's resolution error (n,): the ``resolution_errors`` estimate plus its
-    noise, so that a noisy first pass errs towards more pixels, which cost no rays."""
-    estimate, noise = resolution_errors(copy_a, copy_b, height, width, basis)
-    return estimate + noise
 
 
 def resolution_cap(requested):

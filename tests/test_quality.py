@@ -206,25 +206,23 @@ def test_the_resolution_chosen_from_the_estimate_meets_the_target():
 def test_resolution_error_takes_the_noise_out(rng):
     """White noise in the copies adds to the binned difference in quadrature; the two copies' half
     difference measures that and the estimate removes it: the mean square over trials stays near the
-    noise-free estimate (clipping at 0 lifts it a little), where leaving the noise in almost triples it.
-    Auto's bound (the estimate plus its noise) stays above the noise-free value."""
+    noise-free estimate (clipping at 0 lifts it a little), where leaving the noise in almost triples it."""
     resolution, basis = 12, capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
     image = cap_capture(resolution, 0.4)
     _, clean = cap_error(resolution, 0.4)
-    noisy, naive, bounds = [], [], []
+    noisy, naive = [], []
     for _ in range(80):
         a, b = (image + 0.2 * rng.standard_normal(image.shape[:2])[..., None] for _ in range(2))
         noisy.append(quality.resolution_errors(a, b, resolution, resolution, basis)[0][0])
-        bounds.append(quality.resolution_bound(a, b, resolution, resolution, basis)[0])
         mean = 0.5 * (a + b)
         residual = mean - quality.binned(mean, resolution, resolution)
         naive.append(quality.relative_irradiance_error(capture.project(residual, basis),
                                                        capture.project(mean, basis))[0])
     assert 0.8 * clean**2 <= np.mean(np.square(noisy)) <= 1.45 * clean**2
     assert np.mean(np.square(naive)) > 2.2 * clean**2
-    # One estimate is noisy (it falls under the noise-free value about half the time); Auto's bound adds the
-    # noise back linearly and stays above it.
-    assert np.mean(np.array(noisy) < clean) > 0.25 and np.mean(np.array(bounds) >= clean) >= 0.95
+    # One estimate is noisy (it falls under the noise-free value about half the time), their median is not:
+    # Auto holds the median and p90 over probes against the target.
+    assert np.mean(np.array(noisy) < clean) > 0.25 and 0.8 * clean <= np.median(noisy) <= 1.25 * clean
 
 
 def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
@@ -249,7 +247,7 @@ def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
     solid_angles = np.full(144, capture.pixel_solid_angle(12))
     again, resolution, samples = plan.choose_capture(
         np.arange(3), (copies, copies, copies), 12, 12, basis, solid_angles, [True, True, False], 16)
-    expected = quality.resolution_bound(copies, copies, 12, 12, basis)
+    expected = quality.resolution_errors(copies, copies, 12, 12, basis)[0]
     target = plan.resolution_target
     assert expected[0] / 2 > target and expected[1] < 1e-12  # the median of the two valid probes misses
     assert again.tolist() == [True, False, False] and plan.captures[0]["limit"] == target
