@@ -117,8 +117,9 @@ class AutoPlan:
         ``first`` is (mean, copy_a, copy_b); ``valid`` (n,) the probes that count. The valid probes'
         ``resolution_errors`` must meet the resolution target in ``budget_statistic`` (median within it,
         p90 within SURFACE_P90_AIM x it). When it does not, the valid probes above the ``again_limit``
-        go again, at the resolution the worst of them needs (``resolution_for``), with the rays that
-        their noise needs (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
+        go again, at the resolution that brings the statistic to the target (``resolution_for``: every
+        error, and so the statistic, falls as 1 / R), with the rays that their noise needs
+        (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
         """
         mean, copy_a, copy_b = first
         resolution = int(height)  # a tile is R x R, a panorama R x 2R
@@ -132,18 +133,19 @@ class AutoPlan:
         errors, _ = resolution_errors(copy_a, copy_b, height, width, basis)
         self.resolution_error[flat] = errors
         counted = errors[valid]
+        level = budget_statistic(counted)
         limit = again_limit(counted, self.resolution_target)
         again = valid & (errors > limit)
         worst = float(counted.max()) if counted.size else 0.0
         record = {"probes": int(len(flat)), "again": int(np.count_nonzero(again)), "error_max": worst,
                   "error_median": float(np.median(counted)) if counted.size else 0.0,
-                  "error_p90": float(np.percentile(counted, 90)) if counted.size else 0.0,
+                  "error_p90": float(np.percentile(counted, 90)) if counted.size else 0.0, "error_level": level,
                   "limit": limit if math.isfinite(limit) else None,
                   "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}
         self.captures.append(record)
         if not np.any(again):
             return again, resolution, int(samples)
-        chosen, capped = resolution_for(worst, resolution, self.resolution_target, self.settings.capture_resolution)
+        chosen, capped = resolution_for(level, resolution, self.resolution_target, self.settings.capture_resolution)
         if chosen == resolution:  # the cap is the resolution already: more pixels are not allowed
             record["capped"] = True
             return np.zeros_like(again), resolution, int(samples)

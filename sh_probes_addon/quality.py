@@ -277,9 +277,11 @@ def resolution_for(error, resolution, target, requested=None):
 
 def again_limit(errors, target):
     """The resolution bound above which a probe is captured again, from the bounds ``errors`` (n,) of the
-    probes that count: inf when their ``budget_statistic`` meets ``target`` already; ``target`` when their
+    probes that count: inf when their ``budget_statistic`` s meets ``target`` already; ``target`` when their
     median misses it (every probe above it goes); else SURFACE_P90_AIM x ``target``, the p90 aim: only
-    the tail above it goes, which brings the p90 within the aim and leaves the median as it is."""
+    the tail above it goes, which brings the p90 within the aim and leaves the median as it is. Captured
+    again at R s / target (errors ~ 1 / R), the probes at or under the median (or the p90) end within the
+    target (or its aim), so the statistic meets the target."""
     errors = np.asarray(errors, dtype=np.float64).reshape(-1)
     if budget_statistic(errors) <= target:
         return math.inf

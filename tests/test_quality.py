@@ -234,7 +234,7 @@ def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
 
 
 def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
-    """Render chunks at 12 px of a small cap (too coarse: bound 0.0155 against the resolution target 0.0017 at
+    """Render chunks at 12 px of a small cap (too coarse: error 0.0155 against the resolution target 0.0024 at
     T = 0.005), smooth skies (exact) and an invalid probe with the cap (does not count). Where the median
     misses the target, every probe above the target goes again (the cap, not the sky: the old rule sent every
     valid probe); where only the p90 misses 3x it, the probes above 3x go; where a lone cap among nine skies
@@ -251,7 +251,9 @@ def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
     target = plan.resolution_target
     assert expected[0] / 2 > target and expected[1] < 1e-12  # the median of the two valid probes misses
     assert again.tolist() == [True, False, False] and plan.captures[0]["limit"] == target
-    assert (resolution, True) == quality.resolution_for(expected[0], 12, target)  # capped at 4 x 12
+    # The statistic (here the median, 0.0078) sets the resolution: 12 x 0.0078 / 0.0024, to even.
+    assert (resolution, False) == quality.resolution_for(quality.budget_statistic(expected[:2]), 12, target)
+    assert resolution == 40 < quality.resolution_for(expected[0], 12, target)[0]  # the cap's own: 48, capped
     # Noiseless copies: the first pass's rays, spread, at least MIN_SAMPLES_PER_COPY a pixel.
     assert samples == max(quality.MIN_SAMPLES_PER_COPY, math.ceil(16 * 12**2 / resolution**2))
     np.testing.assert_allclose(plan.resolution_error[:3], expected)
@@ -260,11 +262,14 @@ def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
                         capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER))
     assert plan.resolution_error[0] < expected[0] * 12 / resolution * 1.5
     assert plan.captures[0]["error_max_after"] == plan.resolution_error[0]
-    # Four skies and the cap: median 0, p90 0.6 x 0.0155 = 0.0093 > 3 x 0.0017; the cap alone goes again.
+    # Four skies and the cap: median 0, p90 0.6 x 0.0155 = 0.0093 > 3 x 0.0024; the cap alone goes again.
     chunk = np.stack([sky] * 4 + [cap])
-    again, _, _ = plan.choose_capture(np.arange(3, 8), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
-                                      [True] * 5, 16)
+    again, resolution, _ = plan.choose_capture(np.arange(3, 8), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
+                                               [True] * 5, 16)
     assert again.tolist() == [False] * 4 + [True] and plan.captures[1]["limit"] == quality.SURFACE_P90_AIM * target
+    # At 12 x 0.0031 / 0.0024 = 16 px the cap's error falls to about 3 x the target: the p90 aim. Its own error
+    # would have asked for 12 x 0.0155 / 0.0024 = 78, capped at 48.
+    assert resolution == 16 == quality.resolution_for(0.6 * expected[0] / quality.SURFACE_P90_AIM, 12, target)[0]
     # Nine skies and the cap: p90 0.00155, a third of it under the target; nothing goes again.
     chunk = np.stack([sky] * 9 + [cap])
     again, kept, _ = plan.choose_capture(np.arange(8, 18), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
