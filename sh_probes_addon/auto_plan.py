@@ -317,7 +317,7 @@ class AutoPlan:
 
     def choose_lamp_storage(self, volume, view, at_probes):
         """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
-        instead unless keeping it on the fly lowers the surface-error median at the check probes (``view``)
+        instead unless keeping it on the fly lowers the surface-error estimate's median at the check probes (``view``)
         by more than LAMP_BAKE_SLACK of the tolerance, or their p90 by more than LAMP_BAKE_SLACK of
         SURFACE_P90_AIM x the tolerance (a baked lamp costs the preview nothing; its shadow edges are the
         SH's). Both are compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in
@@ -330,9 +330,9 @@ class AutoPlan:
         entries = []
         tolerance = self.settings.tolerance
 
-        def median_and_p90(trial):
-            errors = view.errors(truncated(trial, AUTO_MAX_ORDER))
-            return float(np.median(errors)), float(np.percentile(errors, 90))
+        def median_and_p90(trial):  # the check probes' own noise taken out, as in the surface estimate
+            estimate = surface_error.surface_estimate(view.errors(truncated(trial, AUTO_MAX_ORDER)), view.noise)
+            return estimate["median"], estimate["p90"]
 
         current = median_and_p90(volume)
         for number, lamp in enumerate(lamps):

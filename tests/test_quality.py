@@ -490,15 +490,19 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     report = result.report["auto"]
     assert result.report["renders"] >= 2 and "geometry ('floor')" in report["distant_light"]
     assert report["samples"]["noise_level"] <= report["samples"]["noise_target_l00"]
-    # The card's edges are too coarse at 8 px (estimate 0.25 against 0.025, measured): Auto captures again at
-    # the cap, 4 x 8 = 32, where the measured estimate (0.031) is within the first-order prediction 0.25 / 4.
+    # The card's edges are too coarse at 8 px (0.34 at most against 0.024, measured): the median misses the
+    # target, so the probes above it go again (15 of 16 on the last grid), at the resolution the batch's
+    # statistic asks (the cap, 4 x 8 = 32), where the worst is within the first-order prediction.
     resolution = report["resolution"]
     probes = int(np.prod(result.volume.resolution))
-    assert resolution["error_max_first"] > resolution["target"] and resolution["probes_again"] == probes
-    assert resolution["chosen_max"] == report["samples"]["at_resolution"] == 32
-    assert resolution["error_max"] <= resolution["error_max_first"] * 8 / 32
-    # Its rays are what the noise needs, spread over 16x the pixels (one pass at 8 px needed 758 per direction).
-    assert report["samples"]["used_max"] * 32**2 <= quality.MAX_SAMPLE_FACTOR * 64 * 8**2
+    chunks = [record for record in resolution["chunks"] if record["again"]]
+    assert resolution["error_median_first"] > resolution["target"] and probes // 2 < resolution["probes_again"]
+    assert all(record["limit"] == resolution["target"] for record in chunks)
+    chosen = max(quality.resolution_for(record["error_level"], 8, resolution["target"])[0] for record in chunks)
+    assert resolution["chosen_max"] == report["samples"]["at_resolution"] == chosen
+    assert resolution["error_max_again"] <= resolution["error_max_first"] * 8 / chosen
+    # Its rays are what the noise needs, spread over the finer pixels.
+    assert report["samples"]["used_max"] * chosen**2 <= quality.MAX_SAMPLE_FACTOR * 64 * 8**2
     assert result.volume.lmax == report["order"]["chosen"] <= quality.AUTO_MAX_ORDER
     assert report["order"]["at_probe_median"] <= report["order"]["target"] or report["order"]["needed"] > 8
     assert report["modelled"] and "gradients" in report
