@@ -8,10 +8,15 @@ each baked once and scored by median, p90 and max of the surface error and its C
 ``--quality auto`` at each tolerance T. Per T: Auto's row, and the hand-picked setting of least CPU time
 whose measured median is <= T (whether its p90 is <= 3T said beside it), and the ratio of CPU times.
 
+Writes ``--out``/surface_tradeoff.csv (every bake) and, with matplotlib (requirements-bench.txt),
+``--out``/surface_tradeoff.png: per scene the median error at surfaces against CPU seconds, the sweep's
+Pareto front, the scene's default circled, Auto at each T with T drawn as a line.
+
 Run: nice .venv/bin/python benchmarks/surface_tradeoff.py --scenes outdoor --truth-cache out/surface_truth
 """
 
 import argparse
+import csv
 import dataclasses
 import itertools
 import math
@@ -21,8 +26,13 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (puts the repository on sys.path)
 
+import numpy as np  # noqa: E402
+
 from benchmarks import scenes  # noqa: E402
 from benchmarks.surface_accuracy import add_truth_arguments, measured_row, percent, scene_with_truth, timed_bake  # noqa: E402
+from benchmarks.tradeoff import pareto_front  # noqa: E402
+
+CSV_FIELDS = ("scene", "bake", "settings", "median", "p90", "max", "cpu_s", "is_default")
 
 
 def sweep(settings, grid_scales, refinements, orders, samples):
@@ -49,6 +59,48 @@ def auto_choice(result):
     return f"{text} ({len(volume.lamps)} on the fly)"
 
 
+def plot(points, tolerances, path):
+    """The trade-off figure from ``points`` (dicts of CSV_FIELDS, errors as fractions); False without matplotlib."""
+    try:
+        import matplotlib
+    except ImportError:
+        print("matplotlib is missing, so no plot: `.venv/bin/pip install -r requirements-bench.txt`", file=sys.stderr)
+        return False
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(point["scene"] for point in points))
+    figure, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 4.6), squeeze=False)
+    for axis, name in zip(axes[0], names):
+        fixed = [point for point in points if point["scene"] == name and point["bake"] == "FIXED"]
+        autos = [point for point in points if point["scene"] == name and point["bake"] != "FIXED"]
+        times, medians = [p["cpu_s"] for p in fixed], [p["median"] for p in fixed]
+        axis.scatter(times, medians, s=16, color="tab:blue", label="hand-picked (FIXED)")
+        front = sorted((p for p, on in zip(fixed, pareto_front(times, medians)) if on), key=lambda p: p["cpu_s"])
+        axis.step([p["cpu_s"] for p in front], [p["median"] for p in front], where="post", color="black",
+                  linewidth=1.0, label="Pareto front")
+        for point in fixed:
+            if point["is_default"]:
+                axis.scatter([point["cpu_s"]], [point["median"]], s=150, facecolors="none", edgecolors="black",
+                             linewidths=1.4, label="default")
+        for colour, tolerance in zip(plt.cm.autumn(np.linspace(0.0, 0.8, len(tolerances))), tolerances):
+            mine = [p for p in autos if p["bake"] == f"auto {tolerance:g}"]
+            axis.scatter([p["cpu_s"] for p in mine], [p["median"] for p in mine], marker="*", s=130,
+                         color=colour, edgecolors="black", zorder=5, label=f"Auto, T = {tolerance:g}")
+            axis.axhline(tolerance, color=colour, linewidth=0.8, linestyle="--")
+        axis.set_xscale("log")
+        axis.set_yscale("log")
+        axis.set_xlabel("bake time (CPU s)")
+        axis.set_ylabel("median relative irradiance error at surfaces")
+        axis.set_title(name)
+        axis.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=7, loc="best")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return True
+
+
 def errors_cell(errors):
     return " / ".join(map(percent, errors))
 
@@ -62,10 +114,11 @@ def main(argv=None):
     parser.add_argument("--refinements", nargs="+", type=int, default=[1, 2, 4])
     parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
     parser.add_argument("--samples", nargs="+", type=int, default=[32, 64])
+    parser.add_argument("--out", default="out", help="folder for surface_tradeoff.csv and surface_tradeoff.png")
     add_truth_arguments(parser)
     args = parser.parse_args(argv)
 
-    bake_rows, summary_rows = [], []
+    bake_rows, summary_rows, points = [], [], []
     for name in args.scenes:
         bench, held, _ = scene_with_truth(name, args)
         autos = {}
@@ -75,12 +128,16 @@ def main(argv=None):
             autos[tolerance] = (auto_choice(result), errors, cpu)
             measured_row(bake_rows, (name, f"auto {tolerance:g}", autos[tolerance][0], *map(percent, errors),
                                      f"{cpu:.1f}"))
+            points.append(dict(zip(CSV_FIELDS, (name, f"auto {tolerance:g}", autos[tolerance][0], *errors, cpu,
+                                                False))))
         picked = []
         for settings in sweep(bench.settings, args.grid_scales, args.refinements, args.orders, args.samples):
             _, cpu, errors = timed_bake(bench, settings, held)
             picked.append((describe(settings.resolution, settings.lmax, settings.samples, settings.capture_resolution,
                                    settings.visibility_refinement), errors, cpu))
             measured_row(bake_rows, (name, "FIXED", picked[-1][0], *map(percent, errors), f"{cpu:.1f}"))
+            points.append(dict(zip(CSV_FIELDS, (name, "FIXED", picked[-1][0], *errors, cpu,
+                                                settings == dataclasses.replace(bench.settings, quality="FIXED")))))
         for tolerance in args.tolerances:
             auto_setting, auto_errors, auto_cpu = autos[tolerance]
             meeting = [row for row in picked if row[1][0] <= tolerance]
@@ -99,6 +156,14 @@ def main(argv=None):
         ("scene", "T", "Auto chose", "Auto median / p90 / max", "Auto median <= T", "Auto CPU s",
          "cheapest hand-picked with median <= T", "its median / p90 / max", "its p90 <= 3T", "its CPU s",
          "Auto / hand-picked CPU"), summary_rows))
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "surface_tradeoff.csv"), "w", newline="") as stream:
+        writer = csv.DictWriter(stream, CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(points)
+    figure = os.path.join(args.out, "surface_tradeoff.png")
+    print(f"\nwrote {os.path.join(args.out, 'surface_tradeoff.csv')}"
+          + (f" and {figure}" if plot(points, args.tolerances, figure) else ""))
 
 
 if __name__ == "__main__":
