@@ -1,28 +1,32 @@
-"""Why Auto's surface-error estimate differs from the error at held-back points (docs/quality.md, "The
-error at surfaces"): the causes one at a time, on one benchmark scene and tolerance.
+"""How reliable Auto's surface-error estimate is (docs/quality.md, "The error at surfaces"), on one benchmark
+scene and tolerance, and why it differs from the error at held-back points.
 
-Bakes ``--quality auto`` once, keeping its check probes and the volume it kept, then captures ``--extra``
-more sets of CHECK_PROBES check probes from the same bake (other seeds, Auto's own ``bake_checks``), and
-measures the held-back points of ``surface_accuracy.py`` (same points, truth and formula). Prints:
+Bakes ``--quality auto`` once, keeping its check probes and the volume it kept, then captures a pool of
+``--pool`` more check probes from the same bake (Auto's own ``bake_checks``, seed 1000: one per stratum
+of a finer partition of the box, which nests Auto's), and measures the held-back points of
+``surface_accuracy.py`` (same points, truth and formula). Prints:
 
-- (a) sampling: the spread (5-95%) of the median of 16 points drawn from the 120 held-back errors
-  (bootstrap), of the 120-point median itself, and of Auto's estimate over the extra check sets;
+- the check probes' cost: the wall and CPU seconds of Auto's ``bake_checks`` calls against the bake's;
+- (a) sampling: how often the estimate from ``n`` check points drawn from the pool lands within 1.5x of
+  the held-back median (and of the pool's own median), for uniform random points and for one point per
+  stratum of ``surface_error.check_strata`` (Auto's sampling), and with fewer normals per point;
+  the spread (5-95%) of the median of 16 of the held-back errors and of the 120-point median itself;
 - (b) the points: heights above the ground of check and held-back points, the error by height band on
   both sides, and the estimate at the check points that also keep the held-back points' rule (the
   margin from every mesh's bounding box, the box's 2% inset);
-- (c) the check's truth: with ``--plane-truth``, Cycles plane truth at the check points (one random normal
+- (c) the check's truth: with ``--plane-truth``, Cycles plane truth at the pool's points (one random normal
   each): the volume against it with the held-back formula beside the estimate at the same points;
-- (d) the statistic: pooled median over (point, normal) against medians of per-point medians and RMS,
-  and of one normal per point.
+- (d) the statistic: pooled median over (point, normal) against medians of per-point medians and RMS.
 
-Run: nice .venv/bin/python benchmarks/surface_estimate.py [--scene outdoor] [--tolerance 0.03] [--extra 6]
-     [--truth-cache out/surface_truth] [--plane-truth]
+Run: nice .venv/bin/python benchmarks/surface_estimate.py [--scene outdoor] [--tolerance 0.03] [--pool 256]
+     [--extra 0] [--truth-cache out/surface_truth] [--plane-truth]
 """
 
 import argparse
 import dataclasses
 import os
 import sys
+import time
 import types
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -38,19 +42,28 @@ from sh_probes_addon.blender import bake as bake_module  # noqa: E402
 from sh_probes_truth.plane import plane_truth  # noqa: E402
 
 BOOTSTRAP = 4000
-CHECK_COUNTS = (16, 32, 64)  # check probes per bake, for the spread of the estimate
+RANDOM_COUNTS = (16, 32, 64)  # uniform random check points drawn from the pool
+STRATIFIED_COUNTS = (16, 32)  # one per stratum
+NORMAL_COUNTS = (1, 4, 16, 64)  # normals per point kept, for the stratified 16
 HEIGHT_BANDS = (0.0, 0.4, 0.8, 1.6, 3.0)  # metres above the ground (z = 0 in every benchmark scene)
 
 
-def auto_bake_with_checks(bench, tolerance, extra):
-    """Bake ``bench`` with Auto at ``tolerance``; returns the kept volume, the CheckView Auto judged it by
-    and ``extra`` CheckViews of further check probes captured by the same bake (seeds 1000 + k)."""
-    recorded = {}
+def auto_bake_with_checks(bench, tolerance, pool, extra):
+    """Bake ``bench`` with Auto at ``tolerance``; returns the bake's result, its (wall, CPU) seconds and
+    those of its ``bake_checks`` calls, the CheckView Auto judged the kept volume by, a CheckView of a pool
+    of ``pool`` further check probes captured by the same bake (seed 1000) and ``extra`` CheckViews of
+    further sets of CHECK_PROBES (seeds 1001 + k)."""
+    recorded = {"checks": [0.0, 0.0]}
     capture_checks, check_surfaces = bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces
 
     def recording_checks(bake):
         recorded["bake"] = bake
-        return capture_checks(bake)
+        wall, cpu = time.perf_counter(), time.process_time()
+        try:
+            return capture_checks(bake)
+        finally:
+            recorded["checks"][0] += time.perf_counter() - wall
+            recorded["checks"][1] += time.process_time() - cpu
 
     def recording_surfaces(plan, volume, view, baked=None):
         recorded.update(plan=plan, volume=volume, view=view)
@@ -59,18 +72,20 @@ def auto_bake_with_checks(bench, tolerance, extra):
     bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces = recording_checks, recording_surfaces
     try:
         settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
+        wall, cpu = time.perf_counter(), time.process_time()
         result = bake_module.bake_volume(bpy.context.scene, bench.volume, settings)
+        seconds = (time.perf_counter() - wall, time.process_time() - cpu)
     finally:
         bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces = capture_checks, check_surfaces
     bake, view = recorded["bake"], recorded["view"]
     kept_settings, views = bake.settings, []
-    for number in range(extra):
+    for number, count in enumerate([pool] + [surface_error.CHECK_PROBES] * extra):
         bake.settings = dataclasses.replace(kept_settings, seed=1000 + number)
-        checks = capture_checks(bake)
+        checks = capture_checks(bake, count)
         # Auto's own view of them, for the working volume's on-the-fly lamps (their rows in ``checks``).
         views.append(recorded["plan"].check_view(types.SimpleNamespace(lamps=view.lamps), checks))
     bake.settings = kept_settings
-    return result, view, views
+    return result, seconds, tuple(recorded["checks"]), view, views[0], views[1:]
 
 
 def corrected(view, volume):
@@ -91,7 +106,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scene", default="outdoor", choices=scenes.SCENES + scenes.MORE_SCENES)
     parser.add_argument("--tolerance", type=float, default=0.03)
-    parser.add_argument("--extra", type=int, default=6, help="further check sets of 16 from the same bake")
+    parser.add_argument("--pool", type=int, default=256, help="check probes of the pool the sets are drawn from")
+    parser.add_argument("--extra", type=int, default=0, help="further check sets of CHECK_PROBES from the same bake")
     parser.add_argument("--truth-samples", type=int, default=1024)
     parser.add_argument("--truth-cache", help="a folder holding surface_accuracy.py's truth")
     parser.add_argument("--plane-truth", action="store_true", help="(c): plane truth at the check points too")
@@ -103,49 +119,69 @@ def main(argv=None):
     cache = args.truth_cache and os.path.join(args.truth_cache, f"{args.scene}_{args.seed}_{args.truth_samples}.npz")
     points, normals, truth, truth_noise, margin = held_back(bench, np.random.default_rng(args.seed),
                                                             args.truth_samples, cache)
-    result, view, extras = auto_bake_with_checks(bench, args.tolerance, args.extra)
+    result, seconds, check_seconds, view, pool_view, extras = auto_bake_with_checks(
+        bench, args.tolerance, args.pool, args.extra)
     volume, report = result.volume, result.report["auto"]["surface"]
     raw = surface_error.surface_errors(volume.irradiance(points, normals), truth)
     held = np.sqrt(np.maximum(0.0, raw**2 - truth_noise**2))
+    measured = np.median(held)
     auto_errors = corrected(view, volume)
-    every = [view] + extras
-    pooled = np.concatenate([corrected(v, volume) for v in every])
-    check_points = np.concatenate([v.checks.points for v in every])
+    pooled = corrected(pool_view, volume)
+    check_points = pool_view.checks.points
     rng = np.random.default_rng(11)
 
     print(f"{args.scene}, auto {args.tolerance:g}: grid {'x'.join(map(str, volume.resolution))}, "
           f"{len(volume.lamps)} on the fly, margin {margin:.3f} m; errors in %")
-    print(f"  measured median at {len(held)} held-back points       {percent(np.median(held))} "
+    print(f"  measured median at {len(held)} held-back points       {percent(measured)} "
           f"(raw {percent(np.median(raw))}, truth noise median {percent(np.median(truth_noise))})")
-    print(f"  Auto's estimate (report)                          {percent(report['median'])} "
-          f"(raw {percent(report['median_raw'])}); recomputed {percent(np.median(auto_errors))}")
-    print(f"  ratio estimate / measured                         {report['median'] / np.median(held):.2f}")
+    print(f"  Auto's estimate (report), {report['points']} check probes x {report['normals_per_point']} normals "
+          f"{percent(report['median'])} (raw {percent(report['median_raw'])}); recomputed "
+          f"{percent(np.median(auto_errors))}")
+    print(f"  ratio estimate / measured                         {report['median'] / measured:.2f}")
+    print(f"  check probes' cost: {check_seconds[0]:.1f} s wall, {check_seconds[1]:.1f} s CPU of the bake's "
+          f"{seconds[0]:.1f} s wall, {seconds[1]:.1f} s CPU: {check_seconds[0] / seconds[0]:.0%} wall, "
+          f"{check_seconds[1] / seconds[1]:.0%} CPU")
 
-    print("(a) sampling")
+    print(f"(a) sampling: estimates from n of the {len(pooled)} pool points (pool median {percent(np.median(pooled))})")
     medians16 = [np.median(rng.choice(held, 16, replace=False)) for _ in range(BOOTSTRAP)]
     medians120 = [np.median(rng.choice(held, len(held))) for _ in range(BOOTSTRAP)]
-    per_set = [np.median(corrected(v, volume)) for v in every]
     print(f"  median of 16 of the held-back errors, 5-95%       {spread(medians16)}")
     print(f"  median of the 120 (bootstrap), 5-95%              {spread(medians120)}")
-    print(f"  estimate per check set ({len(every)} sets of 16)          "
-          + " ".join(percent(value) for value in per_set))
-    print(f"  estimate pooled over {len(check_points)} check points            {percent(np.median(pooled))}")
-    for count in CHECK_COUNTS:
-        drawn = [np.median(pooled[rng.choice(len(pooled), count, replace=False)]) for _ in range(BOOTSTRAP)]
-        within = np.mean(np.abs(np.log(np.asarray(drawn) / np.median(held))) <= np.log(1.5))
-        print(f"  estimate from {count:3d} of those points, 5-95%          {spread(drawn)}; "
-              f"within 1.5x of the measured median {within:.0%}")
+    if extras:
+        print(f"  estimate per further set of {surface_error.CHECK_PROBES} (Auto's sampling)      "
+              + " ".join(percent(np.median(corrected(v, volume))) for v in extras))
 
-    # What stratifying the check points in height would buy: one point per 1/16 of the box's height.
+    def summary(label, drawn):
+        drawn = np.asarray(drawn)
+        within = np.mean(np.abs(np.log(drawn / measured)) <= np.log(1.5))
+        within_pool = np.mean(np.abs(np.log(drawn / np.median(pooled))) <= np.log(1.5))
+        print(f"  {label:<44} {spread(drawn)}; within 1.5x of the measured median {within:.0%}, "
+              f"of the pool's {within_pool:.0%}")
+
+    for count in RANDOM_COUNTS:
+        summary(f"{count} uniform random points, 5-95%",
+                [np.median(pooled[rng.choice(len(pooled), count, replace=False)]) for _ in range(BOOTSTRAP)])
+    world_from_grid, resolution = volume.world_from_grid, volume.resolution
+    for count in STRATIFIED_COUNTS:
+        stratum = surface_error.check_stratum(world_from_grid, resolution, count, check_points)
+        members = [np.flatnonzero(stratum == number) for number in range(count)]
+        filled = [group for group in members if len(group)]
+
+        def stratified_set():
+            chosen = [rng.choice(group) for group in filled]
+            rest = np.setdiff1d(np.arange(len(pooled)), chosen)  # strata inside solids: filled as Auto does
+            return np.concatenate([chosen, rng.choice(rest, count - len(chosen), replace=False)]).astype(int)
+
+        sets = [stratified_set() for _ in range(BOOTSTRAP)]
+        strata = "x".join(map(str, surface_error.check_strata(world_from_grid, resolution, count)))
+        summary(f"{count} stratified ({strata}, {len(filled)} with pool points), 5-95%",
+                [np.median(pooled[chosen]) for chosen in sets])
+        if count == surface_error.CHECK_PROBES:
+            for normals_kept in NORMAL_COUNTS:
+                summary(f"  the same, {normals_kept} normals per point",
+                        [np.median(pooled[chosen, :normals_kept]) for chosen in sets])
     matrix = np.asarray(bench.volume.matrix_world, dtype=np.float64)
     local = (check_points - matrix[:3, 3]) @ np.linalg.inv(matrix[:3, :3]).T  # the box is [-1, 1]^3
-    slab = np.clip(((local[:, 2] + 1.0) * 8.0).astype(int), 0, 15)
-    if np.all(np.bincount(slab, minlength=16) > 0):
-        drawn = [np.median(pooled[[rng.choice(np.flatnonzero(slab == k)) for k in range(16)]])
-                 for _ in range(BOOTSTRAP // 4)]
-        within = np.mean(np.abs(np.log(np.asarray(drawn) / np.median(held))) <= np.log(1.5))
-        print(f"  16 stratified in height (one per 1/16), 5-95%      {spread(drawn)}; "
-              f"within 1.5x of the measured median {within:.0%}")
     print("(b) the points: count, check error (pooled normals), held-back error, medians by height band")
     for low, high in zip(HEIGHT_BANDS[:-1], HEIGHT_BANDS[1:]):
         in_check = (check_points[:, 2] >= low) & (check_points[:, 2] < high)
@@ -164,12 +200,10 @@ def main(argv=None):
     print(f"  median of per-point medians                       {percent(np.median(np.median(pooled, axis=1)))}")
     print(f"  median of per-point RMS                           "
           f"{percent(np.median(np.sqrt(np.mean(pooled**2, axis=1))))}")
-    print(f"  median of the first normal per point              {percent(np.median(pooled[:, 0]))}")
 
     if args.plane_truth:
         print("(c) the check's truth against Cycles plane truth at the check points (one normal each)")
-        one = np.concatenate([v.normals[:, 0] for v in every])
-        seen = np.concatenate([v.truth[:, 0] for v in every])
+        one, seen = pool_view.normals[:, 0], pool_view.truth[:, 0]
         plane, error = plane_truth(bpy.context.scene, check_points, one, samples=args.plane_samples, pixels=4,
                                    with_error=True)
         noise = np.linalg.norm(error, axis=1) / np.linalg.norm(plane, axis=1)

@@ -6,8 +6,9 @@ points uniform in the volume's box, at least ``surface_margin`` from geometry, o
 uniform random normal; interpolation between probes included. Its median is what the tolerance bounds;
 p90 and max are reported beside it.
 
-Auto estimates it from the bake itself: ``CHECK_PROBES`` check probes at random points of the box
-(``check_positions``) are captured like any probe, and the volume's irradiance there
+Auto estimates it from the bake itself: ``CHECK_PROBES`` check probes, one at a random point of each
+stratum of a jittered partition of the box (``check_strata``, ``check_positions``, ``choose_checks``), are
+captured like any probe, and the volume's irradiance there
 (``ProbeVolume.irradiance``) is compared with the check probe's own (``check_irradiance``) over
 ``CHECK_NORMALS`` random normals each (``surface_errors``). The check probe's own noise adds in
 quadrature and is taken out (``surface_estimate``). ``visibility_errors`` is the part the on-the-fly
@@ -28,7 +29,10 @@ __all__ = [
     "CHECK_NORMALS",
     "SURFACE_MARGIN_FRACTION",
     "surface_margin",
+    "check_strata",
+    "check_stratum",
     "check_positions",
+    "choose_checks",
     "random_normals",
     "check_irradiance",
     "surface_errors",
@@ -37,8 +41,8 @@ __all__ = [
 ]
 
 CHECK_PROBES = 16  # check probes per bake
-CHECK_CANDIDATES = 3  # candidates drawn per check probe: the ones too close to geometry are dropped
-CHECK_NORMALS = 16  # random normals per check probe
+CHECK_CANDIDATES = 3  # candidates drawn per stratum: the ones too close to geometry are dropped
+CHECK_NORMALS = 64  # random normals per check probe (they cost no render)
 SURFACE_MARGIN_FRACTION = 0.05  # points keep this fraction of the box's shortest side from geometry
 
 
@@ -61,13 +65,57 @@ def surface_margin(world_from_grid, resolution):
     return SURFACE_MARGIN_FRACTION * float(sides.min())
 
 
-def check_positions(world_from_grid, resolution, count, rng):
-    """``count`` uniform random world points (count, 3) in the volume's box: grid coordinates in
+def check_strata(world_from_grid, resolution, count):
+    """Strata per axis (3,) of a partition of the volume's box into ``count`` equal boxes as near cubes as
+    the factors of ``count`` allow: each prime factor, largest first, splits the axis whose strata are
+    longest (world lengths)."""
+    linear = finite_array("world_from_grid", world_from_grid)[:3, :3]
+    sides = np.linalg.norm(linear, axis=0) * np.asarray(resolution, dtype=np.float64)
+    strata, left, factor = np.ones(3, dtype=int), int(count), 2
+    factors = []
+    while left > 1:
+        while left % factor == 0:
+            factors.append(factor)
+            left //= factor
+        factor += 1
+    for prime in sorted(factors, reverse=True):
+        strata[np.argmax(sides / strata)] *= prime
+    return strata
+
+
+def check_stratum(world_from_grid, resolution, count, points):
+    """The stratum (n,) of ``check_strata``'s partition into ``count`` that each world point (n, 3) of the
+    box lies in, numbered C-order over the strata per axis."""
+    strata = check_strata(world_from_grid, resolution, count)
+    matrix = finite_array("world_from_grid", world_from_grid)
+    grid = (np.asarray(points, dtype=np.float64) - matrix[:3, 3]) @ np.linalg.inv(matrix[:3, :3]).T
+    unit = (grid + 0.5) / np.asarray(resolution, dtype=np.float64)  # the box is [0, 1] along each axis
+    index = np.clip(np.floor(unit * strata).astype(int), 0, strata - 1)
+    return np.ravel_multi_index(tuple(index.T), tuple(strata))
+
+
+def check_positions(world_from_grid, resolution, count, rng, candidates=1):
+    """World points (candidates, count, 3) in the volume's box: ``candidates`` uniform random points in each
+    of the ``count`` strata of ``check_strata`` (stratum s is ``check_stratum`` s), so that any one candidate
+    per stratum spreads over the box as evenly as ``count`` allows. The box is grid coordinates in
     [-0.5, n - 0.5] along each axis of n probes (probe i sits at i)."""
-    upper = np.asarray(resolution, dtype=np.float64) - 0.5
-    grid = rng.uniform(-0.5, upper, size=(int(count), 3))
+    strata = check_strata(world_from_grid, resolution, count)
+    corner = np.stack(np.unravel_index(np.arange(int(count)), tuple(strata)), axis=-1)
+    unit = (corner + rng.uniform(size=(int(candidates), int(count), 3))) / strata
+    grid = unit * np.asarray(resolution, dtype=np.float64) - 0.5
     matrix = finite_array("world_from_grid", world_from_grid)
     return grid @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def choose_checks(clear, count):
+    """Which candidates (flat numbers into check_positions' (candidates, strata) order) become check probes,
+    given which are ``clear`` of geometry (candidates, strata): each stratum's first clear candidate, then,
+    for the strata with none (inside solids), further clear candidates in order until ``count``."""
+    clear = np.asarray(clear, dtype=bool)
+    first = clear & (np.cumsum(clear, axis=0) == 1)
+    chosen = np.flatnonzero(first)
+    rest = np.flatnonzero(clear & ~first)[:max(0, int(count) - len(chosen))]
+    return np.sort(np.concatenate([chosen, rest]))
 
 
 def random_normals(count, rng):

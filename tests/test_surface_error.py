@@ -26,13 +26,53 @@ def test_margin_is_a_share_of_the_boxs_shortest_side():
         surface_error.SURFACE_MARGIN_FRACTION * 2.0)
 
 
-def test_check_positions_fill_the_box_and_stay_inside(rng):
+def test_check_strata_split_the_longest_strata_first():
+    """A 4 x 3 x 2 m box into 16: x (4 m) halves, then y (3 m), then x (2 m) before z (2 m, a tie: the first
+    axis), then z: 4 x 2 x 2 strata of 1 x 1.5 x 1 m. 12 = 3 x 2 x 2 splits x in three first."""
     world_from_grid = box((4, 3, 2), (2.0, 1.5, 1.0))
-    points = surface_error.check_positions(world_from_grid, (4, 3, 2), 20000, rng)
-    assert np.all(np.abs(points) <= [2.0, 1.5, 1.0])
-    # Uniform in the box: mean 0, each axis's variance a^2 / 3.
+    np.testing.assert_array_equal(surface_error.check_strata(world_from_grid, (4, 3, 2), 16), [4, 2, 2])
+    np.testing.assert_array_equal(surface_error.check_strata(world_from_grid, (4, 3, 2), 12), [3, 2, 2])
+    np.testing.assert_array_equal(surface_error.check_strata(world_from_grid, (4, 3, 2), 1), [1, 1, 1])
+
+
+def test_check_positions_put_each_candidate_in_its_stratum_and_fill_the_box(rng):
+    world_from_grid = box((4, 3, 2), (2.0, 1.5, 1.0))
+    candidates = surface_error.check_positions(world_from_grid, (4, 3, 2), 16, rng, candidates=1000)
+    assert candidates.shape == (1000, 16, 3) and np.all(np.abs(candidates) <= [2.0, 1.5, 1.0])
+    strata = surface_error.check_stratum(world_from_grid, (4, 3, 2), 16, candidates.reshape(-1, 3))
+    np.testing.assert_array_equal(strata.reshape(1000, 16), np.broadcast_to(np.arange(16), (1000, 16)))
+    # Stratum 0 is the corner box [-2, -1] x [-1.5, 0] x [-1, 0]; uniform in the whole box: mean 0, each
+    # axis's variance a^2 / 3.
+    assert np.all(candidates[:, 0] <= [-1.0, 0.0, 0.0])
+    points = candidates.reshape(-1, 3)
     np.testing.assert_allclose(points.mean(axis=0), 0.0, atol=0.03)
     np.testing.assert_allclose(points.var(axis=0), np.array([2.0, 1.5, 1.0]) ** 2 / 3.0, rtol=0.03)
+
+
+def test_a_stratified_set_of_16_estimates_a_median_closer_than_random_points(rng):
+    """An error field that grows 20x across the box along x (e = exp(3 x), x in [-1, 1]): its median over
+    the box is 1. Over 400 sets, the median of 16 stratified points lands within 1.5x of it 97% of the time
+    (measured over 2000), 16 uniform random points (the sampling before) 42% of the time."""
+    world_from_grid = box((4, 4, 3), (1.0, 1.0, 1.0))
+
+    def within(points):
+        return abs(3.0 * np.median(points[:, 0])) <= math.log(1.5)  # log of the median of exp(3 x)
+
+    stratified = [within(surface_error.check_positions(world_from_grid, (4, 4, 3), 16, rng)[0]) for _ in range(400)]
+    uniform = [within(surface_error.check_positions(world_from_grid, (4, 4, 3), 1, rng, candidates=16)[:, 0])
+               for _ in range(400)]
+    assert np.mean(stratified) > 0.92 and np.mean(uniform) < 0.55
+
+
+def test_choose_checks_takes_each_strata_first_clear_candidate_then_fills_the_blocked_strata():
+    """Three candidates of four strata; stratum 2 lies inside a solid (no clear candidate), so the next
+    clear candidate in order (stratum 0's second) takes its place."""
+    clear = np.array([[False, True, False, True],
+                      [True, True, False, False],
+                      [True, False, False, True]])
+    np.testing.assert_array_equal(surface_error.choose_checks(clear, 4), [1, 3, 4, 5])
+    np.testing.assert_array_equal(surface_error.choose_checks(clear, 3), [1, 3, 4])
+    assert len(surface_error.choose_checks(np.zeros((3, 4), dtype=bool), 4)) == 0
 
 
 def test_check_irradiance_adds_the_shadowed_on_the_fly_lamp_at_the_point_itself(rng):
@@ -79,7 +119,7 @@ def test_auto_estimates_the_interpolation_error_of_a_known_field(rng):
 
     baked = ProbeVolume((2, 1, 1), world_from_grid, 16, radiance_sh(field([-0.5, 0.5])).reshape(2, 1, 1, -1, 3),
                         settings=plan.working_settings.to_dict())
-    points = surface_error.check_positions(world_from_grid, (2, 1, 1), 16, rng)
+    points = surface_error.check_positions(world_from_grid, (2, 1, 1), 16, rng)[0]
     checks = surface_error.CheckProbes(points, radiance_sh(field(points[:, 0])), np.ones((0, 16)), np.zeros(16))
     plan.decide(baked, checks)
     held = 2.0 + np.clip(points[:, 0], -0.5, 0.5)
@@ -141,7 +181,7 @@ def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):
     sun = Lamp("SUN", name="sun", power=1.0, angle=math.radians(10.0), matrix_world=np.eye(4), mode="ON_THE_FLY")
     volume = ProbeVolume((2, 2, 2), world_from_grid, 16, np.broadcast_to(sky, (2, 2, 2) + sky.shape),
                          lamps=[point, sun], settings=plan.working_settings.to_dict())
-    points = surface_error.check_positions(world_from_grid, (2, 2, 2), 16, rng)
+    points = surface_error.check_positions(world_from_grid, (2, 2, 2), 16, rng)[0]
     points = points[np.linalg.norm(points - [0.0, 0.0, 0.9], axis=1) > 0.2]  # the margin from the lamp
     checks = surface_error.CheckProbes(points, np.broadcast_to(sky, (len(points),) + sky.shape),
                                        np.ones((2, len(points))), np.zeros(len(points)))
@@ -179,7 +219,8 @@ def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64,
                          lamps=[sun],
                          lamp_visibility=visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution),
                          settings=plan.working_settings.to_dict())
-    points = surface_error.check_positions(world_from_grid, resolution, checks, rng)
+    # Uniform random check points (one stratum): the shadow edge's blur, not the sampling, is tested here.
+    points = surface_error.check_positions(world_from_grid, resolution, 1, rng, candidates=checks)[:, 0]
     if within_probes:
         grid = volume.grid_coordinates(points)
         points = points[np.all((grid >= 0.0) & (grid <= np.asarray(resolution) - 1.0), axis=1)]

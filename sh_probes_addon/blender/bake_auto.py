@@ -107,22 +107,24 @@ class AutoRounds:
             renderer.layout = layout
         return groups
 
-    def bake_checks(self):
-        """Auto's check probes (surface_error.CheckProbes): up to CHECK_PROBES random points of the box at
-        least the surface margin from geometry (the geometry pass's nearest hit), captured at the finest
-        capture resolution the bake chose and sampled to its noise target, baked lamps added as at any
-        probe; the on-the-fly lamps' visibility there comes from shadow rays. An empty set when none fits."""
+    def bake_checks(self, probes=surface_error.CHECK_PROBES):
+        """Auto's check probes (surface_error.CheckProbes): up to ``probes``, one random point per stratum of a
+        jittered partition of the box at least the surface margin from geometry (the geometry pass's
+        nearest hit; surface_error.choose_checks), captured at the finest capture resolution the bake
+        chose and sampled to its noise target, baked lamps added as at any probe; the on-the-fly lamps'
+        visibility there comes from shadow rays. An empty set when none fits."""
         settings, auto = self.settings, self.auto
         total = int(np.prod(settings.resolution))
         rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_batches)))
-        candidates = surface_error.check_positions(
-            self.world_from_grid, settings.resolution, surface_error.CHECK_CANDIDATES * surface_error.CHECK_PROBES, rng)
+        candidates = surface_error.check_positions(self.world_from_grid, settings.resolution, probes, rng,
+                                                   surface_error.CHECK_CANDIDATES)
         seed = capture.render_seed(settings.seed, len(self.render_batches) + 1)
         if auto.distant is not None:  # nothing to render, nothing to keep clear of
-            positions = candidates[:surface_error.CHECK_PROBES]
+            positions = candidates[0]
             coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included
             return surface_error.CheckProbes(positions, coefficients, np.ones((len(self.on_the_fly), len(positions))),
                                              np.zeros(len(positions)))
+        candidates = candidates.reshape(-1, 3)
         resolution = max([record["resolution"] for record in auto.captures if record["again"]],
                          default=settings.capture_resolution)
         layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
@@ -132,7 +134,7 @@ class AutoRounds:
             survey = renderer.survey(candidates, seed)
             clear = (survey.distances.min(axis=1) >= margin) & ~validity.invalid_mask(
                 survey.backface_fraction, settings.validity_threshold)
-            chosen = np.flatnonzero(clear)[:surface_error.CHECK_PROBES]
+            chosen = surface_error.choose_checks(clear.reshape(surface_error.CHECK_CANDIDATES, -1), probes)
             positions = candidates[chosen]
             if not len(chosen):
                 return surface_error.CheckProbes(positions, np.zeros((0, sh.coeff_count(settings.lmax), 3)),
