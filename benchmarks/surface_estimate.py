@@ -180,6 +180,18 @@ def main(argv=None):
             for normals_kept in NORMAL_COUNTS:
                 summary(f"  the same, {normals_kept} normals per point",
                         [np.median(pooled[chosen, :normals_kept]) for chosen in sets])
+    # The samplers themselves (surface_error.check_positions), each point read at its nearest pool point.
+    def nearest(positions):
+        return np.argmin(np.linalg.norm(positions[:, None] - check_points[None], axis=-1), axis=1)
+
+    for count in STRATIFIED_COUNTS:
+        uniform = [surface_error.check_positions(world_from_grid, resolution, 1, rng, count)[:, 0]
+                   for _ in range(BOOTSTRAP)]
+        jittered = [surface_error.check_positions(world_from_grid, resolution, count, rng)[0] for _ in range(BOOTSTRAP)]
+        summary(f"{count} uniform random positions, nearest pool point",
+                [np.median(pooled[nearest(positions)]) for positions in uniform])
+        summary(f"{count} multi-jittered (Auto's), nearest pool point",
+                [np.median(pooled[nearest(positions)]) for positions in jittered])
     matrix = np.asarray(bench.volume.matrix_world, dtype=np.float64)
     local = (check_points - matrix[:3, 3]) @ np.linalg.inv(matrix[:3, :3]).T  # the box is [-1, 1]^3
     print("(b) the points: count, check error (pooled normals), held-back error, medians by height band")

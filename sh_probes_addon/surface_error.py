@@ -7,8 +7,8 @@ uniform random normal; interpolation between probes included. Its median is what
 p90 and max are reported beside it.
 
 Auto estimates it from the bake itself: ``CHECK_PROBES`` check probes, one at a random point of each
-stratum of a jittered partition of the box (``check_strata``, ``check_positions``, ``choose_checks``), are
-captured like any probe, and the volume's irradiance there
+stratum of a partition of the box and of each slab along each axis (multi-jittered: ``check_strata``,
+``check_positions``, ``choose_checks``), are captured like any probe, and the volume's irradiance there
 (``ProbeVolume.irradiance``) is compared with the check probe's own (``check_irradiance``) over
 ``CHECK_NORMALS`` random normals each (``surface_errors``). The check probe's own noise adds in
 quadrature and is taken out (``surface_estimate``). ``visibility_errors`` is the part the on-the-fly
@@ -95,13 +95,21 @@ def check_stratum(world_from_grid, resolution, count, points):
 
 
 def check_positions(world_from_grid, resolution, count, rng, candidates=1):
-    """World points (candidates, count, 3) in the volume's box: ``candidates`` uniform random points in each
-    of the ``count`` strata of ``check_strata`` (stratum s is ``check_stratum`` s), so that any one candidate
-    per stratum spreads over the box as evenly as ``count`` allows. The box is grid coordinates in
-    [-0.5, n - 0.5] along each axis of n probes (probe i sits at i)."""
+    """World points (candidates, count, 3) in the volume's box, each set of ``count`` multi-jittered: one
+    uniform random point in each stratum of ``check_strata`` (stratum s is ``check_stratum`` s) and, along
+    each axis, one in each 1/count slab of the box (the slabs of a stratum's column shuffled among its
+    points), so that any one candidate per stratum spreads over the box, and over its height, as evenly
+    as ``count`` allows. The box is grid coordinates in [-0.5, n - 0.5] along each axis of n probes (probe
+    i sits at i)."""
+    count, candidates = int(count), int(candidates)
     strata = check_strata(world_from_grid, resolution, count)
-    corner = np.stack(np.unravel_index(np.arange(int(count)), tuple(strata)), axis=-1)
-    unit = (corner + rng.uniform(size=(int(candidates), int(count), 3))) / strata
+    corner = np.stack(np.unravel_index(np.arange(count), tuple(strata)), axis=-1)  # (count, 3)
+    unit = np.empty((candidates, count, 3))
+    for axis in range(3):
+        # Ranked by stratum along the axis, at random within it: stratum j's points take its count / strata
+        # slabs j count / strata, ..., in random order.
+        slab = np.argsort(np.argsort(corner[:, axis] + rng.uniform(size=(candidates, count)), axis=1), axis=1)
+        unit[..., axis] = (slab + rng.uniform(size=(candidates, count))) / count
     grid = unit * np.asarray(resolution, dtype=np.float64) - 0.5
     matrix = finite_array("world_from_grid", world_from_grid)
     return grid @ matrix[:3, :3].T + matrix[:3, 3]

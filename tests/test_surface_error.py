@@ -44,6 +44,9 @@ def test_check_positions_put_each_candidate_in_its_stratum_and_fill_the_box(rng)
     # Stratum 0 is the corner box [-2, -1] x [-1.5, 0] x [-1, 0]; uniform in the whole box: mean 0, each
     # axis's variance a^2 / 3.
     assert np.all(candidates[:, 0] <= [-1.0, 0.0, 0.0])
+    # Multi-jittered: along each axis every set has one point in each 1/16 of the box.
+    slabs = np.floor((candidates / [2.0, 1.5, 1.0] + 1.0) / 2.0 * 16).astype(int)
+    np.testing.assert_array_equal(np.sort(slabs, axis=1), np.broadcast_to(np.arange(16)[:, None], (1000, 16, 3)))
     points = candidates.reshape(-1, 3)
     np.testing.assert_allclose(points.mean(axis=0), 0.0, atol=0.03)
     np.testing.assert_allclose(points.var(axis=0), np.array([2.0, 1.5, 1.0]) ** 2 / 3.0, rtol=0.03)
@@ -219,8 +222,8 @@ def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64,
                          lamps=[sun],
                          lamp_visibility=visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution),
                          settings=plan.working_settings.to_dict())
-    # Uniform random check points (one stratum): the shadow edge's blur, not the sampling, is tested here.
-    points = surface_error.check_positions(world_from_grid, resolution, 1, rng, candidates=checks)[:, 0]
+    # Uniform random check points in the box [-1, 1]^3: the shadow edge's blur, not the sampling, is tested here.
+    points = rng.uniform(-1.0, 1.0, size=(checks, 3))
     if within_probes:
         grid = volume.grid_coordinates(points)
         points = points[np.all((grid >= 0.0) & (grid <= np.asarray(resolution) - 1.0), axis=1)]
