@@ -52,7 +52,7 @@ def auto_bake_with_checks(bench, tolerance, pool, extra):
     """Bake ``bench`` with Auto at ``tolerance``; returns the bake's result, its (wall, CPU) seconds and
     those of its ``bake_checks`` calls, the CheckView Auto judged the kept volume by, a CheckView of a pool
     of ``pool`` further check probes captured by the same bake (seed 1000) and ``extra`` CheckViews of
-    further sets of CHECK_PROBES (seeds 1001 + k)."""
+    further sets of surface_error.check_count (seeds 1001 + k)."""
     recorded = {"checks": [0.0, 0.0]}
     capture_checks, check_surfaces = bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces
 
@@ -79,7 +79,7 @@ def auto_bake_with_checks(bench, tolerance, pool, extra):
         bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces = capture_checks, check_surfaces
     bake, view = recorded["bake"], recorded["view"]
     kept_settings, views = bake.settings, []
-    for number, count in enumerate([pool] + [surface_error.CHECK_PROBES] * extra):
+    for number, count in enumerate([pool] + [None] * extra):
         bake.settings = dataclasses.replace(kept_settings, seed=1000 + number)
         checks = capture_checks(bake, count)
         # Auto's own view of them, for the working volume's on-the-fly lamps (their rows in ``checks``).
@@ -107,7 +107,7 @@ def main(argv=None):
     parser.add_argument("--scene", default="outdoor", choices=scenes.SCENES + scenes.MORE_SCENES)
     parser.add_argument("--tolerance", type=float, default=0.03)
     parser.add_argument("--pool", type=int, default=256, help="check probes of the pool the sets are drawn from")
-    parser.add_argument("--extra", type=int, default=0, help="further check sets of CHECK_PROBES from the same bake")
+    parser.add_argument("--extra", type=int, default=0, help="further sets of Auto's check probes from the same bake")
     parser.add_argument("--truth-samples", type=int, default=1024)
     parser.add_argument("--truth-cache", help="a folder holding surface_accuracy.py's truth")
     parser.add_argument("--plane-truth", action="store_true", help="(c): plane truth at the check points too")
@@ -148,7 +148,7 @@ def main(argv=None):
     print(f"  median of 16 of the held-back errors, 5-95%       {spread(medians16)}")
     print(f"  median of the 120 (bootstrap), 5-95%              {spread(medians120)}")
     if extras:
-        print(f"  estimate per further set of {surface_error.CHECK_PROBES} (Auto's sampling)      "
+        print(f"  estimate per further set of {report['points']} (Auto's sampling)      "
               + " ".join(percent(np.median(corrected(v, volume))) for v in extras))
 
     def summary(label, drawn):
@@ -176,7 +176,7 @@ def main(argv=None):
         strata = "x".join(map(str, surface_error.check_strata(world_from_grid, resolution, count)))
         summary(f"{count} stratified ({strata}, {len(filled)} with pool points), 5-95%",
                 [np.median(pooled[chosen]) for chosen in sets])
-        if count == surface_error.CHECK_PROBES:
+        if count == STRATIFIED_COUNTS[0]:
             for normals_kept in NORMAL_COUNTS:
                 summary(f"  the same, {normals_kept} normals per point",
                         [np.median(pooled[chosen, :normals_kept]) for chosen in sets])

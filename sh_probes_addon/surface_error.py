@@ -6,10 +6,10 @@ points uniform in the volume's box, at least ``surface_margin`` from geometry, o
 uniform random normal; interpolation between probes included. Its median is what the tolerance bounds;
 p90 and max are reported beside it.
 
-Auto estimates it from the bake itself: ``CHECK_PROBES`` check probes, one at a random point of each
-stratum of a partition of the box and of each slab along each axis (multi-jittered: ``check_strata``,
-``check_positions``, ``choose_checks``), are captured like any probe, and the volume's irradiance there
-(``ProbeVolume.irradiance``) is compared with the check probe's own (``check_irradiance``) over
+Auto estimates it from the bake itself: ``check_count`` check probes (16 to 32, from the grid), one at a
+random point of each stratum of a partition of the box and of each slab along each axis (multi-jittered:
+``check_strata``, ``check_positions``, ``choose_checks``), are captured like any probe, and the volume's
+irradiance there (``ProbeVolume.irradiance``) is compared with the check probe's own (``check_irradiance``) over
 ``CHECK_NORMALS`` random normals each (``surface_errors``). The check probe's own noise adds in
 quadrature and is taken out (``surface_estimate``). ``visibility_errors`` is the part the on-the-fly
 lamps' interpolated visibility adds, from which Auto chooses the visibility grid's refinement.
@@ -25,10 +25,13 @@ from .sh.checks import finite_array
 __all__ = [
     "CheckProbes",
     "CHECK_PROBES",
+    "CHECK_PROBES_MAX",
+    "CHECK_GRID_SHARE",
     "CHECK_CANDIDATES",
     "CHECK_NORMALS",
     "SURFACE_MARGIN_FRACTION",
     "surface_margin",
+    "check_count",
     "check_strata",
     "check_stratum",
     "check_positions",
@@ -40,7 +43,9 @@ __all__ = [
     "visibility_errors",
 ]
 
-CHECK_PROBES = 16  # check probes per bake
+CHECK_PROBES = 16  # check probes per grid at least (benchmarks/surface_estimate.py: within 1.5x 90-93%)
+CHECK_PROBES_MAX = 32  # and at most (98-100%)
+CHECK_GRID_SHARE = 8  # grid probes per check probe between the two: each costs a capture
 CHECK_CANDIDATES = 3  # candidates drawn per stratum: the ones too close to geometry are dropped
 CHECK_NORMALS = 64  # random normals per check probe (they cost no render)
 SURFACE_MARGIN_FRACTION = 0.05  # points keep this fraction of the box's shortest side from geometry
@@ -63,6 +68,13 @@ def surface_margin(world_from_grid, resolution):
     linear = finite_array("world_from_grid", world_from_grid)[:3, :3]
     sides = np.linalg.norm(linear, axis=0) * np.asarray(resolution, dtype=np.float64)
     return SURFACE_MARGIN_FRACTION * float(sides.min())
+
+
+def check_count(resolution):
+    """Check probes for a grid of ``resolution`` probes: one per CHECK_GRID_SHARE of them, within
+    CHECK_PROBES..CHECK_PROBES_MAX (more where they cost a smaller share of the bake)."""
+    probes = int(np.prod(resolution))
+    return int(np.clip(probes // CHECK_GRID_SHARE, CHECK_PROBES, CHECK_PROBES_MAX))
 
 
 def check_strata(world_from_grid, resolution, count):

@@ -107,14 +107,16 @@ class AutoRounds:
             renderer.layout = layout
         return groups
 
-    def bake_checks(self, probes=surface_error.CHECK_PROBES):
-        """Auto's check probes (surface_error.CheckProbes): up to ``probes``, one random point per stratum of a
-        jittered partition of the box at least the surface margin from geometry (the geometry pass's
-        nearest hit; surface_error.choose_checks), captured at the finest capture resolution the bake
-        chose and sampled to its noise target, baked lamps added as at any probe; the on-the-fly lamps'
-        visibility there comes from shadow rays. An empty set when none fits."""
+    def bake_checks(self, probes=None):
+        """Auto's check probes (surface_error.CheckProbes): up to ``probes`` (surface_error.check_count of the
+        grid unless given), one random point per stratum of a multi-jittered partition of the box at least
+        the surface margin from geometry (the geometry pass's nearest hit; surface_error.choose_checks),
+        captured at the finest capture resolution the bake chose and sampled to its noise target, baked
+        lamps added as at any probe; the on-the-fly lamps' visibility there comes from shadow rays.
+        An empty set when none fits."""
         settings, auto = self.settings, self.auto
         total = int(np.prod(settings.resolution))
+        probes = surface_error.check_count(settings.resolution) if probes is None else probes
         rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_batches)))
         candidates = surface_error.check_positions(self.world_from_grid, settings.resolution, probes, rng,
                                                    surface_error.CHECK_CANDIDATES)
