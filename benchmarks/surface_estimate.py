@@ -153,8 +153,9 @@ def main(argv=None):
 
     def summary(label, drawn):
         drawn = np.asarray(drawn)
-        within = np.mean(np.abs(np.log(drawn / measured)) <= np.log(1.5))
-        within_pool = np.mean(np.abs(np.log(drawn / np.median(pooled))) <= np.log(1.5))
+        with np.errstate(divide="ignore"):  # a median of 0 (noise taken out) is never within 1.5x
+            within = np.mean(np.abs(np.log(drawn / measured)) <= np.log(1.5))
+            within_pool = np.mean(np.abs(np.log(drawn / np.median(pooled))) <= np.log(1.5))
         print(f"  {label:<44} {spread(drawn)}; within 1.5x of the measured median {within:.0%}, "
               f"of the pool's {within_pool:.0%}")
 
