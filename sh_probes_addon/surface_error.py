@@ -72,9 +72,10 @@ def surface_margin(world_from_grid, resolution):
 
 def check_count(resolution):
     """Check probes for a grid of ``resolution`` probes: one per CHECK_GRID_SHARE of them, within
-    CHECK_PROBES..CHECK_PROBES_MAX (more where they cost a smaller share of the bake)."""
+    CHECK_PROBES..CHECK_PROBES_MAX (more where they cost a smaller share of the bake), rounded down to a
+    multiple of 8 so that ``check_strata`` has small factors to split (17 would make 17 x 1 x 1 slabs)."""
     probes = int(np.prod(resolution))
-    return int(np.clip(probes // CHECK_GRID_SHARE, CHECK_PROBES, CHECK_PROBES_MAX))
+    return int(np.clip(probes // CHECK_GRID_SHARE // 8 * 8, CHECK_PROBES, CHECK_PROBES_MAX))
 
 
 def check_strata(world_from_grid, resolution, count):

@@ -35,9 +35,9 @@ def test_check_strata_split_the_longest_strata_first():
     np.testing.assert_array_equal(surface_error.check_strata(world_from_grid, (4, 3, 2), 1), [1, 1, 1])
 
 
-def test_check_count_is_one_per_eight_grid_probes_within_16_and_32():
-    assert [surface_error.check_count(grid) for grid in [(4, 4, 3), (6, 6, 4), (7, 7, 5), (8, 8, 6), (2, 1, 1)]] == [
-        16, 18, 30, 32, 16]
+def test_check_count_is_one_per_eight_grid_probes_within_16_and_32_in_eights():
+    grids = [(4, 4, 3), (5, 7, 4), (6, 6, 4), (7, 7, 5), (8, 8, 4), (8, 8, 6), (2, 1, 1)]
+    assert [surface_error.check_count(grid) for grid in grids] == [16, 16, 16, 24, 32, 32, 16]
 
 
 def test_check_positions_put_each_candidate_in_its_stratum_and_fill_the_box(rng):
