@@ -43,7 +43,7 @@ __all__ = [
     "visibility_errors",
 ]
 
-CHECK_PROBES = 16  # check probes per grid at least (benchmarks/surface_estimate.py: within 1.5x 90-93%)
+CHECK_PROBES = 16  # check probes per grid at least (surface_estimate.py: within 1.5x of its pool 90-93%)
 CHECK_PROBES_MAX = 32  # and at most (98-100%)
 CHECK_GRID_SHARE = 8  # grid probes per check probe between the two: each costs a capture
 CHECK_CANDIDATES = 3  # candidates drawn per stratum: the ones too close to geometry are dropped
