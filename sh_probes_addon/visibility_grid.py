@@ -13,6 +13,12 @@ parts, checkpoints and files carry the visibility probe by probe.
 A node inside geometry would read 0 and darken the lit surface next to it, so a node whose survey rays
 (``SURVEY_DIRECTIONS``) mostly hit back faces moves out past the nearest enclosing surface, by at most one
 node spacing (``node_relocations``), as probes are relocated (``validity.relocation_offsets``).
+
+A point on the face of a solid thinner than a node spacing (a shelf) has nodes on both sides of the solid in
+its trilinear cell, lit ones above and shadowed ones below, and would read their blend. So a finer grid is
+looked up at the point moved along its surface normal by ``NORMAL_OFFSET`` node spacings (``normal_shift``):
+on an axis-aligned face the cell then lies wholly on the face's open side. The probes' own grid (refinement
+1) is looked up at the point itself, as before the finer grid existed.
 """
 
 import math
@@ -23,6 +29,7 @@ from .validity import relocation_offsets
 
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
            "block_offsets", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
+           "NORMAL_OFFSET", "lookup_offset", "normal_shift",
            "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
@@ -113,6 +120,24 @@ def interpolate(field, grid):
     for index, weight in lattice_corners(grid, field.shape[1:]):
         result += weight * flat[:, np.ravel_multi_index(index.T, field.shape[1:])]
     return result
+
+
+NORMAL_OFFSET = 1.0  # node spacings along the normal's dominant grid axis (docs/lamps.md, "Visibility grid")
+
+
+def lookup_offset(refinement):
+    """The normal offset, in node spacings, at which a grid of ``refinement`` is looked up: ``NORMAL_OFFSET``,
+    or 0 for the probes' own grid (1, 1, 1)."""
+    return 0.0 if checked_refinement(refinement) == (1, 1, 1) else NORMAL_OFFSET
+
+
+def normal_shift(fine_normals, offset):
+    """The step (N, 3) in visibility-grid coordinates along normals ``fine_normals`` (N, 3), already mapped
+    to visibility-grid coordinates (any length, nonzero), whose largest component is ``offset``: the
+    lookup moves straight along the world normal, ``offset`` node spacings along its dominant axis, so
+    the lower trilinear corner along that axis passes the point's own plane when ``offset`` >= 1."""
+    fine_normals = np.asarray(fine_normals, dtype=np.float64)
+    return fine_normals * (offset / np.max(np.abs(fine_normals), axis=-1, keepdims=True))
 
 
 def _spherical_fibonacci(count):

@@ -237,7 +237,8 @@ class ProbeVolume:
         E is the integral of L cos over the hemisphere (a white Lambertian surface shows E / pi): the baked
         SH through ``sh.irradiance``, plus, when ``include_lamps``, every on-the-fly lamp's irradiance at the
         point itself (``Lamp.direct_irradiance``: in closed form, not truncated to the volume's order) times
-        its visibility, trilinearly interpolated on the visibility grid. Normals need not be unit length.
+        its visibility, trilinearly interpolated on the visibility grid, a finer grid looked up a node spacing
+        off the surface along the normal (``visibility_at``). Normals need not be unit length.
         """
         points = _points("points", points)
         normals = unit_vectors("normals", normals)
@@ -250,22 +251,46 @@ class ProbeVolume:
             grid = self._grid(flat_points[part])
             result[part] = sh.irradiance(self._sample_grid(grid, use_gradients), flat_normals[part])
             if lamps:
-                visibility = self._visibility_at_grid(grid)
+                visibility = self._visibility_at_grid(grid, self._grid_directions(flat_normals[part]),
+                                                      self.visibility_offset)
                 for lamp, seen in zip(lamps, visibility):
                     lit = lamp.direct_irradiance(flat_points[part], flat_normals[part])
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
         return result.reshape(points.shape)
 
-    def visibility_at(self, points):
+    @property
+    def visibility_offset(self):
+        """Node spacings along the normal at which ``irradiance`` looks the visibility grid up
+        (``visibility_grid.lookup_offset``: 0 at refinement 1)."""
+        return visibility_grid.lookup_offset(self.visibility_refinement)
+
+    def visibility_at(self, points, normals=None, offset=None):
         """Each on-the-fly lamp's visibility (n_lamps, ...) float64 at world ``points`` (..., 3), trilinearly
-        interpolated on the visibility grid and clamped to its outer nodes."""
+        interpolated on the visibility grid and clamped to its outer nodes. With surface ``normals`` (..., 3)
+        the lookup moves ``offset`` node spacings along them (``visibility_grid.normal_shift``; default
+        ``visibility_offset``), as ``irradiance`` looks it up."""
         points = _points("points", points)
         flat = points.reshape(-1, 3)
-        return self._visibility_at_grid(self._grid(flat)).reshape((len(self.lamps),) + points.shape[:-1])
+        directions = None
+        if normals is not None:
+            normals = unit_vectors("normals", normals)
+            if normals.shape != points.shape:
+                raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
+            directions = self._grid_directions(normals.reshape(-1, 3))
+        offset = self.visibility_offset if offset is None else float(offset)
+        visibility = self._visibility_at_grid(self._grid(flat), directions, offset)
+        return visibility.reshape((len(self.lamps),) + points.shape[:-1])
 
-    def _visibility_at_grid(self, grid):
-        return visibility_grid.interpolate(self.lamp_visibility,
-                                           visibility_grid.fine_from_grid(grid, self.visibility_refinement))
+    def _visibility_at_grid(self, grid, directions=None, offset=0.0):
+        """Visibility at probe grid coordinates ``grid``; ``directions`` the normals in grid coordinates."""
+        fine = visibility_grid.fine_from_grid(grid, self.visibility_refinement)
+        if directions is not None and offset != 0.0:
+            fine = fine + visibility_grid.normal_shift(directions * self.visibility_refinement, offset)
+        return visibility_grid.interpolate(self.lamp_visibility, fine)
+
+    def _grid_directions(self, vectors):
+        """World directions (N, 3) in probe grid coordinates (no translation)."""
+        return _transform(self.grid_from_world[:3, :3], vectors)
 
     def _grid(self, points):
         return _transform(self.grid_from_world[:3, :3], points) + self.grid_from_world[:3, 3]
