@@ -8,11 +8,14 @@ the mesh triangles, lifted ``LIFT`` (1 mm) off the face along its normal, kept w
 in the volume's box and in open space: no survey ray from it (``SURVEY`` directions over the normal's
 hemisphere) hits a back face (it would be inside a solid) or any face nearer than ``CLEARANCE`` (a truth
 plane there would be cut). The normal is the face's own. Then, for each refinement (one bake at the
-scene's default settings, ``visibility_refinement`` = k) and each normal offset of the lookup:
+scene's default settings, ``visibility_refinement`` = k) and each way of reading the grid (at the point; on
+the open side, as ``ProbeVolume.irradiance`` reads a finer grid than the probes', marked *; refinement 1
+is read at the point alone unless ``--open-side-at-1``):
 
 - lamps: the on-the-fly lamps' direct light with the interpolated visibility against the same light with
-  visibility cast at the point (EXACT_VISIBILITY_RAYS rays), relative to the latter floored at 5 % of its
-  median (as visibility_cost.py scores it): the visibility grid's own error, nothing of the capture's;
+  visibility cast at the point (EXACT_VISIBILITY_RAYS rays), relative to the whole irradiance (the plane
+  truth; with ``--no-truth``, to the exact light floored at 5 % of its median over the lit points): the
+  visibility grid's own share of the error, nothing of the capture's;
 - whole: the relative error of the whole irradiance against the Cycles plane truth at the lifted point
   (``plane_truth``, ``--truth-samples`` spp x 16 px, cached in ``--cache``), the truth's noise taken out in
   quadrature per point (sqrt(max(0, e^2 - n^2))), as surface_accuracy.py scores it; ``--no-truth`` skips it.
@@ -20,7 +23,8 @@ scene's default settings, ``visibility_refinement`` = k) and each normal offset 
 Median, p90 and max of each, in %.
 
 Run: nice .venv/bin/python benchmarks/surface_points.py [--scenes demo room outdoor courtyard] [--count 120]
-     [--refinements 1 2 4] [--offsets 0 1] [--cache out/surface_points]
+     [--refinements 1 2 4] [--cache out/surface_points] [--free]
+``--free``: accuracy_decomposition.py's free points instead (200, random normals, its truth cache).
 """
 
 import argparse
@@ -35,11 +39,12 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
-from benchmarks.bake_accuracy import cached_truth  # noqa: E402
+from benchmarks.bake_accuracy import DEFAULT_GRIDS, cached_truth, query_points, truth_cache_path  # noqa: E402
 from sh_probes_addon import visibility_grid  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
 from sh_probes_addon.blender.lamps import lamp_visibility  # noqa: E402
+from sh_probes_addon.settings import BakeSettings  # noqa: E402
 
 LIFT = 1e-3  # metres off the face: the truth plane and the query point
 CLEARANCE = 0.01  # metres: nearer geometry would cut the 1 cm truth plane
@@ -121,21 +126,46 @@ def surface_points(scene, volume, count, rng):
     raise RuntimeError(f"found only {len(found_points)} surface points in {volume.name!r}")
 
 
-def lamp_light(volume, exact, points, normals, offset):
-    """The on-the-fly lamps' light (N, 3) with the volume's visibility looked up ``offset`` node spacings
-    along the normals, and with the visibility ``exact`` (L, N) cast at the points."""
+def lamp_light(volume, exact, points, normals, open_side):
+    """The on-the-fly lamps' light (N, 3) with the volume's visibility read at the points or on the open
+    side (``open_side``), and with the visibility ``exact`` (L, N) cast at the points."""
     lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])  # (L, N, 3)
-    seen = volume.visibility_at(points, normals, offset=offset)
+    seen = volume.visibility_at(points, normals, open_side=open_side)
     return np.einsum("ln,lnc->nc", seen, lit), np.einsum("ln,lnc->nc", exact, lit)
 
 
-def lamp_errors(estimate, truth):
-    scale = np.maximum(np.linalg.norm(truth, axis=1), 0.05 * np.median(np.linalg.norm(truth, axis=1)))
-    return np.linalg.norm(estimate - truth, axis=1) / scale
+def lamp_errors(estimate, exact, truth):
+    """|estimate - exact| (N,) relative to the whole irradiance ``truth`` (N, 3), or without one to ``exact``
+    floored at 5 % of its median over the lit points."""
+    if truth is not None:
+        scale = np.linalg.norm(truth, axis=1)
+    else:
+        size = np.linalg.norm(exact, axis=1)
+        scale = np.maximum(size, 0.05 * np.median(size[size > 0.0]))
+    return np.linalg.norm(estimate - exact, axis=1) / scale
 
 
 def summary(errors):
     return " / ".join(f"{100 * value:.2f}" for value in np.percentile(errors, [50, 90, 100]))
+
+
+def free_space(name, args):
+    """accuracy_decomposition.py's free points of scene ``name`` (``--free-count``, its truth cache
+    ``--free-cache``, 4096 spp), its scene and grid (``bake_accuracy.DEFAULT_GRIDS``): points, normals,
+    truth, relative noise, the volume object and the settings."""
+    scene = bpy.context.scene
+    if name == "room":
+        volume_object = demo_scene.build_room(scene, resolution=DEFAULT_GRIDS["room"]).volume
+    else:
+        volume_object = scenes.build(name, scene).volume
+    points, normals = query_points(scene, volume_object, np.random.default_rng(args.seed), args.free_count)
+    tag = f"{name}_{args.free_count}_points"
+    path = truth_cache_path(args.free_cache, tag, args.seed, 4096)
+    if not os.path.exists(path):
+        raise SystemExit(f"no free-space truth at {path}: run accuracy_decomposition.py --count {args.free_count}")
+    truth, error = cached_truth(scene, points, normals, 4096, path)
+    noise = np.linalg.norm(error, axis=1) / np.linalg.norm(truth, axis=1)
+    return points, normals, truth, noise, volume_object, BakeSettings(resolution=DEFAULT_GRIDS[name])
 
 
 def main(argv=None):
@@ -145,20 +175,28 @@ def main(argv=None):
     parser.add_argument("--count", type=int, default=120)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--refinements", type=int, nargs="+", default=[1, 2, 4])
-    parser.add_argument("--offsets", type=float, nargs="+", default=[0.0, visibility_grid.NORMAL_OFFSET],
-                        help="normal offsets of the visibility lookup, in node spacings")
+    parser.add_argument("--open-side-at-1", action="store_true",
+                        help="also read refinement 1 on the open side (the volume reads it at the point)")
     parser.add_argument("--truth-samples", type=int, default=256)
     parser.add_argument("--cache", default="out/surface_points")
     parser.add_argument("--no-truth", action="store_true", help="the lamps' part only (no truth renders)")
+    parser.add_argument("--free", action="store_true",
+                        help="free points instead (accuracy_decomposition.py's: room, outdoor, courtyard)")
+    parser.add_argument("--free-count", type=int, default=200)
+    parser.add_argument("--free-cache", default="/work/main/out/truth_cache")
     args = parser.parse_args(argv)
 
     rows = []
     for name in args.scenes:
         scene = common.fresh_scene()
-        volume_object, settings = build(name, scene)
-        points, normals = surface_points(scene, volume_object, args.count, np.random.default_rng(args.seed))
         truth = noise = None
-        if not args.no_truth:
+        if args.free:
+            points, normals, truth, noise, volume_object, settings = free_space(name, args)
+            name = f"{name} (free)"
+        else:
+            volume_object, settings = build(name, scene)
+            points, normals = surface_points(scene, volume_object, args.count, np.random.default_rng(args.seed))
+        if not args.no_truth and not args.free:
             path = os.path.join(args.cache, f"{name}_{args.count}_{args.seed}_{args.truth_samples}.npz")
             truth, error = cached_truth(scene, points, normals, args.truth_samples, path)
             noise = np.linalg.norm(error, axis=1) / np.linalg.norm(truth, axis=1)
@@ -171,22 +209,26 @@ def main(argv=None):
                 exact = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
                                         EXACT_VISIBILITY_RAYS, seed=1)
             unlit = volume.irradiance(points, normals, include_lamps=False)
-            for offset in args.offsets:
-                estimate, lamps_truth = lamp_light(volume, exact, points, normals, offset)
+            for open_side in (False, True) if k > 1 or args.open_side_at_1 else (False,):
+                estimate, lamps_truth = lamp_light(volume, exact, points, normals, open_side)
                 whole = "-"
                 if truth is not None:
                     relative = np.linalg.norm(unlit + estimate - truth, axis=1) / np.linalg.norm(truth, axis=1)
                     whole = summary(np.sqrt(np.maximum(0.0, relative**2 - noise**2)))
-                row = (name, "x".join(map(str, volume.resolution)), k, f"{offset:g}",
-                       summary(lamp_errors(estimate, lamps_truth)), whole)
+                own = open_side == visibility_grid.reads_open_side(volume.visibility_refinement)
+                row = (name, "x".join(map(str, volume.resolution)), k,
+                       ("open side" if open_side else "at the point") + (" *" if own else ""),
+                       summary(lamp_errors(estimate, lamps_truth, truth)), whole)
                 rows.append(row)
                 print("ROW | " + " | ".join(map(str, row)), flush=True)
 
-    print(f"\nBlender {bpy.app.version_string}; {args.count} surface points per scene (seed {args.seed}), "
-          f"{LIFT * 1e3:g} mm off the faces; errors in %, median / p90 / max; lamps: against visibility cast "
-          f"at the point ({EXACT_VISIBILITY_RAYS} rays); whole: against the plane truth "
-          f"({args.truth_samples} spp x 16 px), its noise taken out.\n")
-    print(common.markdown_table(("scene", "grid", "refinement", "normal offset (node spacings)",
+    where = (f"{args.free_count} free points per scene (accuracy_decomposition.py's, random normals), truth 4096 spp"
+             if args.free else f"{args.count} surface points per scene (seed {args.seed}), {LIFT * 1e3:g} mm off the "
+             f"faces, truth {args.truth_samples} spp x 16 px")
+    print(f"\nBlender {bpy.app.version_string}; {where}; errors in %, median / p90 / max; lamps' light: against "
+          f"visibility cast at the point ({EXACT_VISIBILITY_RAYS} rays), relative to the whole irradiance; whole "
+          "irradiance: against the plane truth, its noise taken out.\n")
+    print(common.markdown_table(("scene", "grid", "refinement", "visibility read",
                                  "lamps' light", "whole irradiance"), rows))
 
 

@@ -15,10 +15,10 @@ A node inside geometry would read 0 and darken the lit surface next to it, so a 
 node spacing (``node_relocations``), as probes are relocated (``validity.relocation_offsets``).
 
 A point on the face of a solid thinner than a node spacing (a shelf) has nodes on both sides of the solid in
-its trilinear cell, lit ones above and shadowed ones below, and would read their blend. So a finer grid is
-looked up at the point moved along its surface normal by ``NORMAL_OFFSET`` node spacings (``normal_shift``):
-on an axis-aligned face the cell then lies wholly on the face's open side. The probes' own grid (refinement
-1) is looked up at the point itself, as before the finer grid existed.
+its trilinear cell, lit ones in front and shadowed ones behind, and would read their blend. So a finer grid
+is read on the surface's open side (``open_side_coordinates``): a face along a grid plane reads the node
+layer in front of it alone. The probes' own grid (refinement 1) is read at the point itself, as before the
+finer grid existed (``reads_open_side``).
 """
 
 import math
@@ -29,7 +29,7 @@ from .validity import relocation_offsets
 
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
            "block_offsets", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
-           "NORMAL_OFFSET", "lookup_offset", "normal_shift",
+           "reads_open_side", "open_side_coordinates",
            "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
@@ -122,22 +122,24 @@ def interpolate(field, grid):
     return result
 
 
-NORMAL_OFFSET = 1.0  # node spacings along the normal's dominant grid axis (docs/lamps.md, "Visibility grid")
+def reads_open_side(refinement):
+    """Whether a visibility grid of ``refinement`` is read on the surface's open side: a finer grid's
+    is, the probes' own grid (1, 1, 1) is read at the point itself (docs/lamps.md, "Visibility grid")."""
+    return checked_refinement(refinement) != (1, 1, 1)
 
 
-def lookup_offset(refinement):
-    """The normal offset, in node spacings, at which a grid of ``refinement`` is looked up: ``NORMAL_OFFSET``,
-    or 0 for the probes' own grid (1, 1, 1)."""
-    return 0.0 if checked_refinement(refinement) == (1, 1, 1) else NORMAL_OFFSET
-
-
-def normal_shift(fine_normals, offset):
-    """The step (N, 3) in visibility-grid coordinates along normals ``fine_normals`` (N, 3), already mapped
-    to visibility-grid coordinates (any length, nonzero), whose largest component is ``offset``: the
-    lookup moves straight along the world normal, ``offset`` node spacings along its dominant axis, so
-    the lower trilinear corner along that axis passes the point's own plane when ``offset`` >= 1."""
+def open_side_coordinates(fine, fine_normals):
+    """Visibility-grid coordinates (N, 3) at which to read points ``fine`` (N, 3) on surfaces with normals
+    ``fine_normals`` (N, 3, in visibility-grid coordinates, nonzero) so the read lies on the open side:
+    along each axis the point moves towards the next node layer the normal points at (ceil v_a where
+    n_a > 0, floor v_a where n_a < 0) by w = |n_a| / max |n|: all the way along the normal's dominant
+    axis, not at all along a tangent one. A face along a grid plane then reads the first node layer in
+    front of it alone, never the layer behind it (across a thin solid, in its shadow)."""
+    fine = np.asarray(fine, dtype=np.float64)
     fine_normals = np.asarray(fine_normals, dtype=np.float64)
-    return fine_normals * (offset / np.max(np.abs(fine_normals), axis=-1, keepdims=True))
+    weight = np.abs(fine_normals) / np.max(np.abs(fine_normals), axis=-1, keepdims=True)
+    layer = np.where(fine_normals > 0.0, np.ceil(fine), np.floor(fine))
+    return fine + weight * (layer - fine)
 
 
 def _spherical_fibonacci(count):

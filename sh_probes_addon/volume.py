@@ -237,8 +237,8 @@ class ProbeVolume:
         E is the integral of L cos over the hemisphere (a white Lambertian surface shows E / pi): the baked
         SH through ``sh.irradiance``, plus, when ``include_lamps``, every on-the-fly lamp's irradiance at the
         point itself (``Lamp.direct_irradiance``: in closed form, not truncated to the volume's order) times
-        its visibility, trilinearly interpolated on the visibility grid, a finer grid looked up a node spacing
-        off the surface along the normal (``visibility_at``). Normals need not be unit length.
+        its visibility, trilinearly interpolated on the visibility grid (a finer grid than the probes' read on
+        the surface's open side, ``visibility_at``). Normals need not be unit length.
         """
         points = _points("points", points)
         normals = unit_vectors("normals", normals)
@@ -251,24 +251,18 @@ class ProbeVolume:
             grid = self._grid(flat_points[part])
             result[part] = sh.irradiance(self._sample_grid(grid, use_gradients), flat_normals[part])
             if lamps:
-                visibility = self._visibility_at_grid(grid, self._grid_directions(flat_normals[part]),
-                                                      self.visibility_offset)
+                visibility = self._visibility_at_grid(grid, self._grid_directions(flat_normals[part]))
                 for lamp, seen in zip(lamps, visibility):
                     lit = lamp.direct_irradiance(flat_points[part], flat_normals[part])
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
         return result.reshape(points.shape)
 
-    @property
-    def visibility_offset(self):
-        """Node spacings along the normal at which ``irradiance`` looks the visibility grid up
-        (``visibility_grid.lookup_offset``: 0 at refinement 1)."""
-        return visibility_grid.lookup_offset(self.visibility_refinement)
-
-    def visibility_at(self, points, normals=None, offset=None):
+    def visibility_at(self, points, normals=None, open_side=None):
         """Each on-the-fly lamp's visibility (n_lamps, ...) float64 at world ``points`` (..., 3), trilinearly
         interpolated on the visibility grid and clamped to its outer nodes. With surface ``normals`` (..., 3)
-        the lookup moves ``offset`` node spacings along them (``visibility_grid.normal_shift``; default
-        ``visibility_offset``), as ``irradiance`` looks it up."""
+        and ``open_side`` (default ``visibility_grid.reads_open_side`` of the refinement: a finer grid than
+        the probes') the grid is read on the surface's open side (``visibility_grid.open_side_coordinates``),
+        as ``irradiance`` reads it."""
         points = _points("points", points)
         flat = points.reshape(-1, 3)
         directions = None
@@ -277,15 +271,16 @@ class ProbeVolume:
             if normals.shape != points.shape:
                 raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
             directions = self._grid_directions(normals.reshape(-1, 3))
-        offset = self.visibility_offset if offset is None else float(offset)
-        visibility = self._visibility_at_grid(self._grid(flat), directions, offset)
+        visibility = self._visibility_at_grid(self._grid(flat), directions, open_side)
         return visibility.reshape((len(self.lamps),) + points.shape[:-1])
 
-    def _visibility_at_grid(self, grid, directions=None, offset=0.0):
+    def _visibility_at_grid(self, grid, directions=None, open_side=None):
         """Visibility at probe grid coordinates ``grid``; ``directions`` the normals in grid coordinates."""
         fine = visibility_grid.fine_from_grid(grid, self.visibility_refinement)
-        if directions is not None and offset != 0.0:
-            fine = fine + visibility_grid.normal_shift(directions * self.visibility_refinement, offset)
+        if open_side is None:
+            open_side = visibility_grid.reads_open_side(self.visibility_refinement)
+        if directions is not None and open_side:
+            fine = visibility_grid.open_side_coordinates(fine, directions * self.visibility_refinement)
         return visibility_grid.interpolate(self.lamp_visibility, fine)
 
     def _grid_directions(self, vectors):

@@ -278,15 +278,25 @@ def test_preview_reads_a_visibility_grid_finer_than_the_probes(blender, tmp_path
                          volume.gradients, lamps=volume.lamps,
                          lamp_visibility=volume.visibility_at(volume.probe_positions()))
     coarse_error = _pixel_difference(coarse.irradiance(points, normals) / math.pi, truth)
+    unshifted_error = _pixel_difference(_irradiance_looked_up_at_the_point(volume, points, normals) / math.pi, truth)
     _print_summary(f"{engine} vs irradiance, visibility refinement (3, 2, 1)", error,
                    f"(visibility at the probes alone: p90 {np.percentile(coarse_error, 90):.2e}, "
-                   f"max {coarse_error.max():.2e})")
+                   f"max {coarse_error.max():.2e}; looked up at the point itself, not off the surface: "
+                   f"p90 {np.percentile(unshifted_error, 90):.2e}, max {unshifted_error.max():.2e})")
     assert np.percentile(coarse_error, 90) > 0.05
+    assert unshifted_error.max() > 0.05  # the normal offset changes the picture: leaving it out fails
     if engine == "CYCLES":
         assert error.max() < 1e-4, error.max()
     else:
         assert np.percentile(error, 99) < 0.005, np.percentile(error, 99)
         assert error.max() < 0.01, error.max()
+
+
+def _irradiance_looked_up_at_the_point(volume, points, normals):
+    """``volume.irradiance`` with the lamps' visibility read at the points themselves (no normal offset)."""
+    lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])
+    return (volume.irradiance(points, normals, include_lamps=False)
+            + np.einsum("ln,lnc->nc", volume.visibility_at(points), lit))
 
 
 def _shadow_scene(bpy):

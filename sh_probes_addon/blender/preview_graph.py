@@ -19,7 +19,8 @@ Two inner groups per volume, "SH Probes Lookup: <name>" (one trilinear lookup) a
 Coefficient: <name>" (one interpolated coefficient), keep the main group small, and so fast to build. A
 visibility grid finer than the probes' has its own atlas image and lookup group ("SH Probes Visibility:
 <name>", "SH Probes Visibility Lookup: <name>"), addressed at the fine grid coordinate
-v = k u + (k - 1) / 2 (``visibility_grid.fine_from_grid``) clamped to the fine lattice.
+v = k u + (k - 1) / 2 (``visibility_grid.fine_from_grid``) moved to the surface's open side
+(``visibility_grid.open_side_coordinates``) and clamped to the fine lattice.
 """
 
 import math
@@ -291,15 +292,25 @@ def _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax):
 
     visibility_layout, visibility_lookup = visibility
     if visibility_layout is not layout and volume.lamps:
-        # Fine grid coordinates v = k u + (k - 1) / 2 of the unclamped u, clamped to the fine lattice, computed
-        # once the coefficients are summed: they are not held on Cycles' stack through the sum.
+        # Fine grid coordinates v = k u + (k - 1) / 2 of the unclamped u, moved to the open side of the surface
+        # (visibility_grid.open_side_coordinates) and clamped to the fine lattice, computed once the
+        # coefficients are summed: they are not held on Cycles' stack through the sum.
         delayed = nodes.after(irradiance, position)
+        rows = [tuple(float(k * v) for v in grid_from_world[axis, :3])
+                for axis, k in enumerate(volume.visibility_refinement)]
+        along = [nodes.vector("DOT_PRODUCT", nodes.after(irradiance, normal), row) for row in rows]
+        sizes = [nodes.math("ABSOLUTE", component) for component in along]
+        largest = nodes.math("MAXIMUM", nodes.math("MAXIMUM", sizes[0], sizes[1]), sizes[2])
         fine = []
         for axis, (count, k) in enumerate(zip(visibility_layout.resolution, volume.visibility_refinement)):
-            row = tuple(float(k * v) for v in grid_from_world[axis, :3])
             offset = float(k * grid_from_world[axis, 3] + 0.5 * (k - 1))
-            fine.append(nodes.clamp(nodes.math("ADD", nodes.vector("DOT_PRODUCT", delayed, row), offset),
-                                    0.0, count - 1.0))
+            coordinate = nodes.math("ADD", nodes.vector("DOT_PRODUCT", delayed, rows[axis]), offset)
+            below = nodes.math("FLOOR", coordinate)
+            layer = nodes.math("MULTIPLY_ADD", nodes.math("SUBTRACT", nodes.math("CEIL", coordinate), below),
+                               nodes.math("GREATER_THAN", along[axis], 0.0), below)
+            moved = nodes.math("MULTIPLY_ADD", nodes.math("DIVIDE", sizes[axis], largest),
+                               nodes.math("SUBTRACT", layer, coordinate), coordinate)
+            fine.append(nodes.clamp(moved, 0.0, count - 1.0))
         corners = _corner_coordinates(nodes, visibility_layout, fine)
 
     nodes.stage = 12
