@@ -113,7 +113,8 @@ def surface_points(scene, volume, count, rng):
         flip = a + b > 1.0
         a, b = np.where(flip, 1.0 - a, a), np.where(flip, 1.0 - b, b)
         corners = triangles[chosen]
-        points = corners[:, 0] + a[:, None] * (corners[:, 1] - corners[:, 0]) + b[:, None] * (corners[:, 2] - corners[:, 0])
+        edges = corners[:, 1:] - corners[:, :1]
+        points = corners[:, 0] + a[:, None] * edges[:, 0] + b[:, None] * edges[:, 1]
         points = points + LIFT * normals[chosen]
         local = points @ local_from_world[:3, :3].T + local_from_world[:3, 3]
         inside = np.all(np.abs(local) <= volume.empty_display_size, axis=1)

@@ -11,10 +11,10 @@ timed alone (``node_casts``: CPU seconds, over the refinement-1 bake's CPU secon
 the accuracy benchmarks' 40 free points with random normals (bake_accuracy.query_points), the on-the-fly
 lamps' direct light with the volume's interpolated visibility against the same light with visibility cast
 at the point itself (EXACT_VISIBILITY_RAYS rays), relative to the latter (floored at 5 % of its median):
-the visibility grid's own error, nothing of the capture's. And its limit: nodes inside a solid read 0 (they
-are not moved out as probes are), so on the top of the room's shelf (a 5 x 5 grid of points 1 mm above it,
-normals up, lit by the point lamp) the lamps' light with interpolated visibility over the light with
-visibility cast at the point.
+the visibility grid's own error, nothing of the capture's. And on the top of the room's shelf (a 5 x 5 grid
+of points 1 mm above it, normals up, lit by the point lamp) the lamps' light with interpolated visibility
+over the light with visibility cast at the point. The visibility is read as ``ProbeVolume.irradiance`` reads
+it (a finer grid than the probes' on the surface's open side, ``visibility_grid.open_side_coordinates``).
 One warm-up bake loads Cycles' kernels first.
 
 Run: nice .venv/bin/python benchmarks/visibility_cost.py [--repeats N] [--refinements 1 2 4]
@@ -71,7 +71,8 @@ def lamp_light(scene, volume, points, normals):
     exact = lamp_visibility(scene, bpy.context.evaluated_depsgraph_get(), volume.lamps, points,
                             EXACT_VISIBILITY_RAYS, seed=1)
     lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])  # (L, N, 3)
-    return np.einsum("ln,lnc->nc", volume.visibility_at(points), lit), np.einsum("ln,lnc->nc", exact, lit)
+    seen = volume.visibility_at(points, normals)  # as ProbeVolume.irradiance reads it (the open side, k > 1)
+    return np.einsum("ln,lnc->nc", seen, lit), np.einsum("ln,lnc->nc", exact, lit)
 
 
 def lamp_light_errors(scene, volume, points, normals):

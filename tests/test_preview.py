@@ -281,10 +281,10 @@ def test_preview_reads_a_visibility_grid_finer_than_the_probes(blender, tmp_path
     unshifted_error = _pixel_difference(_irradiance_looked_up_at_the_point(volume, points, normals) / math.pi, truth)
     _print_summary(f"{engine} vs irradiance, visibility refinement (3, 2, 1)", error,
                    f"(visibility at the probes alone: p90 {np.percentile(coarse_error, 90):.2e}, "
-                   f"max {coarse_error.max():.2e}; looked up at the point itself, not off the surface: "
+                   f"max {coarse_error.max():.2e}; read at the point itself, not on the open side: "
                    f"p90 {np.percentile(unshifted_error, 90):.2e}, max {unshifted_error.max():.2e})")
     assert np.percentile(coarse_error, 90) > 0.05
-    assert unshifted_error.max() > 0.05  # the normal offset changes the picture: leaving it out fails
+    assert unshifted_error.max() > 0.05  # reading on the open side changes the picture: leaving it out fails
     if engine == "CYCLES":
         assert error.max() < 1e-4, error.max()
     else:

@@ -74,3 +74,40 @@ def test_visibility_at_reads_the_nodes_and_clamps_outside():
     assert np.allclose(volume.visibility_at(nodes), volume.lamp_visibility, atol=1e-7)
     far = volume.visibility_at(np.array([[5.0, -5.0, 0.0]]))
     assert np.allclose(far[:, 0], volume.lamp_visibility[:, -1, 0, 0], atol=1e-7)
+
+
+def test_open_side_coordinates_step_to_the_node_layer_the_normal_faces():
+    fine = np.array([[2.3, 1.7, 3.2]] * 4 + [[2.0, 1.7, 3.0]])
+    normals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -0.5], [2.0, -1.0, 0.0], [0.3, 0.0, -0.9], [0.0, 0.0, 1.0]])
+    moved = visibility_grid.open_side_coordinates(fine, normals)
+    expected = [[2.3, 1.7, 4.0],  # up: the layer above, along the tangent axes nothing
+                [2.3, 1.7, 3.0],  # down: the layer below
+                [3.0, 1.7 - 0.5 * 0.7, 3.2],  # x dominant: all the way to ceil; y half way to floor
+                [2.3 + 0.7 / 3.0, 1.7, 3.0],
+                [2.0, 1.7, 3.0]]  # on a node layer: it stays
+    np.testing.assert_allclose(moved, expected, atol=1e-12)
+
+
+def test_a_face_between_node_layers_reads_the_layer_in_front_of_it_alone():
+    """Node layers z = 0.25 (dark: under a thin solid) and 0.75 (lit) of a 1 x 1 x 2 probe grid at refinement
+    (1, 1, 2): the solid's top face at z = 0.4 reads the lit layer whole with its normal up (at the point:
+    the blend 0.3), whatever its tilt, and a face at the same z facing down reads the dark layer. At
+    refinement 1 the same four values on four probes are read at the point, bit for bit as before."""
+    resolution, refinement = (1, 1, 2), (1, 1, 2)
+    sun = Lamp("SUN", name="sun", power=2.0)  # straight down
+    layers = np.array([0.0, 0.0, 1.0, 1.0]).reshape(1, 1, 1, 4)
+    volume = ProbeVolume(resolution, local_from_grid(resolution, 0.5), 0, np.zeros(resolution + (1, 3)),
+                         lamps=[sun], visibility_refinement=refinement, lamp_visibility=layers)
+    assert np.allclose(volume.visibility_positions()[0, 0, 1:3, 2], [-0.125, 0.125])
+    points = np.array([[0.0, 0.0, -0.05]] * 3)
+    normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.0, -1.0]])
+    np.testing.assert_allclose(volume.visibility_at(points, normals)[0], [1.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(volume.visibility_at(points)[0], 0.3, atol=1e-12)
+    lit = sun.direct_irradiance(points, normals)
+    np.testing.assert_allclose(volume.irradiance(points, normals), lit * [[1.0], [1.0], [0.0]], atol=1e-12)
+
+    coarse = ProbeVolume((1, 1, 4), local_from_grid((1, 1, 4), 0.5), 0, np.zeros((1, 1, 4, 1, 3)), lamps=[sun],
+                         lamp_visibility=layers)
+    assert not visibility_grid.reads_open_side(coarse.visibility_refinement)
+    at_point = visibility_grid.interpolate(coarse.lamp_visibility, coarse.grid_coordinates(points))
+    assert np.array_equal(coarse.irradiance(points, normals), at_point[0][:, None] * lit)

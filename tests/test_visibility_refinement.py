@@ -92,7 +92,7 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender, monkeypatch):
     for result in (coarse, fine):
         lamp_part = result.volume.irradiance(points, normals) - result.volume.irradiance(
             points, normals, include_lamps=False)
-        expected = result.volume.visibility_at(points)[0][:, None] * result.volume.lamps[0].direct_irradiance(
+        expected = result.volume.visibility_at(points, normals)[0][:, None] * result.volume.lamps[0].direct_irradiance(
             points, normals)
         np.testing.assert_allclose(lamp_part, expected, rtol=1e-12, atol=1e-12)
 
@@ -134,3 +134,34 @@ def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
     assert nodes_z[3] == pytest.approx(0.875)  # the grid keeps its positions; only the rays start elsewhere
     assert result.volume.lamp_visibility[0, 0, 0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]
     assert result.report["visibility"]["shadow_rays"]["node_survey"] == 8 * 16
+
+
+def test_the_lit_top_of_a_thin_shelf_reads_the_sun_not_its_shadow_below(blender):
+    """A black shelf 3 cm thick (z = 0.92 to 0.95) under a hard sun, two probes at z = 0.5 and 1.5: at
+    refinement 4 along z the node layers z = 0.875 (under the shelf, in its shadow) and 1.125 (lit) hold
+    its top between them, at the point a blend that reads 0.3 of the sun. Read on the open side, the top
+    reads the sun exactly, and a point under the shelf still reads its shadow."""
+    import scenes
+    from sh_probes_addon.blender import scene_building
+    from sh_probes_addon.blender.bake import bake_volume
+    from sh_probes_addon.settings import BakeSettings
+
+    scene = blender.context.scene
+    scenes.world(scene)
+    scene_building.slab(scene.collection, "shelf", (-3.0, -3.0, 0.92), (3.0, 3.0, 0.95),
+                        scenes.material("black", (0.0,) * 3))
+    light = blender.data.lights.new("sun", 'SUN')
+    light.energy, light.angle = STRENGTH, 0.0
+    scene.collection.objects.link(blender.data.objects.new("sun", light))
+    volume = scenes.volume(scene, (0.0, 0.0, 1.0), (1.0, 1.0, 1.0))
+    settings = BakeSettings(resolution=(1, 1, 2), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
+                            lamp_mode="ON_THE_FLY", emissive_lamps=False, visibility_refinement=(1, 1, 4))
+    baked = bake_volume(scene, volume, settings).volume
+    assert baked.lamp_visibility[0, 0, 0].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]
+    top = np.array([[0.0, 0.0, 0.951], [0.5, -0.3, 0.951], [-0.7, 0.6, 0.96]])
+    up = np.broadcast_to([0.0, 0.0, 1.0], top.shape)
+    np.testing.assert_allclose(baked.irradiance(top, up), STRENGTH, rtol=1e-6)
+    at_point = baked.visibility_at(top, up, open_side=False)[0]
+    np.testing.assert_allclose(at_point, (top[:, 2] - 0.875) / 0.25, rtol=1e-6)  # 0.30 to 0.34 of the sun
+    under = np.array([[0.2, 0.1, 0.5]])
+    np.testing.assert_allclose(baked.irradiance(under, up[:1]), 0.0, atol=1e-9)
