@@ -107,10 +107,9 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender, monkeypatch):
     assert 0.0 < refined["node_seconds"] == fine.report["timings"]["visibility"] < fine.report["timings"]["total"]
 
 
-def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
-    """A thick black floor (top at z = 0.9) under a hard sun, two probes at z = 0.5 (inside it) and 1.5: at
-    refinement 4 along z the nodes sit at z = 0.125, 0.375, ..., one of them 2.5 cm under the top, which
-    would read 0 and take the floor's lit top down to 0.14 of the sun. Moved out, the top reads the sun."""
+def _black_slab_under_a_hard_sun(blender, bottom, top):
+    """A black slab from z = ``bottom`` to ``top`` over the whole volume, under a hard sun straight down, in a
+    volume of two probes at z = 0.5 and 1.5, baked at refinement 4 along z (nodes z = 0.125, 0.375, ...)."""
     import scenes
     from sh_probes_addon.blender import scene_building
     from sh_probes_addon.blender.bake import bake_volume
@@ -118,7 +117,7 @@ def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
 
     scene = blender.context.scene
     scenes.world(scene)
-    scene_building.slab(scene.collection, "floor", (-3.0, -3.0, -1.0), (3.0, 3.0, 0.9),
+    scene_building.slab(scene.collection, "slab", (-3.0, -3.0, bottom), (3.0, 3.0, top),
                         scenes.material("black", (0.0,) * 3))
     light = blender.data.lights.new("sun", 'SUN')
     light.energy, light.angle = STRENGTH, 0.0
@@ -126,7 +125,14 @@ def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
     volume = scenes.volume(scene, (0.0, 0.0, 1.0), (1.0, 1.0, 1.0))
     settings = BakeSettings(resolution=(1, 1, 2), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
                             lamp_mode="ON_THE_FLY", emissive_lamps=False, visibility_refinement=(1, 1, 4))
-    result = bake_volume(scene, volume, settings)
+    return bake_volume(scene, volume, settings)
+
+
+def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
+    """A thick black floor (top at z = 0.9) under a hard sun, two probes at z = 0.5 (inside it) and 1.5: at
+    refinement 4 along z the nodes sit at z = 0.125, 0.375, ..., one of them 2.5 cm under the top, which
+    would read 0 and take the floor's lit top down to 0.14 of the sun. Moved out, the top reads the sun."""
+    result = _black_slab_under_a_hard_sun(blender, -1.0, 0.9)
     points = np.array([[0.0, 0.0, 0.91], [0.5, -0.3, 0.92], [-0.7, 0.6, 0.95]])
     normals = np.broadcast_to([0.0, 0.0, 1.0], points.shape)
     np.testing.assert_allclose(result.volume.irradiance(points, normals), STRENGTH, rtol=1e-6)
@@ -141,22 +147,7 @@ def test_the_lit_top_of_a_thin_shelf_reads_the_sun_not_its_shadow_below(blender)
     refinement 4 along z the node layers z = 0.875 (under the shelf, in its shadow) and 1.125 (lit) hold
     its top between them, at the point a blend that reads 0.3 of the sun. Read on the open side, the top
     reads the sun exactly, and a point under the shelf still reads its shadow."""
-    import scenes
-    from sh_probes_addon.blender import scene_building
-    from sh_probes_addon.blender.bake import bake_volume
-    from sh_probes_addon.settings import BakeSettings
-
-    scene = blender.context.scene
-    scenes.world(scene)
-    scene_building.slab(scene.collection, "shelf", (-3.0, -3.0, 0.92), (3.0, 3.0, 0.95),
-                        scenes.material("black", (0.0,) * 3))
-    light = blender.data.lights.new("sun", 'SUN')
-    light.energy, light.angle = STRENGTH, 0.0
-    scene.collection.objects.link(blender.data.objects.new("sun", light))
-    volume = scenes.volume(scene, (0.0, 0.0, 1.0), (1.0, 1.0, 1.0))
-    settings = BakeSettings(resolution=(1, 1, 2), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
-                            lamp_mode="ON_THE_FLY", emissive_lamps=False, visibility_refinement=(1, 1, 4))
-    baked = bake_volume(scene, volume, settings).volume
+    baked = _black_slab_under_a_hard_sun(blender, 0.92, 0.95).volume
     assert baked.lamp_visibility[0, 0, 0].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]
     top = np.array([[0.0, 0.0, 0.951], [0.5, -0.3, 0.951], [-0.7, 0.6, 0.96]])
     up = np.broadcast_to([0.0, 0.0, 1.0], top.shape)
