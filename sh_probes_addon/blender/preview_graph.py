@@ -298,7 +298,8 @@ def _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax):
         delayed = nodes.after(irradiance, position)
         rows = [tuple(float(k * v) for v in grid_from_world[axis, :3])
                 for axis, k in enumerate(volume.visibility_refinement)]
-        along = [nodes.vector("DOT_PRODUCT", nodes.after(irradiance, normal), row) for row in rows]
+        turned = nodes.after(irradiance, normal)
+        along = [nodes.vector("DOT_PRODUCT", turned, row) for row in rows]
         sizes = [nodes.math("ABSOLUTE", component) for component in along]
         largest = nodes.math("MAXIMUM", nodes.math("MAXIMUM", sizes[0], sizes[1]), sizes[2])
         fine = []
