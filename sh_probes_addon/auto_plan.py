@@ -392,9 +392,11 @@ class AutoPlan:
         trials = []
         target = VISIBILITY_SHARE * self.settings.tolerance
         candidates, budget_capped = refinement_candidates(resolution)
+        normals = view.normals
+        points = np.broadcast_to(checks.points[:, None, :], normals.shape)
         for refinement in candidates:
             owners = _corner_probes(grid, resolution, refinement)
-            seen = with_blocks(refinement, owners).visibility_at(checks.points)
+            seen = with_blocks(refinement, owners).visibility_at(points, normals)  # read as irradiance reads it
             errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
             trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
                            "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
@@ -472,9 +474,13 @@ class AutoPlan:
 
 def _corner_probes(grid, resolution, refinement):
     """The probes (flat numbers) whose blocks hold the trilinear corner nodes of probe grid coordinates
-    ``grid`` (n, 3) on the visibility grid of ``refinement``: the nodes an interpolation there reads."""
+    ``grid`` (n, 3) on the visibility grid of ``refinement``: the nodes an interpolation there reads, on a
+    finer grid also those of a read on any surface's open side (at most one node layer off per axis)."""
     k = np.asarray(refinement)
     fine = visibility_grid.fine_from_grid(grid, refinement)
+    if visibility_grid.reads_open_side(refinement):
+        steps = np.stack(np.meshgrid(*[(-1.0, 0.0, 1.0)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+        fine = (fine[:, None, :] + steps).reshape(-1, 3)
     owners = [np.ravel_multi_index((index // k).T, resolution)
               for index, _ in visibility_grid.lattice_corners(fine, visibility_grid.fine_resolution(resolution, k))]
     return np.unique(np.concatenate(owners)) if owners else np.zeros(0, dtype=np.int64)

@@ -148,16 +148,18 @@ def random_normals(count, rng):
 def check_irradiance(coefficients, lamps, visibility, points, normals):
     """Irradiance (n, M, 3) that check probes see on surfaces facing ``normals`` (n, M, 3): their own SH
     ``coefficients`` (n, K, 3) (baked lamps included) plus every on-the-fly lamp of ``lamps`` at the
-    check point ``points`` (n, 3) itself, times its visibility there (len(lamps), n)."""
+    check point ``points`` (n, 3) itself, times its visibility there: (len(lamps), n), or (len(lamps), n, M)
+    where it depends on the normal too (a finer visibility grid read on the surface's open side)."""
     coefficients = finite_array("coefficients", coefficients)
     normals = finite_array("normals", normals)
     count, per_point = normals.shape[:2]
     result = np.stack([sh.irradiance(coefficients[i], normals[i]) for i in range(count)]) if count else \
         np.zeros((0, per_point, 3))
     repeated = np.repeat(np.asarray(points, dtype=np.float64), per_point, axis=0)
-    for lamp, seen in zip(lamps, np.asarray(visibility, dtype=np.float64).reshape(len(lamps), count)):
+    visibility = np.asarray(visibility, dtype=np.float64).reshape((len(lamps), count) + np.shape(visibility)[2:])
+    for lamp, seen in zip(lamps, visibility if visibility.ndim == 3 else visibility[..., None]):
         lit = np.asarray(lamp.direct_irradiance(repeated, normals.reshape(-1, 3)), dtype=np.float64)
-        result += seen[:, None, None] * lit.reshape(count, per_point, 3)
+        result += seen[:, :, None] * lit.reshape(count, per_point, 3)
     return result
 
 
@@ -191,11 +193,12 @@ def surface_estimate(errors, own_noise):
 
 def visibility_errors(lamps, seen, exact, points, normals, truth):
     """Relative irradiance errors (n, M) that on-the-fly ``lamps`` add at check ``points`` (n, 3) on
-    surfaces facing ``normals`` (n, M, 3) when their visibility there is ``seen`` (len(lamps), n), an
-    interpolation, instead of ``exact`` (len(lamps), n), against the irradiance ``truth`` (n, M, 3):
-    |sum_l (seen_l - exact_l) E_l(x, n)| / |truth|."""
+    surfaces facing ``normals`` (n, M, 3) when their visibility there is ``seen`` (len(lamps), n) or, read
+    per normal, (len(lamps), n, M), an interpolation, instead of ``exact`` (len(lamps), n), against the
+    irradiance ``truth`` (n, M, 3): |sum_l (seen_l - exact_l) E_l(x, n)| / |truth|."""
     truth = finite_array("truth", truth)
+    seen = np.asarray(seen, dtype=np.float64)
+    exact = np.asarray(exact, dtype=np.float64).reshape(len(lamps), len(truth))
     difference = check_irradiance(np.zeros((len(truth), 1, 3)), lamps,
-                                  np.asarray(seen, dtype=np.float64) - np.asarray(exact, dtype=np.float64),
-                                  points, normals)
+                                  seen - (exact[..., None] if seen.ndim == 3 else exact), points, normals)
     return surface_errors(truth + difference, truth)

@@ -267,8 +267,9 @@ def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_ed
     normals = plan.check_view(volume, checks).normals
     cosine = np.maximum(normals[..., 2], 0.0)
     truth = math.pi * 0.1 + step(checks.points)[:, None] * cosine
-    seen = kept.visibility_at(checks.points)[0]
-    errors = np.abs(seen - step(checks.points))[:, None] * cosine / truth
+    # Read per normal on the surface's open side, as irradiance reads a finer grid.
+    seen = kept.visibility_at(np.broadcast_to(checks.points[:, None, :], normals.shape), normals)[0]
+    errors = np.abs(seen - step(checks.points)[:, None]) * cosine / truth
     trial = next(trial for trial in section["trials"] if trial["refinement"] == section["chosen"])
     assert trial["rms"] == pytest.approx(np.sqrt(np.mean(errors**2)), rel=1e-3)
     assert trial["rms"] <= quality.VISIBILITY_SHARE * 0.03 < section["trials"][0]["rms"]
