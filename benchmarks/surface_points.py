@@ -1,6 +1,6 @@
 """The on-the-fly lamps' shadow visibility at mesh surfaces, where people look, not in free space: points on
 the visible mesh faces inside each scene's volume, at visibility refinement k = 1, 2, 4, with the visibility
-grid looked up at the point itself and at the point moved along its normal (``visibility_grid.normal_shift``).
+grid looked up at the point itself and on the surface's open side (``visibility_grid.open_side_coordinates``).
 
 Per scene (the benchmark scenes ``room`` (the demo room at 4 x 4 x 3), ``outdoor`` and ``courtyard``, and
 ``demo``: the demo room at its own default grid, 6 x 5 x 4): ``--count`` points drawn uniformly by area on
