@@ -229,17 +229,24 @@ class AutoPlan:
                                  "noise_max": float(noise.max()) if noise.size else 0.0}
         report.update(truncation_target=self.truncation_target, noise_target=self.noise_target,
                       resolution_target=self.resolution_target)
-        # What a probe's noise (as interpolation leaves it) and capture leave whatever the order (in quadrature).
-        floor = np.hypot(surface_noise_gain(AUTO_REFERENCE_ORDER) * volume.noise.reshape(-1).astype(np.float64),
-                         self.resolution_error)
-        target = at_probe_target(settings.tolerance)
-        order, needed, per_probe, errors, at_probe = choose_order(flat, target, floor, mask=valid)
+        # The order meets the truncation share alone: truncation is a bias that neighbouring probes share,
+        # so interpolation keeps it where it averages noise down (the courtyard at T = 0.05 took order 1
+        # when the order could use the share noise and capture left, and missed T: docs/quality.md).
+        order, needed, per_probe, errors = choose_order(flat, self.truncation_target, mask=valid)
         counts = np.bincount(per_probe[valid], minlength=errors.shape[-1])
-        chosen_error = at_probe[valid, order] if np.any(valid) else np.zeros(1)
+        # With what a probe's noise (as interpolation leaves it) and capture add at any order, in quadrature.
+        at_probe = np.hypot(errors[:, order], np.hypot(
+            surface_noise_gain(AUTO_REFERENCE_ORDER) * volume.noise.reshape(-1).astype(np.float64),
+            self.resolution_error))
+        chosen_error = at_probe[valid] if np.any(valid) else np.zeros(1)
+        truncation = errors[valid, order] if np.any(valid) else np.zeros(1)
         report["order"] = {
             "chosen": order,
             "needed": needed,
-            "target": target,
+            "target": self.truncation_target,
+            "truncation_median": float(np.median(truncation)),
+            "truncation_p90": float(np.percentile(truncation, 90)),
+            "at_probe_target": at_probe_target(settings.tolerance),
             "at_probe_median": float(np.median(chosen_error)),
             "at_probe_p90": float(np.percentile(chosen_error, 90)),
             "per_probe_histogram": {str(l): int(n) for l, n in enumerate(counts) if n},
@@ -264,9 +271,10 @@ class AutoPlan:
                 gradients = grid_gradients.reshape(-1, 3, count, 3)
 
         axis, zonal, residual = zonal_fit(coefficients)
-        # The zonal residual adds to the at-probe error in quadrature and must leave it within the target.
-        combined = np.hypot(residual, at_probe[:, order])
-        zonal_ok = bool(budget_statistic(combined[valid]) <= target) if np.any(valid) else False
+        # The zonal residual adds to the at-probe error in quadrature and must leave it within the probes' share.
+        combined = np.hypot(residual, at_probe)
+        zonal_ok = bool(budget_statistic(combined[valid]) <= at_probe_target(settings.tolerance)) \
+            if np.any(valid) else False
         report["zonal"] = {"zonal": zonal_ok, "residual_max": float(residual[valid].max()) if np.any(valid) else 0.0}
         if zonal_ok:
             shared = bool(np.all(np.abs(axis[valid] @ axis[valid][0]) >= 1.0 - 1e-6))

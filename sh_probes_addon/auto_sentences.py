@@ -62,14 +62,15 @@ def auto_sentences(report, settings, distant_only=False):
             f"noise and resolution {report['noise_target']:.3g} each")
     section = report["order"]
     order = section["chosen"]
-    level = (f"median {section['at_probe_median']:.3g}, p90 {section['at_probe_p90']:.3g} against "
+    level = (f"median {section['truncation_median']:.3g}, p90 {section['truncation_p90']:.3g} against "
              f"{section['target']:.3g} (p90 {SURFACE_P90_AIM * section['target']:.3g})")
     if section["needed"] > order:
-        skipped.append(f"orders above {order}, the highest supported: at order {order} the probes' own error "
-                       f"(truncation, noise and capture) leaves {level}")
-    modelled.append(f"SH order {order}: the probes' own error (truncation, noise and capture in quadrature) "
-                    f"{level}; truncation error <= {section['truncation_error_max']:.3g} at every probe "
-                    "(one order for the volume: the file stores a single order)")
+        skipped.append(f"orders above {order}, the highest supported: at order {order} the truncation error "
+                       f"leaves {level}")
+    modelled.append(f"SH order {order}: truncation error {level}, <= {section['truncation_error_max']:.3g} at every "
+                    f"probe; with noise and capture in quadrature the probes' own error is median "
+                    f"{section['at_probe_median']:.3g}, p90 {section['at_probe_p90']:.3g} against their share "
+                    f"{section['at_probe_target']:.3g} (one order for the volume: the file stores a single order)")
     if settings.gradient_mode == "FINITE_DIFFERENCE":
         skipped.append("finite-difference renders: Auto differentiates the capture analytically "
                        "(6 fewer renders per batch)")

@@ -194,24 +194,21 @@ def truncation_errors(coefficients):
                      where=mean[..., None] > 0.0)
 
 
-def choose_order(coefficients, target, floor=0.0, max_order=AUTO_MAX_ORDER, mask=None):
-    """The lowest order whose at-probe error meets ``target`` in ``budget_statistic`` over the probes.
+def choose_order(coefficients, target, max_order=AUTO_MAX_ORDER, mask=None):
+    """The lowest order whose truncation error meets ``target`` in ``budget_statistic`` over the probes.
 
-    coefficients (n, K, 3) at the reference order; a probe's at-probe error at order L is its truncation
-    error in quadrature with ``floor`` (n,) or scalar, what its noise and capture leave whatever the
-    order; ``mask`` (n,) bool selects the probes that count (valid ones). Returns (order, needed, per-probe
-    orders (n,), truncation errors (n, L+1), at-probe errors (n, L+1)): ``needed`` is the lowest order
-    meeting the target (the reference order when none does), ``order`` that capped at ``max_order``; a
-    probe's order is the lowest at which it alone meets the target, for the report.
+    coefficients (n, K, 3) at the reference order; ``mask`` (n,) bool selects the probes that count (valid
+    ones). Returns (order, needed, per-probe orders (n,), truncation errors (n, L+1)): ``needed`` is the
+    lowest order meeting the target (the reference order when none does), ``order`` that capped at
+    ``max_order``; a probe's order is the lowest at which it alone meets the target, for the report.
     """
     errors = truncation_errors(coefficients)
-    at_probe = np.sqrt(errors**2 + np.square(np.asarray(floor, dtype=np.float64)).reshape(-1, 1))
-    meets = at_probe <= target
+    meets = errors <= target
     per_probe = np.where(np.any(meets, axis=-1), np.argmax(meets, axis=-1), errors.shape[-1] - 1)
-    counted = at_probe if mask is None else at_probe[np.asarray(mask, dtype=bool)]
+    counted = errors if mask is None else errors[np.asarray(mask, dtype=bool)]
     levels = np.array([budget_statistic(counted[:, order]) for order in range(errors.shape[-1])])
     needed = int(np.argmax(levels <= target)) if np.any(levels <= target) else errors.shape[-1] - 1
-    return min(int(max_order), needed), needed, per_probe, errors, at_probe
+    return min(int(max_order), needed), needed, per_probe, errors
 
 
 def binned(images, height, width):

@@ -74,9 +74,8 @@ def test_choose_order_meets_the_median_and_the_p90_aim_not_the_worst_probe():
     not count (per probe max, as before, it asked for order 14, capped at 8)."""
     bright, dim, dirac = sun_and_sky(16, sky=3.0), sun_and_sky(16, sky=0.3), grey(sh.directional(SUN_DIRECTION, 16))
     target = 0.0173
-    order, needed, per_probe, errors, at_probe = quality.choose_order(np.stack([bright] * 19 + [dirac]), target)
+    order, needed, per_probe, errors = quality.choose_order(np.stack([bright] * 19 + [dirac]), target)
     assert order == needed == 1 and per_probe[-1] == 14 and errors[0, 1] < target < errors[0, 0]
-    np.testing.assert_allclose(at_probe, errors)  # no floor: the at-probe error is truncation's
     order, *_ = quality.choose_order(np.stack([dim] * 11 + [bright] * 9), target)
     assert order == 4  # the median probe is a dim-sky one: 0.0303 at order 2
     order, *_ = quality.choose_order(np.stack([bright] * 17 + [dirac] * 3), target)
@@ -84,9 +83,9 @@ def test_choose_order_meets_the_median_and_the_p90_aim_not_the_worst_probe():
     # The mask: the tail is invalid, so the bright probes alone count.
     order, *_ = quality.choose_order(np.stack([bright] * 17 + [dirac] * 3), target, mask=[True] * 17 + [False] * 3)
     assert order == 1
-    # A floor (noise and capture) that misses the target at every order: the reference order is needed, capped.
-    order, needed, _, _, at_probe = quality.choose_order(np.stack([bright] * 3), target, floor=[0.0, 0.02, 0.02])
-    assert order == quality.AUTO_MAX_ORDER and needed == 16 and at_probe[1, 16] == pytest.approx(0.02, rel=1e-3)
+    # A target no order meets: the reference order is needed, capped.
+    order, needed, *_ = quality.choose_order(np.stack([dirac] * 3), 0.01)
+    assert order == quality.AUTO_MAX_ORDER and needed == 16
 
 
 def test_budget_statistic_is_the_median_or_a_third_of_the_p90():
@@ -421,12 +420,16 @@ def test_auto_plan_on_distant_sun_and_sky(rng):
                         gradients=gradients.reshape(2, 2, 2, 3, -1, 3), settings=plan.working_settings.to_dict())
     kept = plan.decide(baked)
     report = plan.report
-    # A point-like sun over a dim sky: 0.0145 at order 8, 0.0207 at 6. Nothing was rendered, so no noise or
-    # resolution error: the at-probe error is truncation's, against the probes' share 0.7 t = 0.0175.
-    assert kept.lmax == report["order"]["chosen"] == 8
+    # A point-like sun over a dim sky: 0.0145 at order 8, 0.0207 at 6, against the truncation share of the
+    # probes' 0.7 t = 0.0175 (error_budget: 0.0124), which no supported order meets. Nothing was rendered, so
+    # no noise or resolution error: the at-probe error is truncation's, within the probes' share.
+    assert kept.lmax == report["order"]["chosen"] == 8 < report["order"]["needed"]
+    target = report["order"]["target"]
+    assert target == pytest.approx(quality.error_budget(0.025)[0]) == pytest.approx(0.012374, rel=1e-4)
     assert report["order"]["at_probe_median"] == pytest.approx(report["order"]["truncation_error_max"])
-    assert report["order"]["truncation_error_max"] <= report["order"]["target"] == pytest.approx(0.0175)
+    assert report["order"]["target"] < report["order"]["truncation_error_max"] <= report["order"]["at_probe_target"]
     assert report["order"]["truncation_error_by_order_max"][6] > 0.0175
+    assert any("orders above 8" in line for line in report["skipped"])
     assert kept.gradients is None and report["gradients"]["kept"] is False
     assert report["zonal"]["zonal"] and report["zonal"]["shared_axis"] == pytest.approx([0.0, 0.0, 1.0])
     # The sky lifts the sun's ringing lobe above zero, so min-ringing has nothing to remove and costs nothing.
@@ -470,13 +473,16 @@ def test_auto_bake_of_a_world_only_scene_renders_nothing(blender):
     assert result.report["renders"] == 0 and result.report["rendered_rays"] == 0
     assert "no geometry" in report["distant_light"]
     order = result.volume.lmax
-    # A Dirac sun over the sky: 0.0325 at order 4, 0.0722 at 2, against the probes' share 0.035 of t = 0.05.
-    assert order == report["order"]["chosen"] == 4
+    # A Dirac sun over the sky: 0.0722 at order 2, 0.0325 at 4, less at 6, against the truncation share
+    # 0.0247 of the probes' 0.035 (t = 0.05).
+    assert report["order"]["truncation_error_by_order_max"][4] > report["order"]["target"] == pytest.approx(0.024749,
+                                                                                                       rel=1e-4)
+    assert order == report["order"]["chosen"] == 6
     sun = Lamp("SUN", power=3.0, matrix_world=np.eye(4), mode="BAKED")
     expected = sun.sh(np.zeros((1, 3)), order)[0] + environment.constant_environment((0.2, 0.3, 0.5), order)
     np.testing.assert_allclose(result.volume.coefficients[0, 0, 0], expected, rtol=1e-6, atol=1e-7)
     assert result.volume.gradients is None and report["zonal"]["zonal"]
-    assert result.report["settings"]["lmax"] == 4 and result.report["settings"]["quality"] == "AUTO"
+    assert result.report["settings"]["lmax"] == 6 and result.report["settings"]["quality"] == "AUTO"
 
 
 @pytest.mark.render
