@@ -212,10 +212,39 @@ class AutoPlan:
             at_probes = volume.visibility_at(volume.probe_positions().reshape(-1, 3))  # a baked lamp's shadowing
             if node_visibility is not None:  # on the fly is compared at the visibility refinement it would keep
                 volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
+            on_the_fly, visibility = volume, report.get("visibility")
             volume, baked = self.choose_lamp_storage(volume, view, at_probes)
-            if not volume.lamps:  # every lamp baked: no visibility grid is left to refine
-                report.pop("visibility", None)
-                volume = volume.replace(lamp_visibility=None, visibility_refinement=(1, 1, 1))
+            if baked.any():
+                kept = self._model(volume, view, baked, node_visibility)
+                if report["surface"]["met"]:
+                    self._write_sentences()
+                    return kept.replace(metadata=dict(volume.metadata, auto=report))
+                # The storage was compared at order 8 with gradients; the volume kept (its order, gradients
+                # dropped) misses T: every lamp on the fly instead, when that estimate is lower.
+                missed = report["surface"]["median"]
+                report["visibility"] = visibility
+                trial = self._model(on_the_fly, view, np.zeros_like(baked), node_visibility)
+                if report["surface"]["median"] >= missed:
+                    kept = self._model(volume, view, baked, node_visibility)
+                else:
+                    for entry in report["lamps"]:
+                        entry["mode"] = "ON_THE_FLY"
+                    report["lamps_on_the_fly"] = {"baked_surface_median": missed,
+                                                  "surface_median": report["surface"]["median"]}
+                    kept, baked = trial, np.zeros_like(baked)
+                self._write_sentences()
+                return kept.replace(metadata=dict(volume.metadata, auto=report))
+        kept = self._model(volume, view, baked, node_visibility)
+        self._write_sentences()
+        return kept.replace(metadata=dict(volume.metadata, auto=report))
+
+    def _model(self, volume, view, baked, node_visibility):
+        """The rest of ``decide`` for ``volume`` with lamp storage ``baked`` (or None): order, gradients,
+        zonal model, window, the visibility refinement of the lamps on the fly and the surface estimate."""
+        report, settings = self.report, self.settings
+        if baked is not None and not volume.lamps:  # every lamp baked: no visibility grid is left to refine
+            report.pop("visibility", None)
+            volume = volume.replace(lamp_visibility=None, visibility_refinement=(1, 1, 1))
         shape = volume.resolution
         flat = volume.coefficients.reshape(-1, volume.coefficients.shape[-2], 3).astype(np.float64)
         valid = volume.probe_state.reshape(-1) != validity.INVALID
@@ -295,8 +324,7 @@ class AutoPlan:
             rows = np.flatnonzero(~baked) if baked is not None else np.arange(len(view.lamps))
             kept = self.choose_visibility(kept, view, rows, node_visibility)
         self.check_surfaces(kept, view, baked)
-        self._write_sentences()
-        return kept.replace(metadata=dict(volume.metadata, auto=report))
+        return kept
 
     def report_grid(self, rounds, requested):
         """The report's ``grid`` section (and its sentences): the ``requested`` resolution and every grid

@@ -37,6 +37,11 @@ def auto_sentences(report, settings, distant_only=False):
             f"{entry['surface_p90_baked']:.3g} baked, {entry['surface_median_on_the_fly']:.3g} / "
             f"{entry['surface_p90_on_the_fly']:.3g} on the fly (baked unless on the fly is better by more than "
             f"{LAMP_BAKE_SLACK:g} x the tolerance in the median or {LAMP_BAKE_SLACK * SURFACE_P90_AIM:g} x in the p90)")
+    if "lamps_on_the_fly" in report:
+        fallback = report["lamps_on_the_fly"]
+        modelled.append(f"every lamp kept on the fly: with the lamps Auto would bake, the kept volume's surface-error "
+                        f"median came to {fallback['baked_surface_median']:.3g}, above the tolerance {tolerance:g}, "
+                        f"against {fallback['surface_median']:.3g} on the fly")
     if distant_only:
         modelled.append("distant light only (world and unshadowed lamps), projected analytically")
         skipped.append("rendering: the volume sees no geometry, so nothing occludes or bounces light")

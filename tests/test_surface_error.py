@@ -307,3 +307,22 @@ def test_auto_keeps_a_sun_on_the_fly_when_baking_its_shadow_edge_raises_the_p90(
         quality.LAMP_BAKE_SLACK * quality.SURFACE_P90_AIM * 0.03)
     assert kept.visibility_refinement[0] > 1 and plan.report["visibility"]["met"]
     assert kept.settings["visibility_refinement"] == list(kept.visibility_refinement)
+
+
+def test_auto_keeps_lamps_on_the_fly_when_the_volume_with_them_baked_misses_the_tolerance(rng, monkeypatch):
+    """Lamp storage is compared at order 8 and may bake a lamp the kept volume cannot hold; here a slack so
+    wide that it bakes a sun whose shadow edge crosses the cells. The kept volume then misses T (0.0025
+    against 0.002 at the check points), so Auto keeps the sun on the fly (its visibility grid refined),
+    where the estimate is lower, and says so."""
+    def step(points):
+        return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
+
+    monkeypatch.setattr(auto_plan, "LAMP_BAKE_SLACK", 100.0)
+    plan, volume, checks, node_visibility, _ = sun_over_sky(step, rng, 0.002, lamp_mode="AUTO")
+    kept = plan.decide(volume, checks, node_visibility)
+    report = plan.report
+    fallback = report["lamps_on_the_fly"]
+    assert fallback["baked_surface_median"] > 0.002 >= fallback["surface_median"] == report["surface"]["median"]
+    assert [lamp.name for lamp in kept.lamps] == [lamp.name for lamp in volume.lamps]
+    assert [entry["mode"] for entry in report["lamps"]] == ["ON_THE_FLY"] and kept.visibility_refinement[0] > 1
+    assert any(line.startswith("every lamp kept on the fly") for line in report["modelled"])
