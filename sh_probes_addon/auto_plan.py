@@ -300,10 +300,12 @@ class AutoPlan:
                 gradients = grid_gradients.reshape(-1, 3, count, 3)
 
         axis, zonal, residual = zonal_fit(coefficients)
-        # The zonal residual adds to the at-probe error in quadrature and must leave it within the probes' share.
-        combined = np.hypot(residual, at_probe)
-        zonal_ok = bool(budget_statistic(combined[valid]) <= at_probe_target(settings.tolerance)) \
-            if np.any(valid) else False
+        # The zonal residual is a model error like truncation, a bias interpolation keeps: with truncation, in
+        # quadrature, it must stay within the truncation share, or add nothing where the order already misses it
+        # (at T = 0.05 a zonal courtyard within the probes' whole share read 5.3% at the check points, not 1.2%).
+        combined = np.hypot(residual, errors[:, order])
+        zonal_ok = bool(budget_statistic(combined[valid]) <= max(
+            self.truncation_target, budget_statistic(errors[valid, order]))) if np.any(valid) else False
         report["zonal"] = {"zonal": zonal_ok, "residual_max": float(residual[valid].max()) if np.any(valid) else 0.0}
         if zonal_ok:
             shared = bool(np.all(np.abs(axis[valid] @ axis[valid][0]) >= 1.0 - 1e-6))

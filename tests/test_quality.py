@@ -633,3 +633,26 @@ def test_visibility_refinement_candidates_keep_to_the_node_budget():
     assert 48 * 8**3 <= quality.VISIBILITY_NODES_MAX
     assert quality.refinement_candidates((8, 8, 6), max_nodes=384 * 64) == ([(1, 1, 1), (2, 2, 2), (4, 4, 4)], True)
     assert quality.refinement_candidates((100, 100, 100), max_nodes=10) == ([(1, 1, 1)], True)
+
+
+def test_auto_refuses_the_zonal_model_beyond_the_truncation_share():
+    """The zonal residual is a bias like truncation: a broad sun overhead with a faint one from the side,
+    over a grey sky, is zonal to within 0.0124, which on top of order 2's 0.0242 (in quadrature: 0.027) is
+    within the probes' share 0.035 of T = 0.05 but not the truncation share 0.0247. No zonal model."""
+    settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.05)
+    plan = auto_plan.AutoPlan(settings)
+    side = np.eye(4)
+    side[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+    suns = [Lamp("SUN", power=power, angle=math.radians(30.0), matrix_world=matrix, mode="BAKED")
+            for power, matrix in ((1.0, np.eye(4)), (0.06, side))]
+    plan.distant = environment.constant_environment((0.3, 0.3, 0.3), 16)
+    world_from_grid = local_from_grid((2, 2, 2))
+    positions = ProbeVolume((2, 2, 2), world_from_grid, 0, np.zeros((2, 2, 2, 1, 3))).probe_positions().reshape(-1, 3)
+    coefficients, gradients = plan.distant_light(positions, suns, with_gradient=True)
+    plan.decide(ProbeVolume((2, 2, 2), world_from_grid, 16, coefficients.reshape(2, 2, 2, -1, 3),
+                            gradients=gradients.reshape(2, 2, 2, 3, -1, 3), settings=plan.working_settings.to_dict()))
+    order = plan.report["order"]
+    residual = quality.zonal_fit(coefficients[:, :sh.coeff_count(order["chosen"])])[2]
+    combined = np.hypot(residual, order["truncation_median"])
+    assert order["chosen"] == 2 and not plan.report["zonal"]["zonal"]
+    assert order["target"] < np.median(combined) <= order["at_probe_target"]
