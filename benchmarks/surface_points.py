@@ -62,7 +62,8 @@ def build(name, scene):
 
 
 def mesh_triangles(scene):
-    """World triangles (T, 3, 3) of every mesh object in ``scene``, in their faces' winding."""
+    """World triangles (T, 3, 3) of every mesh object in ``scene``, in their faces' winding, sorted by their
+    corners' coordinates."""
     depsgraph = bpy.context.evaluated_depsgraph_get()
     found = []
     for obj in scene.objects:
@@ -79,7 +80,10 @@ def mesh_triangles(scene):
         world = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
         found.append(world[corners.reshape(-1, 3)])
         evaluated.to_mesh_clear()
-    return np.concatenate(found)
+    triangles = np.concatenate(found)
+    # calc_loop_triangles orders a smooth sphere's triangles differently from run to run: a fixed order
+    # makes the drawn points, and so the truth cache, repeat.
+    return triangles[np.lexsort(triangles.reshape(len(triangles), -1).T[::-1])]
 
 
 def open_side(scene, point, normal):
