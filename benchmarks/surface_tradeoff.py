@@ -115,10 +115,19 @@ def main(argv=None):
     parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
     parser.add_argument("--samples", nargs="+", type=int, default=[32, 64])
     parser.add_argument("--out", default="out", help="folder for surface_tradeoff.csv and surface_tradeoff.png")
+    parser.add_argument("--fixed-from", metavar="CSV",
+                        help="the FIXED rows of an earlier run's surface_tradeoff.csv instead of baking them again "
+                             "(after a change to Auto alone)")
     add_truth_arguments(parser)
     args = parser.parse_args(argv)
 
     bake_rows, summary_rows, points = [], [], []
+    earlier_fixed = {}
+    if args.fixed_from:
+        with open(args.fixed_from, newline="") as stream:
+            for row in csv.DictReader(stream):
+                if row["bake"] == "FIXED":
+                    earlier_fixed.setdefault(row["scene"], []).append(row)
     for name in args.scenes:
         bench, held, _ = scene_with_truth(name, args)
         autos = {}
@@ -131,7 +140,14 @@ def main(argv=None):
             points.append(dict(zip(CSV_FIELDS, (name, f"auto {tolerance:g}", autos[tolerance][0], *errors, cpu,
                                                 False))))
         picked = []
-        for settings in sweep(bench.settings, args.grid_scales, args.refinements, args.orders, args.samples):
+        for earlier in earlier_fixed.get(name, []):
+            errors = tuple(float(earlier[key]) for key in ("median", "p90", "max"))
+            picked.append((earlier["settings"], errors, float(earlier["cpu_s"])))
+            measured_row(bake_rows, (name, "FIXED", picked[-1][0], *map(percent, errors), f"{picked[-1][2]:.1f}"))
+            points.append(dict(earlier, median=errors[0], p90=errors[1], max=errors[2], cpu_s=picked[-1][2],
+                               is_default=earlier["is_default"] == "True"))
+        for settings in [] if name in earlier_fixed else sweep(bench.settings, args.grid_scales, args.refinements,
+                                                                args.orders, args.samples):
             _, cpu, errors = timed_bake(bench, settings, held)
             picked.append((describe(settings.resolution, settings.lmax, settings.samples, settings.capture_resolution,
                                    settings.visibility_refinement), errors, cpu))
