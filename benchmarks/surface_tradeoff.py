@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
 from benchmarks.surface_accuracy import add_truth_arguments, measured_row, percent, scene_with_truth, timed_bake  # noqa: E402
-from benchmarks.tradeoff import pareto_front  # noqa: E402
+from benchmarks.tradeoff import log_axes, pareto_front, save_figure  # noqa: E402
 
 CSV_FIELDS = ("scene", "bake", "settings", "median", "p90", "max", "cpu_s", "is_default")
 
@@ -88,16 +88,8 @@ def plot(points, tolerances, path):
             axis.scatter([p["cpu_s"] for p in mine], [p["median"] for p in mine], marker="*", s=130,
                          color=colour, edgecolors="black", zorder=5, label=f"Auto, T = {tolerance:g}")
             axis.axhline(tolerance, color=colour, linewidth=0.8, linestyle="--")
-        axis.set_xscale("log")
-        axis.set_yscale("log")
-        axis.set_xlabel("bake time (CPU s)")
-        axis.set_ylabel("median relative irradiance error at surfaces")
-        axis.set_title(name)
-        axis.grid(True, which="both", alpha=0.3)
-    axes[0][0].legend(fontsize=7, loc="best")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+        log_axes(axis, name, "median relative irradiance error at surfaces")
+    save_figure(plt, figure, axes, path)
     return True
 
 

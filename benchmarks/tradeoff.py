@@ -440,17 +440,27 @@ def plot(rows, path):
                              zorder=5)
                 axis.annotate(r["preset"], (r[TIME], r["err_median"]), fontsize=8, xytext=(4, -10),
                               textcoords="offset points")
-        axis.set_xscale("log")
-        axis.set_yscale("log")
-        axis.set_xlabel("bake time (CPU s)")
-        axis.set_ylabel("median relative irradiance error")
-        axis.set_title(name)
-        axis.grid(True, which="both", alpha=0.3)
+        log_axes(axis, name, "median relative irradiance error")
+    save_figure(plt, figure, axes, path)
+    return True
+
+
+def log_axes(axis, title, ylabel):
+    """A trade-off panel's axes: log time against log error, with a grid."""
+    axis.set_xscale("log")
+    axis.set_yscale("log")
+    axis.set_xlabel("bake time (CPU s)")
+    axis.set_ylabel(ylabel)
+    axis.set_title(title)
+    axis.grid(True, which="both", alpha=0.3)
+
+
+def save_figure(plt, figure, axes, path):
+    """The legend on the first panel, then the figure written to ``path`` and closed."""
     axes[0][0].legend(fontsize=7, loc="best")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
-    return True
 
 
 def preset_table(rows):
