@@ -206,6 +206,7 @@ class AutoPlan:
         (volume.lamps, n, kx ky kz) at their blocks' nodes) the visibility refinement of the lamps left
         on the fly (``choose_visibility``)."""
         report, settings = self.report, self.settings
+        metadata = volume.metadata
         view = self.check_view(volume, checks)
         baked = None
         if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
@@ -214,29 +215,29 @@ class AutoPlan:
                 volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
             on_the_fly, visibility = volume, report.get("visibility")
             volume, baked = self.choose_lamp_storage(volume, view, at_probes)
-            if baked.any():
-                kept = self._model(volume, view, baked, node_visibility)
-                if report["surface"]["met"]:
-                    self._write_sentences()
-                    return kept.replace(metadata=dict(volume.metadata, auto=report))
-                # The storage was compared at order 8 with gradients; the volume kept (its order, gradients
-                # dropped) misses T: every lamp on the fly instead, when that estimate is lower.
-                missed = report["surface"]["median"]
-                report["visibility"] = visibility
-                trial = self._model(on_the_fly, view, np.zeros_like(baked), node_visibility)
-                if report["surface"]["median"] >= missed:
-                    kept = self._model(volume, view, baked, node_visibility)
-                else:
-                    for entry in report["lamps"]:
-                        entry["mode"] = "ON_THE_FLY"
-                    report["lamps_on_the_fly"] = {"baked_surface_median": missed,
-                                                  "surface_median": report["surface"]["median"]}
-                    kept, baked = trial, np.zeros_like(baked)
-                self._write_sentences()
-                return kept.replace(metadata=dict(volume.metadata, auto=report))
         kept = self._model(volume, view, baked, node_visibility)
+        if baked is not None and baked.any() and not report["surface"]["met"]:
+            kept = self._on_the_fly_if_lower(kept, on_the_fly, visibility, view)
         self._write_sentences()
-        return kept.replace(metadata=dict(volume.metadata, auto=report))
+        return kept.replace(metadata=dict(metadata, auto=report))
+
+    def _on_the_fly_if_lower(self, kept, on_the_fly, visibility, view):
+        """``kept``, the volume with some lamps baked that misses T, or ``on_the_fly`` (every lamp on the fly,
+        its ``visibility`` section) taken through the same decisions, when its surface estimate is lower.
+        The storage was compared at order 8 with gradients; the volume kept may have dropped both."""
+        report = self.report
+        with_baked = dict(report)  # _model replaces the sections it writes, so a shallow copy restores them
+        missed = report["surface"]["median"]
+        report["visibility"] = visibility
+        trial = self._model(on_the_fly, view, np.zeros(len(on_the_fly.lamps), dtype=bool), None)
+        if report["surface"]["median"] >= missed:
+            report.clear()
+            report.update(with_baked)
+            return kept
+        for entry in report["lamps"]:
+            entry["mode"] = "ON_THE_FLY"
+        report["lamps_on_the_fly"] = {"baked_surface_median": missed, "surface_median": report["surface"]["median"]}
+        return trial
 
     def _model(self, volume, view, baked, node_visibility):
         """The rest of ``decide`` for ``volume`` with lamp storage ``baked`` (or None): order, gradients,
