@@ -156,8 +156,7 @@ def check_irradiance(coefficients, lamps, visibility, points, normals):
     result = np.stack([sh.irradiance(coefficients[i], normals[i]) for i in range(count)]) if count else \
         np.zeros((0, per_point, 3))
     repeated = np.repeat(np.asarray(points, dtype=np.float64), per_point, axis=0)
-    visibility = np.asarray(visibility, dtype=np.float64).reshape((len(lamps), count) + np.shape(visibility)[2:])
-    for lamp, seen in zip(lamps, visibility if visibility.ndim == 3 else visibility[..., None]):
+    for lamp, seen in zip(lamps, np.atleast_3d(np.asarray(visibility, dtype=np.float64))):  # (n, 1 or M) each
         lit = np.asarray(lamp.direct_irradiance(repeated, normals.reshape(-1, 3)), dtype=np.float64)
         result += seen[:, :, None] * lit.reshape(count, per_point, 3)
     return result
@@ -197,8 +196,7 @@ def visibility_errors(lamps, seen, exact, points, normals, truth):
     per normal, (len(lamps), n, M), an interpolation, instead of ``exact`` (len(lamps), n), against the
     irradiance ``truth`` (n, M, 3): |sum_l (seen_l - exact_l) E_l(x, n)| / |truth|."""
     truth = finite_array("truth", truth)
-    seen = np.asarray(seen, dtype=np.float64)
-    exact = np.asarray(exact, dtype=np.float64).reshape(len(lamps), len(truth))
+    exact = np.asarray(exact, dtype=np.float64).reshape(len(lamps), len(truth), 1)
     difference = check_irradiance(np.zeros((len(truth), 1, 3)), lamps,
-                                  seen - (exact[..., None] if seen.ndim == 3 else exact), points, normals)
+                                  np.atleast_3d(np.asarray(seen, dtype=np.float64)) - exact, points, normals)
     return surface_errors(truth + difference, truth)
