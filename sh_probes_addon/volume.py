@@ -241,9 +241,7 @@ class ProbeVolume:
         the surface's open side, ``visibility_at``). Normals need not be unit length.
         """
         points = _points("points", points)
-        normals = unit_vectors("normals", normals)
-        if normals.shape != points.shape:
-            raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
+        normals = _normals_at(points, normals)
         flat_points, flat_normals = points.reshape(-1, 3), normals.reshape(-1, 3)
         result = np.empty((len(flat_points), 3))
         lamps = self.lamps if include_lamps else []
@@ -267,10 +265,7 @@ class ProbeVolume:
         flat = points.reshape(-1, 3)
         directions = None
         if normals is not None:
-            normals = unit_vectors("normals", normals)
-            if normals.shape != points.shape:
-                raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
-            directions = self._grid_directions(normals.reshape(-1, 3))
+            directions = self._grid_directions(_normals_at(points, normals).reshape(-1, 3))
         visibility = self._visibility_at_grid(self._grid(flat), directions, open_side)
         return visibility.reshape((len(self.lamps),) + points.shape[:-1])
 
@@ -453,6 +448,14 @@ def _transform(linear, vectors):
     """linear (3, 3) applied to vectors (..., 3) as elementwise products summed in a fixed order, so each
     result is bit-identical whatever the batch size (a BLAS product may round differently)."""
     return vectors[..., :1] * linear[:, 0] + vectors[..., 1:2] * linear[:, 1] + vectors[..., 2:] * linear[:, 2]
+
+
+def _normals_at(points, normals):
+    """Unit ``normals`` of the shape of ``points`` (..., 3)."""
+    normals = unit_vectors("normals", normals)
+    if normals.shape != points.shape:
+        raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
+    return normals
 
 
 def _points(name, points):
