@@ -18,8 +18,8 @@ median is and the p90 is within SURFACE_P90_AIM times it. The at-probe errors ge
 resolution^2 + noise^2 <= (AT_PROBE_SHARE T)^2 in that statistic. Before anything is rendered the
 shares are fixed (``error_budget``); after the first pass, truncation keeps only what the highest order
 needs and noise and resolution share the rest (``shared_budget``); the order is the lowest whose
-at-probe error, truncation in quadrature with each probe's measured noise and resolution error, meets
-the at-probe target (``choose_order``).
+truncation error meets the truncation share (``choose_order``): truncation is a bias neighbouring probes
+share, so interpolation keeps it whole.
 """
 
 import math
