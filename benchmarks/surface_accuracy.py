@@ -70,7 +70,7 @@ def scene_with_truth(name, args):
 
 def measured(volume, points, normals, truth, truth_noise):
     errors = surface_error.surface_errors(volume.irradiance(points, normals), truth)
-    bake = np.sqrt(np.maximum(0.0, errors**2 - truth_noise**2))
+    bake = surface_error.removed_in_quadrature(errors, truth_noise)
     return float(np.median(bake)), float(np.percentile(bake, 90)), float(bake.max())
 
 

@@ -91,7 +91,7 @@ def auto_bake_with_checks(bench, tolerance, pool, extra):
 def corrected(view, volume):
     """Per check point and normal (n, M): the estimate's errors with the check's own noise taken out."""
     errors = view.errors(volume)
-    return np.sqrt(np.maximum(0.0, errors**2 - view.noise[:, None] ** 2))
+    return surface_error.removed_in_quadrature(errors, view.noise[:, None])
 
 
 def spread(values):
@@ -123,7 +123,7 @@ def main(argv=None):
         bench, args.tolerance, args.pool, args.extra)
     volume, report = result.volume, result.report["auto"]["surface"]
     raw = surface_error.surface_errors(volume.irradiance(points, normals), truth)
-    held = np.sqrt(np.maximum(0.0, raw**2 - truth_noise**2))
+    held = surface_error.removed_in_quadrature(raw, truth_noise)
     measured = np.median(held)
     auto_errors = corrected(view, volume)
     pooled = corrected(pool_view, volume)
@@ -220,8 +220,8 @@ def main(argv=None):
         plane, error = plane_truth(bpy.context.scene, check_points, one, samples=args.plane_samples, pixels=4,
                                    with_error=True)
         noise = np.linalg.norm(error, axis=1) / np.linalg.norm(plane, axis=1)
-        against_plane = np.sqrt(np.maximum(0.0, surface_error.surface_errors(
-            volume.irradiance(check_points, one), plane) ** 2 - noise**2))
+        against_plane = surface_error.removed_in_quadrature(
+            surface_error.surface_errors(volume.irradiance(check_points, one), plane), noise)
         check_vs_plane = surface_error.surface_errors(seen, plane)
         print(f"  check truth against plane truth, median           {percent(np.median(check_vs_plane))} "
               f"(p90 {percent(np.percentile(check_vs_plane, 90))}; plane noise median {percent(np.median(noise))})")

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
 from benchmarks.bake_accuracy import DEFAULT_GRIDS, cached_truth, query_points, truth_cache_path  # noqa: E402
-from sh_probes_addon import visibility_grid  # noqa: E402
+from sh_probes_addon import surface_error, visibility_grid  # noqa: E402
 from sh_probes_addon.blender import demo_scene  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
 from sh_probes_addon.blender.lamps import lamp_visibility  # noqa: E402
@@ -219,7 +219,7 @@ def main(argv=None):
                 whole = "-"
                 if truth is not None:
                     relative = np.linalg.norm(unlit + estimate - truth, axis=1) / np.linalg.norm(truth, axis=1)
-                    whole = summary(np.sqrt(np.maximum(0.0, relative**2 - noise**2)))
+                    whole = summary(surface_error.removed_in_quadrature(relative, noise))
                 own = open_side == visibility_grid.reads_open_side(volume.visibility_refinement)
                 row = (name, "x".join(map(str, volume.resolution)), k,
                        ("open side" if open_side else "at the point") + (" *" if own else ""),

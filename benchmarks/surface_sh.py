@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import surface_points  # noqa: E402
 from benchmarks.bake_accuracy import cached_truth  # noqa: E402
-from sh_probes_addon import sh, validity, visibility_grid  # noqa: E402
+from sh_probes_addon import sh, surface_error, validity, visibility_grid  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
 from sh_probes_addon.blender.lamps import lamp_visibility  # noqa: E402
 from sh_probes_addon.volume import ProbeVolume  # noqa: E402
@@ -126,7 +126,7 @@ def sample_sh(volume, points, normals, corner_weight=None, open_side=False, use_
 
 def noise_free(estimate, truth, noise):
     relative = np.linalg.norm(estimate - truth, axis=1) / np.linalg.norm(truth, axis=1)
-    return np.sqrt(np.maximum(0.0, relative**2 - noise**2))
+    return surface_error.removed_in_quadrature(relative, noise)
 
 
 def point_kinds(volume, points, normals):

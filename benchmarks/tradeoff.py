@@ -41,6 +41,7 @@ import numpy as np
 
 import common  # first: puts the repository on sys.path
 from sh_probes_addon.capture import LUMINANCE
+from sh_probes_addon.surface_error import removed_in_quadrature
 from sh_probes_addon.validity import INVALID
 
 # What needs bpy (benchmarks.scenes, blender/, eevee_compare) is imported where it is used: the tests
@@ -393,7 +394,7 @@ class SceneBench:
         estimate = volume.irradiance(np.repeat(self.probe_points, count, axis=0), self.probe_normal_sets.reshape(-1, 3))
         errors = probe_rms_errors(estimate.reshape(-1, count, 3), self.probe_truth)
         # The truth's noise adds in quadrature to the bake's error; take it out so a tolerance is judged on the bake.
-        bake = np.sqrt(np.maximum(0.0, errors**2 - self.probe_truth_noises**2))
+        bake = removed_in_quadrature(errors, self.probe_truth_noises)
         return {"err_probe_rms": pooled_rms(errors), "err_probe_max": float(errors.max()),
                 "err_probe_bake": pooled_rms(bake), "err_probe_bake_max": float(bake.max())}
 

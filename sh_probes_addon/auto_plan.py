@@ -471,8 +471,8 @@ class AutoPlan:
             own[:, :sh.coeff_count(volume.lmax)], volume.lamps, checks.visibility[~baked], checks.points,
             view.normals), view.truth)
         estimate["at_probe_median"] = float(np.median(at_probe))
-        estimate["interpolation_median"] = float(np.median(np.sqrt(np.maximum(0.0, errors**2 - at_probe**2
-                                                                               - view.noise[:, None] ** 2))))
+        estimate["interpolation_median"] = float(np.median(surface_error.removed_in_quadrature(
+            errors, at_probe, view.noise[:, None])))
         margin = surface_error.surface_margin(volume.world_from_grid, volume.resolution)
         estimate.update(margin=margin, normals_per_point=surface_error.CHECK_NORMALS,
                         met=estimate["median"] <= self.settings.tolerance)

@@ -40,6 +40,7 @@ __all__ = [
     "check_irradiance",
     "surface_errors",
     "surface_estimate",
+    "removed_in_quadrature",
     "visibility_errors",
 ]
 
@@ -171,13 +172,22 @@ def surface_errors(predicted, truth):
     return np.where(scale > 0.0, difference / np.where(scale > 0.0, scale, 1.0), np.minimum(difference, 1.0))
 
 
+def removed_in_quadrature(errors, *parts):
+    """Relative ``errors`` with independent ``parts`` (each broadcasting to them) taken out in quadrature:
+    sqrt(max(0, e^2 - sum of part^2)), the error left once a truth's or a check's own noise is removed."""
+    left = np.square(np.asarray(errors, dtype=np.float64))
+    for part in parts:
+        left = left - np.square(np.asarray(part, dtype=np.float64))
+    return np.sqrt(np.maximum(0.0, left))
+
+
 def surface_estimate(errors, own_noise):
     """Median, p90 and max of the pooled (point, normal) relative ``errors`` (n, M), with the check
     probes' own relative irradiance noise ``own_noise`` (n,) taken out in quadrature, point by point:
     sqrt(max(0, e^2 - noise^2)). Returns a dict (also the raw median and the noise's RMS)."""
     errors = finite_array("errors", errors)
     noise = np.asarray(own_noise, dtype=np.float64).reshape(-1, 1)
-    corrected = np.sqrt(np.maximum(0.0, errors**2 - noise**2)).ravel()
+    corrected = removed_in_quadrature(errors, noise).ravel()
     if corrected.size == 0:
         return {"points": 0, "median": 0.0, "p90": 0.0, "max": 0.0, "median_raw": 0.0, "check_noise_rms": 0.0}
     return {

@@ -326,3 +326,13 @@ def test_auto_keeps_lamps_on_the_fly_when_the_volume_with_them_baked_misses_the_
     assert [lamp.name for lamp in kept.lamps] == [lamp.name for lamp in volume.lamps]
     assert [entry["mode"] for entry in report["lamps"]] == ["ON_THE_FLY"] and kept.visibility_refinement[0] > 1
     assert any(line.startswith("every lamp kept on the fly") for line in report["modelled"])
+
+
+def test_removed_in_quadrature_takes_independent_parts_out():
+    """0.05 with 0.03 taken out is the 3-4-5 triangle's 0.04; two parts subtract both squares; an error
+    smaller than its noise leaves 0, never an imaginary number."""
+    assert surface_error.removed_in_quadrature(0.05, 0.03) == pytest.approx(0.04, abs=1e-15)
+    assert surface_error.removed_in_quadrature(0.13, 0.05, 0.0) == pytest.approx(0.12, abs=1e-15)
+    assert surface_error.removed_in_quadrature(0.05, 0.04, 0.04) == 0.0
+    np.testing.assert_array_equal(surface_error.removed_in_quadrature(np.array([[0.01, 0.02]]), np.array([[0.02]])),
+                                  [[0.0, 0.0]])
