@@ -52,7 +52,6 @@ __all__ = [
     "smallest_cell_size",
     "noise_estimate",
     "Survey",
-    "SURVEY_MISS_BLUE",
     "survey_traced",
     "decode_survey",
     "radiance_light_paths",
@@ -323,10 +322,11 @@ def noise_estimate(copy_a, copy_b, weights):
     return np.divide(error, mean, out=np.zeros_like(mean), where=mean > 0.0)
 
 
-# The geometry pass: surfaces emit (hit distance, back-facing, 1), the world (0, 0, SURVEY_MISS_BLUE).
-# Blue is therefore 2 - (fraction of samples that hit) >= 1 in every traced pixel, whatever the scene:
-# a capture image with blue below 1 was not traced (a camera that failed), which the bake refuses.
-SURVEY_MISS_BLUE = 2.0
+# The geometry pass: surfaces emit (hit distance, back-facing, 1) and misses are transparent (0), so blue
+# is the fraction of a pixel's samples that hit; the Mist pass is 1 wherever rays miss and at least 0
+# where they hit, so blue + mist >= 1 in every traced pixel, whatever the scene: a capture image below
+# that was not traced (a camera that failed), which the bake refuses. The scene's own world stays in
+# place, so the radiance pass after it does not synchronise the world again (a sky texture costs ~1 s).
 
 
 class Survey:
@@ -359,19 +359,20 @@ class Survey:
         return Survey(*merged)
 
 
-def survey_traced(color):
-    """True when every pixel of the geometry pass's tiles (n, P, 3) was traced (blue >= 1, see above)."""
-    return bool(np.all(np.asarray(color)[..., 2] >= 1.0 - 1e-4))
+def survey_traced(color, mist):
+    """True when every pixel of the geometry pass's tiles was traced: ``color`` (n, P, 3) and ``mist``
+    (n, P) give blue + mist >= 1 (see above)."""
+    return bool(np.all(np.asarray(color)[..., 2] + np.asarray(mist) >= 1.0 - 1e-4))
 
 
 def decode_survey(color, normal, directions):
     """Survey from the geometry pass's tiles: ``color`` (n, P, 3) is the Combined pass (see
-    SURVEY_MISS_BLUE), ``normal`` (n, P, 3) the Normal pass (Cycles turns it towards the ray; zero on
+    survey_traced), ``normal`` (n, P, 3) the Normal pass (Cycles turns it towards the ray; zero on
     misses), ``directions`` (P, 3) the pixels' ray directions."""
     color = finite_array("color", color)
     normal = finite_array("normal", normal)
     directions = unit_vectors("directions", directions)
-    hit = np.clip(SURVEY_MISS_BLUE - color[..., 2], 0.0, 1.0)
+    hit = np.clip(color[..., 2], 0.0, 1.0)
     covered = hit >= 0.5
     distances = np.full(hit.shape, np.inf)
     distances[covered] = np.maximum(color[..., 0][covered] / hit[covered], 1e-9)

@@ -47,6 +47,25 @@ def test_furnace_world_gives_pi_l_everywhere(blender):
     np.testing.assert_allclose(irradiance, np.broadcast_to(np.pi * radiance, irradiance.shape), rtol=5e-3)
 
 
+def test_a_world_volume_does_not_fog_the_geometry_pass(blender):
+    """A probe inside a closed box sees only back faces, so it is invalid; a dense absorbing world volume
+    (transmittance exp(-40) across the box) must not hide those faces from the geometry pass, which
+    would then read misses and keep the probe. The probe beside the box stays valid."""
+    import scenes
+
+    scene = blender.context.scene
+    world = scenes.world(scene, (0.5, 0.5, 0.5))
+    absorption = world.node_tree.nodes.new("ShaderNodeVolumeAbsorption")
+    absorption.inputs["Density"].default_value = 80.0
+    output = next(node for node in world.node_tree.nodes if node.type == 'OUTPUT_WORLD')
+    world.node_tree.links.new(absorption.outputs["Volume"], output.inputs["Volume"])
+    scenes.box(scene, "closed", (-0.5, 0.0, 0.0), 0.25, scenes.material("white"))
+    volume = scenes.volume(scene, (0.0, 0.0, 0.0), (1.0, 0.3, 0.3))
+    result = _bake(scene, volume, resolution=(2, 1, 1), samples=4, capture_resolution=8, gradient_mode="NONE")
+    assert result.report["probes"]["invalid_found"] == 1
+    assert scene.world == world and output.inputs["Volume"].is_linked  # the user's world is back
+
+
 # Sun over a plane ---------------------------------------------------------------------------------
 
 SUN_STRENGTH = 3.0

@@ -190,10 +190,10 @@ def test_noise_estimate_recovers_the_standard_error(rng):
 
 def test_decode_survey():
     directions = capture.tile_directions(2)  # 4 pixels
-    blue = capture.SURVEY_MISS_BLUE
     # Pixel 0 all hits at 2 m, front; pixel 1 misses; pixel 2 three-quarters hits at 4 m, half back faces;
     # pixel 3 hits with a zero normal.
-    color = np.array([[[2.0, 0.0, blue - 1.0], [0.0, 0.0, blue], [3.0, 0.5, blue - 0.75], [1.0, 1.0, blue - 1.0]]])
+    color = np.array([[[2.0, 0.0, 1.0], [0.0, 0.0, 0.0], [3.0, 0.5, 0.75], [1.0, 1.0, 1.0]]])
+    mist = np.array([[0.0, 1.0, 0.25 + 0.75 * 0.1, 0.3]])  # 1 where rays miss, the hits' own fog elsewhere
     normal = np.array([[[0.0, 0.0, 2.0], [0.0, 0.0, 0.0], [0.0, 0.75, 0.0], [0.0, 0.0, 0.0]]])
     survey = capture.decode_survey(color, normal, directions)
     np.testing.assert_allclose(survey.distances, [[2.0, np.inf, 4.0, 1.0]])
@@ -201,7 +201,8 @@ def test_decode_survey():
     np.testing.assert_allclose(survey.normals[0, 1], -directions[1])
     np.testing.assert_allclose(survey.backfacing, [[0.0, 0.0, 0.5, 1.0]])
     np.testing.assert_allclose(survey.backface_fraction, [0.375])
-    assert capture.survey_traced(color) and not capture.survey_traced(np.zeros_like(color))
+    assert capture.survey_traced(color, mist) and not capture.survey_traced(np.zeros_like(color), np.zeros_like(mist))
+    assert not capture.survey_traced(color, mist - 0.01)  # the partly hit pixel falls short: not traced
     merged = survey.take(np.array([True]), capture.decode_survey(color[:, ::-1], normal[:, ::-1], directions))
     np.testing.assert_allclose(merged.backfacing, [[1.0, 0.5, 0.0, 0.0]])
     assert survey.subset(np.array([False])).distances.shape == (0, 4)

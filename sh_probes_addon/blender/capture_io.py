@@ -48,8 +48,8 @@ def use_exr_output(changes, image):
 
 def read_capture(path):
     """Passes of a capture image ({'combined': (H, W, 4)} and, when written, 'normal', 'emission' and
-    'environment', each (H, W, 3)) and the scene synchronisation time Cycles reports in its header,
-    in seconds."""
+    'environment', each (H, W, 3), and 'mist' (H, W, 1)) and the scene synchronisation time Cycles
+    reports in its header, in seconds."""
     exr = OpenEXR.File(path)
     channels = {}
     sync = 0.0
@@ -64,7 +64,7 @@ def read_capture(path):
             passes["combined"] = np.asarray(channel.pixels, dtype=np.float32)
     # Blender 5.0 names the emission and environment passes in full; 4.5 writes them as Emit and Env.
     for key, suffixes, axes in (("normal", ("Normal",), "XYZ"), ("emission", ("Emission", "Emit"), "RGB"),
-                                ("environment", ("Environment", "Env"), "RGB")):
+                                ("environment", ("Environment", "Env"), "RGB"), ("mist", ("Mist",), "Z")):
         found = next((found for found in (_pass(channels, suffix, axes) for suffix in suffixes)
                       if found is not None), None)
         if found is not None:

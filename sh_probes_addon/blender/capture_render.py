@@ -18,7 +18,7 @@ from .. import capture, quality
 from ..errors import BakeError
 from . import osl_camera
 from .capture_io import CAPTURE_LAYER_NAME_BYTES, render_capture, use_exr_output
-from .compat import node_tree
+from .compat import node_tree, rendered_node_tree
 
 __all__ = ["CaptureRenderer", "LIGHT_PATH_SETTINGS", "render_view_layer", "use_capture_film"]
 
@@ -107,7 +107,9 @@ class CaptureRenderer:
             changes.set(self.view_layer, "use_pass_emit", True)
             changes.set(self.view_layer, "use_pass_environment", True)
         self._hide_lamps_and_mirror_diffuse()
-        self._survey_world = self._make_survey_world()
+        # A world volume would fog the geometry pass's rays: then it runs under a plain world, at the
+        # cost of synchronising the scene's world again at every radiance pass after it.
+        self._survey_world = self._make_survey_world() if _has_volume(self._world()) else None
         self._survey_material = self._make_survey_material()
 
     def _hide_lamps_and_mirror_diffuse(self):
@@ -147,13 +149,14 @@ class CaptureRenderer:
         else:
             self.changes.set(light.cycles, "max_bounces", bounces)
 
+    def _world(self):
+        """The world this view layer renders with: its override, else the scene's."""
+        return getattr(self.view_layer, "world_override", None) or self.scene.world
+
     def _make_survey_world(self):
         world = self.changes.adopt("worlds", bpy.data.worlds.new("sh_probes survey"))
         node_tree(world)
         world.cycles.sampling_method = 'NONE'
-        background = next(node for node in world.node_tree.nodes if node.type == 'BACKGROUND')
-        background.inputs["Color"].default_value = (0.0, 0.0, capture.SURVEY_MISS_BLUE, 1.0)
-        background.inputs["Strength"].default_value = 1.0
         return world
 
     def _make_survey_material(self):
@@ -183,11 +186,14 @@ class CaptureRenderer:
         def use(owner, name, value):
             changes.set(owner, name, value if survey else changes.original(owner, name))
 
-        use(scene, "world", self._survey_world)
-        if hasattr(layer, "world_override"):
-            use(layer, "world_override", None)
+        if self._survey_world is not None:
+            use(scene, "world", self._survey_world)
+            if hasattr(layer, "world_override"):
+                use(layer, "world_override", None)
+        changes.set(scene.render, "film_transparent", survey)  # the survey's misses read 0 (capture.survey_traced)
         use(layer, "material_override", self._survey_material)
         use(layer, "use_pass_normal", True)
+        use(layer, "use_pass_mist", True)
         for mesh in self.bake.emissive_meshes:  # its direct light is an area lamp's; black, so nothing behind shows
             changes.set(mesh.object, "is_holdout", not survey)
         paths = _SURVEY_LIGHT_PATHS if survey else self.light_paths
@@ -261,7 +267,9 @@ class CaptureRenderer:
         self._use_pass('survey')
         passes = self._capture(positions, seed, capture.GEOMETRY_SAMPLES)
         color = passes["combined"][..., :3]
-        if not capture.survey_traced(color):
+        if "mist" not in passes:
+            raise BakeError("Cycles wrote no Mist pass for the geometry pass")
+        if not capture.survey_traced(color, passes["mist"][..., 0]):
             raise BakeError(
                 "the capture camera rendered nothing: this Cycles could not run the OSL camera "
                 f"(device {osl_camera.device_backend(self.scene)}); bake on the CPU or use the panorama capture path"
@@ -291,6 +299,15 @@ class CaptureRenderer:
             self.bake.warn("NaN or Inf capture pixels (fireflies) were repaired from the other copy or the probe's "
                            "mean; the report's non_finite_pixels counts them")
         return copies.mean(axis=0), copies[0], copies[1]
+
+
+def _has_volume(world):
+    """Whether ``world``'s active output has a Volume shader linked."""
+    tree = rendered_node_tree(world) if world is not None else None
+    if tree is None:
+        return False
+    output = next((node for node in tree.nodes if node.type == 'OUTPUT_WORLD' and node.is_active_output), None)
+    return output is not None and output.inputs["Volume"].is_linked
 
 
 def render_view_layer(scene):
