@@ -17,6 +17,7 @@ from .lamps import add_shadowed_lamps
 from .quality import (
     AUTO_MAX_ORDER,
     AUTO_REFERENCE_ORDER,
+    FIRST_PASS_SAMPLES_PER_COPY,
     LAMP_BAKE_SLACK,
     MAX_SAMPLE_FACTOR,
     SURFACE_P90_AIM,
@@ -95,6 +96,12 @@ class AutoPlan:
     def _set_budget(self, truncation, noise, resolution):
         self.truncation_target, self.noise_target, self.resolution_target = truncation, noise, resolution
         self.noise_target_l00 = noise / surface_noise_gain(AUTO_REFERENCE_ORDER)
+
+    def first_pass_samples(self, requested):
+        """Samples per copy of a render batch's first pass for ``requested`` per copy: at most
+        FIRST_PASS_SAMPLES_PER_COPY, since adaptive sampling brings every batch to the noise target from
+        there (``sample_to_target``) and a request above what the noise needs would only cost time."""
+        return int(min(requested, FIRST_PASS_SAMPLES_PER_COPY))
 
     def max_rays(self):
         """Rays per copy and probe adaptive sampling may spend: MAX_SAMPLE_FACTOR x the requested
@@ -208,28 +215,29 @@ class AutoPlan:
         report, settings = self.report, self.settings
         metadata = volume.metadata
         view = self.check_view(volume, checks)
+        self._node_blocks = {}  # shadow rays cast at visibility-grid nodes, kept for every choice below
         baked = None
         if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
             at_probes = volume.visibility_at(volume.probe_positions().reshape(-1, 3))  # a baked lamp's shadowing
             if node_visibility is not None:  # on the fly is compared at the visibility refinement it would keep
-                volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
-            on_the_fly, visibility = volume, report.get("visibility")
+                volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility,
+                                                everywhere=False)
+            on_the_fly = volume
             volume, baked = self.choose_lamp_storage(volume, view, at_probes)
         kept = self._model(volume, view, baked, node_visibility)
         if baked is not None and baked.any() and not report["surface"]["met"]:
-            kept = self._on_the_fly_if_lower(kept, on_the_fly, visibility, view)
+            kept = self._on_the_fly_if_lower(kept, on_the_fly, view, node_visibility)
         self._write_sentences()
         return kept.replace(metadata=dict(metadata, auto=report))
 
-    def _on_the_fly_if_lower(self, kept, on_the_fly, visibility, view):
-        """``kept``, the volume with some lamps baked that misses T, or ``on_the_fly`` (every lamp on the fly,
-        its ``visibility`` section) taken through the same decisions, when its surface estimate is lower.
-        The storage was compared at order 8 with gradients; the volume kept may have dropped both."""
+    def _on_the_fly_if_lower(self, kept, on_the_fly, view, node_visibility):
+        """``kept``, the volume with some lamps baked that misses T, or ``on_the_fly`` (every lamp on the fly)
+        taken through the same decisions, when its surface estimate is lower. The storage was compared at
+        order 8 with gradients; the volume kept may have dropped both."""
         report = self.report
         with_baked = dict(report)  # _model replaces the sections it writes, so a shallow copy restores them
         missed = report["surface"]["median"]
-        report["visibility"] = visibility
-        trial = self._model(on_the_fly, view, np.zeros(len(on_the_fly.lamps), dtype=bool), None)
+        trial = self._model(on_the_fly, view, np.zeros(len(on_the_fly.lamps), dtype=bool), node_visibility)
         if report["surface"]["median"] >= missed:
             report.clear()
             report.update(with_baked)
@@ -323,7 +331,7 @@ class AutoPlan:
             lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
             visibility_refinement=volume.visibility_refinement,
         )
-        if view is not None and kept.lamps and node_visibility is not None and (baked is None or baked.any()):
+        if view is not None and kept.lamps and node_visibility is not None:
             rows = np.flatnonzero(~baked) if baked is not None else np.arange(len(view.lamps))
             kept = self.choose_visibility(kept, view, rows, node_visibility)
         self.check_surfaces(kept, view, baked)
@@ -400,32 +408,37 @@ class AutoPlan:
         baked[remaining] = False
         return volume, baked
 
-    def choose_visibility(self, volume, view, rows, node_visibility):
+    def choose_visibility(self, volume, view, rows, node_visibility, everywhere=True):
         """``volume`` with the on-the-fly lamps' visibility grid at the cheapest refinement of
         ``quality.refinement_candidates`` (one k for every axis) whose interpolated visibility adds an
         RMS surface error of at most VISIBILITY_SHARE x T at the check probes of ``view``, against the
         check probes' own shadow rays (``surface_error.visibility_errors``); else the candidate with the
         least. ``rows`` are ``volume.lamps`` as rows of ``view.lamps`` (the rows ``node_visibility``
         returns). A trial casts shadow rays at the blocks around the check points only; the chosen
-        refinement then at every probe's block. No renders. Fills the report's ``visibility``."""
+        refinement then at every probe's block (``everywhere``), or nowhere else when the volume is only
+        compared at the check probes (the lamp storage). Rays cast once in a ``decide`` are not cast again.
+        No renders. Fills the report's ``visibility``."""
         checks, lamps = view.checks, volume.lamps
         total, resolution = int(np.prod(volume.resolution)), volume.resolution
         exact = checks.visibility[rows]
         grid = volume.grid_coordinates(checks.points)
         own = volume.visibility_refinement
-        blocks = {own: (visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1),
-                        np.ones(total, dtype=bool))}  # per refinement: blocks (lamps, probes, K), probes filled
+        blocks = self._node_blocks
+        if own == (1, 1, 1) and own not in blocks:  # the probes' own rays: every block of refinement 1 is cast
+            fine = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1)
+            blocks[own] = (np.ones((len(view.lamps), total, 1)), np.ones(total, dtype=bool))
+            blocks[own][0][rows] = fine
 
         def with_blocks(refinement, flat):
             """``volume`` at ``refinement``, the blocks of probes ``flat`` cast (the others' nodes stay 1)."""
-            field, done = blocks.setdefault(refinement, (np.ones((len(lamps), total, int(np.prod(refinement)))),
+            field, done = blocks.setdefault(refinement, (np.ones((len(view.lamps), total, int(np.prod(refinement)))),
                                                          np.zeros(total, dtype=bool)))
             needed = flat[~done[flat]]
             if needed.size:
-                field[:, needed] = np.asarray(node_visibility(needed, refinement))[rows]
+                field[:, needed] = np.asarray(node_visibility(needed, refinement))
                 done[needed] = True
-            fine = visibility_grid.fine_from_blocks(field.reshape((len(lamps),) + resolution + field.shape[-1:]),
-                                                    refinement)
+            fine = visibility_grid.fine_from_blocks(
+                field[rows].reshape((len(lamps),) + resolution + field.shape[-1:]), refinement)
             return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
 
         trials = []
@@ -445,7 +458,7 @@ class AutoPlan:
         met = trials[-1]["rms"] <= target
         chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
         refinement = tuple(chosen["refinement"])
-        kept = with_blocks(refinement, np.arange(total))
+        kept = with_blocks(refinement, np.arange(total) if everywhere else _corner_probes(grid, resolution, refinement))
         self.report["visibility"] = {
             "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
             "budget_capped": budget_capped,

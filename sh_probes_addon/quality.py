@@ -40,6 +40,7 @@ __all__ = [
     "MAX_RESOLUTION_FACTOR",
     "MAX_CAPTURE_RESOLUTION",
     "MIN_SAMPLES_PER_COPY",
+    "FIRST_PASS_SAMPLES_PER_COPY",
     "GRADIENT_GAIN",
     "MAX_SAMPLE_FACTOR",
     "NOISE_AIM",
@@ -92,6 +93,7 @@ TRUNCATION_FLOOR = 0.25  # ... and at least this fraction of the tolerance
 MAX_RESOLUTION_FACTOR = 4  # Auto captures at most this many times the requested resolution ...
 MAX_CAPTURE_RESOLUTION = 48  # ... and at most this (unless the request is finer)
 MIN_SAMPLES_PER_COPY = 4  # fewer and Cycles samples every pixel at the same spot: copies alike, edges biased
+FIRST_PASS_SAMPLES_PER_COPY = 8  # Auto's first pass renders at most this many; adaptive sampling adds the rest
 GRADIENT_GAIN = 0.5  # gradients stay when their Taylor prediction at least halves the neighbour error
 MAX_SAMPLE_FACTOR = 16  # adaptive sampling renders at most this many times the requested samples
 VISIBILITY_SHARE = 1.0  # on-the-fly lamps' interpolated visibility may add an RMS surface error of this x T

@@ -523,6 +523,28 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
 
 
 @pytest.mark.render
+def test_auto_renders_its_first_pass_at_few_samples_and_adds_only_what_the_noise_needs(blender):
+    """A furnace (a constant world around a white convex box: every ray carries L) has no path noise, so
+    Auto asked for 256 spp renders its first pass at FIRST_PASS_SAMPLES_PER_COPY per copy and no more;
+    the request is no floor. The probes still hold pi L for every normal."""
+    import scenes
+    from sh_probes_addon.blender.bake import bake_volume
+
+    scene = blender.context.scene
+    radiance = np.array([0.5, 0.25, 1.0])
+    scenes.world(scene, tuple(radiance))
+    scenes.box(scene, "white", (0.0, 0.0, 0.0), 0.25, scenes.material("white", (1.0, 1.0, 1.0)))
+    volume_object = scenes.volume(scene, (0.1, 0.0, 0.0), (0.8, 0.6, 0.5))
+    settings = BakeSettings(resolution=(2, 2, 2), quality="AUTO", tolerance=0.05, samples=256, capture_resolution=8)
+    result = bake_volume(scene, volume_object, settings)
+    assert result.report["auto"]["samples"]["used_max"] == 2 * quality.FIRST_PASS_SAMPLES_PER_COPY < 256
+    probes = result.volume.probe_positions().reshape(-1, 3)
+    normals = np.random.default_rng(7).normal(size=(len(probes), 3))
+    irradiance = result.volume.irradiance(probes, normals)
+    np.testing.assert_allclose(irradiance, np.broadcast_to(np.pi * radiance, irradiance.shape), rtol=5e-3)
+
+
+@pytest.mark.render
 def test_auto_bake_that_refines_its_grid_resumes_the_first_grid_from_the_checkpoint(blender, tmp_path):
     """The checkpoint keeps the first grid's chunks only: a finer grid's chunks never land beside them, and
     a resume takes the first grid up and bakes the finer grids again, to the same bits."""

@@ -138,6 +138,8 @@ class Bake(AutoRounds, ShadowRays):
         self.capture_path = osl_camera.choose_capture_path(self.scene, self.requested_path)
         self.lay_out()
         self.samples_per_copy = -(-settings.samples // capture.COPIES)
+        if self.auto is not None:  # Auto's first pass; adaptive sampling adds what the noise target asks for
+            self.samples_per_copy = self.auto.first_pass_samples(self.samples_per_copy)
         if self.samples_per_copy < 2:
             self.warn(f"with fewer than {2 * capture.COPIES} samples Cycles puts the one sample of every pixel at "
                       "the same spot: the capture is point-sampled, edges are biased, and the noise estimate reads 0")
@@ -463,6 +465,8 @@ class Bake(AutoRounds, ShadowRays):
             groups = [(np.arange(len(flat)), layout, survey, first)]  # (probe numbers, layout, survey, captures)
             if self.auto is not None:
                 groups = self.auto_captures(renderer, flat, positions, seed, survey, first, ~still_invalid)
+            if self.auto is not None and len(self.pending) == 1:  # the grid's last batch: the scene is synced
+                self.rendered_checks = self.render_checks(renderer)
             shifted = None
             if settings.gradient_mode == "FINITE_DIFFERENCE":
                 shifted = [renderer.radiance(positions + sign * self.fd_step * np.eye(3)[axis], seed)[0]

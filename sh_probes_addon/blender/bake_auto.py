@@ -3,8 +3,8 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
 
 - ``auto_captures``: after a render batch's first pass, captures again at a finer resolution where the
   first is too coarse, and samples every group to the noise target;
-- ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto measures the error at
-  surfaces once a grid is done;
+- ``render_checks`` and ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto
+  measures the error at surfaces once a grid is done, rendered in the step of its last render batch;
 - ``refine_grid``: the volume Auto keeps (its on-the-fly lamps' visibility refinement chosen from shadow
   rays at the visibility grid's nodes, ``timed_node_visibility``) and, while the surface error misses the
   tolerance, a finer grid laid out for the next steps.
@@ -26,13 +26,16 @@ __all__ = ["AutoRounds"]
 class AutoRounds:
     """Auto's steps of a ``Bake`` (its base class); see the module docstring."""
 
+    rendered_checks = None  # render_checks' result from a grid's last render batch, until refine_grid
+
     def refine_grid(self):
         """Auto after a grid's last batch: its check probes, the volume it keeps (``kept``) and the surface
         error there; when that misses the tolerance and ``quality.refined_grid`` allows a finer grid, a
         new AutoPlan for that grid and its batches laid out (True), else False. The checkpoint keeps the
         first grid's batches only (``step``), so a resume takes those up and refines again from them."""
         auto = self.auto
-        checks = self.bake_checks()
+        checks = self.bake_checks(self.rendered_checks)
+        self.rendered_checks = None
         volume = self.assemble()
         self.kept = auto.decide(volume, checks, self.timed_node_visibility)
         surface = auto.report["surface"]
@@ -107,48 +110,74 @@ class AutoRounds:
             renderer.layout = layout
         return groups
 
-    def bake_checks(self, probes=None):
-        """Auto's check probes (surface_error.CheckProbes): up to ``probes`` (surface_error.check_count of the
-        grid unless given), one random point per stratum of a multi-jittered partition of the box at least
-        the surface margin from geometry (the geometry pass's nearest hit; surface_error.choose_checks),
-        captured at the finest capture resolution the bake chose and sampled to its noise target, baked
-        lamps added as at any probe; the on-the-fly lamps' visibility there comes from shadow rays.
-        An empty set when none fits."""
-        settings, auto = self.settings, self.auto
-        total = int(np.prod(settings.resolution))
+    def _check_candidates(self, probes):
+        """(probes, candidate points (CHECK_CANDIDATES, probes, 3)) of this grid's check probes: the
+        count is surface_error.check_count of the grid unless ``probes`` is given; the points follow
+        from the seed and the render-batch count alone."""
+        settings = self.settings
         probes = surface_error.check_count(settings.resolution) if probes is None else probes
         rng = np.random.default_rng(capture.render_seed(settings.seed, len(self.render_batches)))
-        candidates = surface_error.check_positions(self.world_from_grid, settings.resolution, probes, rng,
-                                                   surface_error.CHECK_CANDIDATES)
-        seed = capture.render_seed(settings.seed, len(self.render_batches) + 1)
-        if auto.distant is not None:  # nothing to render, nothing to keep clear of
-            positions = candidates[0]
-            coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included
-            return surface_error.CheckProbes(positions, coefficients, np.ones((len(self.on_the_fly), len(positions))),
-                                             np.zeros(len(positions)))
+        return probes, surface_error.check_positions(self.world_from_grid, settings.resolution, probes, rng,
+                                                     surface_error.CHECK_CANDIDATES)
+
+    def render_checks(self, renderer, probes=None):
+        """Render Auto's check probes with ``renderer`` (a prepared CaptureRenderer, the last render batch's
+        when it comes from there, so the scene is not synchronised again): up to ``probes``
+        (surface_error.check_count of the grid unless given), one random point per stratum of a
+        multi-jittered partition of the box at least the surface margin from geometry (the geometry
+        pass's nearest hit; surface_error.choose_checks), captured at the finest capture resolution the
+        bake chose and sampled to its noise target. Returns (positions, layout, survey, captured) for
+        ``bake_checks``; positions is empty when none fits."""
+        settings, auto = self.settings, self.auto
+        probes, candidates = self._check_candidates(probes)
         candidates = candidates.reshape(-1, 3)
+        seed = capture.render_seed(settings.seed, len(self.render_batches) + 1)
         resolution = max([record["resolution"] for record in auto.captures if record["again"]],
                          default=settings.capture_resolution)
         layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
         margin = surface_error.surface_margin(self.world_from_grid, settings.resolution)
-        with self.prepared_renderer("sh_probes_check_") as renderer:
-            renderer.layout = layout
+        used = renderer.layout
+        renderer.layout = layout
+        try:
             survey = renderer.survey(candidates, seed)
             clear = (survey.distances.min(axis=1) >= margin) & ~validity.invalid_mask(
                 survey.backface_fraction, settings.validity_threshold)
             chosen = surface_error.choose_checks(clear.reshape(surface_error.CHECK_CANDIDATES, -1), probes)
             positions = candidates[chosen]
             if not len(chosen):
-                return surface_error.CheckProbes(positions, np.zeros((0, sh.coeff_count(settings.lmax), 3)),
-                                                 np.zeros((len(self.on_the_fly), 0)), np.zeros(0))
+                return positions, layout, None, None
             first = renderer.radiance(positions, seed, self.samples_per_copy)
             captured, _, _ = quality.sample_to_target(
                 lambda count, number: renderer.radiance(positions, seed + number, count), first,
                 self.samples_per_copy, layout.solid_angles, auto.noise_target_l00,
                 max(self.samples_per_copy, auto.max_rays() // resolution**2))
+        finally:
+            renderer.layout = used
+        return positions, layout, survey.subset(chosen), captured
+
+    def bake_checks(self, rendered=None, probes=None):
+        """Auto's check probes (surface_error.CheckProbes) from ``render_checks``' result ``rendered``
+        (rendered here, in a step of their own, when None): projected, baked lamps added with their
+        shadow rays as at any probe; the on-the-fly lamps' visibility there comes from shadow rays.
+        A distant-light volume's are projected from the world, with nothing rendered. An empty set
+        when none fits."""
+        settings, auto = self.settings, self.auto
+        total = int(np.prod(settings.resolution))
+        if auto.distant is not None:  # nothing to render, nothing to keep clear of
+            positions = self._check_candidates(probes)[1][0]
+            coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included
+            return surface_error.CheckProbes(positions, coefficients, np.ones((len(self.on_the_fly), len(positions))),
+                                             np.zeros(len(positions)))
+        if rendered is None:
+            with self.prepared_renderer("sh_probes_check_") as renderer:
+                rendered = self.render_checks(renderer, probes)
+        positions, layout, survey, captured = rendered
+        if not len(positions):
+            return surface_error.CheckProbes(positions, np.zeros((0, sh.coeff_count(settings.lmax), 3)),
+                                             np.zeros((len(self.on_the_fly), 0)), np.zeros(0))
         started = time.perf_counter()
         coefficients, noise, _ = probe_batch.project_captures(
-            [(np.arange(len(chosen)), layout, survey.subset(chosen), captured)], len(chosen), settings.lmax, False)
+            [(np.arange(len(positions)), layout, survey, captured)], len(positions), settings.lmax, False)
         self.timer.add("projection", started)
         started = time.perf_counter()
         visibility = self.shadowed(total + np.arange(len(positions)), positions)
