@@ -209,9 +209,9 @@ class AutoPlan:
         """The volume Auto keeps: the order, gradients and zonal model chosen from ``volume`` (baked
         at the working settings), the user's window applied last. Fills ``report``; with ``checks``
         (``surface_error.CheckProbes``) its ``surface`` section too (``check_surfaces``), and with
-        ``node_visibility`` too (``Bake.node_visibility``: (probes, refinement) -> the visibility
-        (volume.lamps, n, kx ky kz) at their blocks' nodes) the visibility refinement of the lamps left
-        on the fly (``choose_visibility``)."""
+        ``node_visibility`` too (``Bake.visibility_at_nodes``: (probes, nodes, refinement, rows) -> the
+        visibility (rows, m) of those lamps at those nodes of those probes' blocks) the visibility
+        refinement of the lamps left on the fly (``choose_visibility``)."""
         report, settings = self.report, self.settings
         metadata = volume.metadata
         view = self.check_view(volume, checks)
@@ -420,25 +420,31 @@ class AutoPlan:
         No renders. Fills the report's ``visibility``."""
         checks, lamps = view.checks, volume.lamps
         total, resolution = int(np.prod(volume.resolution)), volume.resolution
+        rows = np.asarray(rows, dtype=np.int64)
         exact = checks.visibility[rows]
         grid = volume.grid_coordinates(checks.points)
         own = volume.visibility_refinement
+        # Per refinement: (field (view lamps, probes, K), cast (view lamps, probes, K)); unread nodes stay 1.
         blocks = self._node_blocks
-        if own == (1, 1, 1) and own not in blocks:  # the probes' own rays: every block of refinement 1 is cast
-            fine = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1)
-            blocks[own] = (np.ones((len(view.lamps), total, 1)), np.ones(total, dtype=bool))
-            blocks[own][0][rows] = fine
+        if own not in blocks:  # the volume's own grid: the probes' own rays under Auto's working settings
+            count = int(np.prod(own))
+            blocks[own] = (np.ones((len(view.lamps), total, count)), np.zeros((len(view.lamps), total, count), bool))
+            blocks[own][0][rows] = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(
+                len(lamps), total, count)
+            blocks[own][1][rows] = True
 
-        def with_blocks(refinement, flat):
-            """``volume`` at ``refinement``, the blocks of probes ``flat`` cast (the others' nodes stay 1)."""
-            field, done = blocks.setdefault(refinement, (np.ones((len(view.lamps), total, int(np.prod(refinement)))),
-                                                         np.zeros(total, dtype=bool)))
-            needed = flat[~done[flat]]
-            if needed.size:
-                field[:, needed] = np.asarray(node_visibility(needed, refinement))
-                done[needed] = True
-            fine = visibility_grid.fine_from_blocks(
-                field[rows].reshape((len(lamps),) + resolution + field.shape[-1:]), refinement)
+        def with_nodes(refinement, probes, nodes):
+            """``volume`` at ``refinement``, the nodes ``nodes`` of probes ``probes``' blocks cast."""
+            count = int(np.prod(refinement))
+            field, cast = blocks.setdefault(refinement, (np.ones((len(view.lamps), total, count)),
+                                                         np.zeros((len(view.lamps), total, count), bool)))
+            needed = ~np.all(cast[rows][:, probes, nodes], axis=0)
+            if np.any(needed):
+                probes, nodes = probes[needed], nodes[needed]
+                field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
+                cast[rows[:, None], probes, nodes] = True
+            fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(lamps),) + resolution + (count,)),
+                                                    refinement)
             return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
 
         trials = []
@@ -447,8 +453,8 @@ class AutoPlan:
         normals = view.normals
         points = np.broadcast_to(checks.points[:, None, :], normals.shape)
         for refinement in candidates:
-            owners = _corner_probes(grid, resolution, refinement)
-            seen = with_blocks(refinement, owners).visibility_at(points, normals)  # read as irradiance reads it
+            seen = with_nodes(refinement, *_corner_nodes(grid, resolution, refinement)).visibility_at(
+                points, normals)  # read as irradiance reads it
             errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
             trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
                            "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
@@ -458,7 +464,9 @@ class AutoPlan:
         met = trials[-1]["rms"] <= target
         chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
         refinement = tuple(chosen["refinement"])
-        kept = with_blocks(refinement, np.arange(total) if everywhere else _corner_probes(grid, resolution, refinement))
+        every = (np.repeat(np.arange(total), int(np.prod(refinement))),
+                 np.tile(np.arange(int(np.prod(refinement))), total))
+        kept = with_nodes(refinement, *(every if everywhere else _corner_nodes(grid, resolution, refinement)))
         self.report["visibility"] = {
             "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
             "budget_capped": budget_capped,
@@ -524,15 +532,17 @@ class AutoPlan:
         return windowed, gradients
 
 
-def _corner_probes(grid, resolution, refinement):
-    """The probes (flat numbers) whose blocks hold the trilinear corner nodes of probe grid coordinates
-    ``grid`` (n, 3) on the visibility grid of ``refinement``: the nodes an interpolation there reads, on a
-    finer grid also those of a read on any surface's open side (at most one node layer off per axis)."""
+def _corner_nodes(grid, resolution, refinement):
+    """The visibility-grid nodes an interpolation at probe grid coordinates ``grid`` (n, 3) reads on the grid
+    of ``refinement``, on a finer grid also those of a read on any surface's open side (at most one node
+    layer off per axis): (probes (m,), nodes (m,)), each node once, as its probe's flat number and its
+    number in that probe's block (``visibility_grid.block_offsets``)."""
     k = np.asarray(refinement)
     fine = visibility_grid.fine_from_grid(grid, refinement)
     if visibility_grid.reads_open_side(refinement):
         steps = np.stack(np.meshgrid(*[(-1.0, 0.0, 1.0)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
         fine = (fine[:, None, :] + steps).reshape(-1, 3)
-    owners = [np.ravel_multi_index((index // k).T, resolution)
-              for index, _ in visibility_grid.lattice_corners(fine, visibility_grid.fine_resolution(resolution, k))]
-    return np.unique(np.concatenate(owners)) if owners else np.zeros(0, dtype=np.int64)
+    lattice = visibility_grid.fine_resolution(resolution, k)
+    indices = np.unique(np.concatenate([index for index, _ in visibility_grid.lattice_corners(fine, lattice)]), axis=0)
+    return (np.ravel_multi_index((indices // k).T, resolution),
+            np.ravel_multi_index((indices % k).T, tuple(int(n) for n in k)))

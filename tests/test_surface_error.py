@@ -236,12 +236,12 @@ def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64,
                                              visibility_of(points)[None], np.zeros(len(points)))
     asked = []
 
-    def node_visibility(flat, refinement):
-        asked.append((tuple(refinement), len(flat)))
-        grid = np.stack(np.unravel_index(flat, resolution), axis=-1)[:, None, :] + visibility_grid.block_offsets(
-            refinement)
-        nodes = grid.reshape(-1, 3) @ world_from_grid[:3, :3].T + world_from_grid[:3, 3]
-        return visibility_of(nodes).reshape(1, len(flat), -1)
+    def node_visibility(probes, nodes, refinement, rows):
+        assert list(rows) == [0]
+        asked.extend((tuple(refinement), probe, node) for probe, node in zip(probes, nodes))
+        offsets = visibility_grid.block_offsets(refinement)[nodes]
+        grid = np.stack(np.unravel_index(probes, resolution), axis=-1) + offsets
+        return visibility_of(grid @ world_from_grid[:3, :3].T + world_from_grid[:3, 3])[None]
 
     return plan, volume, check_probes, node_visibility, asked
 
@@ -274,9 +274,25 @@ def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_ed
     assert trial["rms"] == pytest.approx(np.sqrt(np.mean(errors**2)), rel=1e-3)
     assert trial["rms"] <= quality.VISIBILITY_SHARE * 0.03 < section["trials"][0]["rms"]
     assert all(earlier["rms"] > section["target_rms"] for earlier in section["trials"][:-1])
-    for tried in {chosen for chosen, _ in asked}:  # each block's rays are cast once
-        assert sum(count for chosen, count in asked if chosen == tried) <= 16
+    assert len(set(asked)) == len(asked)  # each node's rays are cast once, the kept refinement's at every node
+    assert sum(chosen == refinement for chosen, _, _ in asked) == 16 * int(np.prod(refinement))
     assert any("shadow-visibility grid" in line for line in plan.report["modelled"])
+
+
+def test_auto_visibility_trials_cast_only_the_nodes_the_check_points_read(rng):
+    """A few check points in a large grid: a trial refinement casts the nodes around them (at most 4^3 per
+    point: the trilinear corners and the open side's layer beyond them), not the grid; the kept one every node."""
+    def stripes(points):  # shadow edges 0.05 m apart: no refinement meets the tolerance, so every one is tried
+        return (np.sin(60.0 * np.asarray(points)[:, 0]) > 0.0).astype(np.float64)
+
+    plan, volume, checks, node_visibility, asked = sun_over_sky(stripes, rng, 0.01, resolution=(8, 4, 4), checks=4)
+    kept = plan.decide(volume, checks, node_visibility)
+    tried = [tuple(trial["refinement"]) for trial in plan.report["visibility"]["trials"]]
+    assert len(tried) == 4 and kept.visibility_refinement in tried
+    for refinement in set(tried[1:]) - {kept.visibility_refinement}:
+        assert 0 < sum(chosen == refinement for chosen, _, _ in asked) <= 4**3 * len(checks.points)
+    assert sum(chosen == kept.visibility_refinement for chosen, _, _ in asked) == 128 * int(
+        np.prod(kept.visibility_refinement))
 
 
 def test_auto_keeps_the_probe_grid_for_visibility_that_interpolates_exactly(rng):

@@ -6,11 +6,11 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
 - ``render_checks`` and ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto
   measures the error at surfaces once a grid is done, rendered in the step of its last render batch;
 - ``refine_grid``: the volume Auto keeps (its on-the-fly lamps' visibility refinement chosen from shadow
-  rays at the visibility grid's nodes, ``timed_node_visibility``) and, while the surface error misses the
+  rays at the visibility grid's nodes, ``timed_visibility_at_nodes``) and, while the surface error misses the
   tolerance, a finer grid laid out for the next steps.
 
 They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
-``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``node_visibility``).
+``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``visibility_at_nodes``).
 """
 
 import dataclasses
@@ -37,7 +37,7 @@ class AutoRounds:
         checks = self.bake_checks(self.rendered_checks)
         self.rendered_checks = None
         volume = self.assemble()
-        self.kept = auto.decide(volume, checks, self.timed_node_visibility)
+        self.kept = auto.decide(volume, checks, self.timed_visibility_at_nodes)
         surface = auto.report["surface"]
         requested = auto.settings if not self.grid_rounds else self.grid_rounds[0]["settings"]
         self.grid_rounds.append({"settings": auto.settings, "resolution": list(auto.settings.resolution),
@@ -67,11 +67,11 @@ class AutoRounds:
                              f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
         return True
 
-    def timed_node_visibility(self, flat, refinement):
-        """``Bake.node_visibility`` for Auto's choice of the visibility refinement, timed as the bake's lamps."""
+    def timed_visibility_at_nodes(self, probes, nodes, refinement, rows):
+        """``Bake.visibility_at_nodes`` for Auto's choice of the visibility refinement, timed as the bake's lamps."""
         started = time.perf_counter()
         try:
-            return self.node_visibility(flat, refinement)
+            return self.visibility_at_nodes(probes, nodes, refinement, rows)
         finally:
             self.timer.add("lamps", started)
 

@@ -28,21 +28,31 @@ class ShadowRays:
 
     def node_visibility(self, flat, refinement):
         """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
-        the blocks of probes ``flat`` (n,) for ``refinement``, shadow rays hashed by node. A node stands at
-        its grid position (a relocated probe moves its capture, not the field's nodes) unless it is inside
-        geometry, where it would read 0 and darken the lit surface next to it: then it moves out past the
-        nearest enclosing surface (``visibility_grid.node_relocations``)."""
-        if not self.on_the_fly:
-            return np.ones((0, len(flat), int(np.prod(refinement))))
+        the blocks of probes ``flat`` (n,) for ``refinement`` (``visibility_at_nodes`` at every node)."""
+        count = int(np.prod(refinement))
+        flat = np.asarray(flat, dtype=np.int64)
+        visibility = self.visibility_at_nodes(np.repeat(flat, count), np.tile(np.arange(count), len(flat)), refinement)
+        return visibility.reshape(len(visibility), len(flat), count)
+
+    def visibility_at_nodes(self, probes, nodes, refinement, rows=None):
+        """The visibility (len(rows), m) of the on-the-fly lamps ``rows`` (numbers in ``on_the_fly``, all by
+        default) at the visibility-grid nodes ``nodes`` (m,) (numbers in ``visibility_grid.block_offsets``)
+        of the blocks of probes ``probes`` (m,) for ``refinement``, shadow rays hashed by node, so a node
+        reads the same whatever else is cast with it. A node stands at its grid position (a relocated probe
+        moves its capture, not the field's nodes) unless it is inside geometry, where it would read 0 and
+        darken the lit surface next to it: then it moves out past the nearest enclosing surface
+        (``visibility_grid.node_relocations``)."""
+        lamps = self.on_the_fly if rows is None else [self.on_the_fly[row] for row in rows]
+        probes, nodes = np.asarray(probes, dtype=np.int64), np.asarray(nodes, dtype=np.int64)
+        if not lamps:
+            return np.ones((0, len(probes)))
         offsets = visibility_grid.block_offsets(refinement)
-        grid = capture.grid_indices(self.settings.resolution, flat)[:, None, :] + offsets
-        positions = capture.grid_positions(self.world_from_grid, grid.reshape(-1, 3))
+        grid = capture.grid_indices(self.settings.resolution, probes) + offsets[nodes]
+        positions = capture.grid_positions(self.world_from_grid, grid)
         positions = positions + self._node_moves(positions, refinement)
         # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
-        node_ids = 2 * int(np.prod(self.settings.resolution)) + (
-            np.asarray(flat)[:, None] * len(offsets) + np.arange(len(offsets))).reshape(-1)
-        visibility = self._cast(self.on_the_fly, positions, node_ids, "nodes")
-        return visibility.reshape(len(self.on_the_fly), len(flat), len(offsets))
+        node_ids = 2 * int(np.prod(self.settings.resolution)) + probes * len(offsets) + nodes
+        return self._cast(lamps, positions, node_ids, "nodes")
 
     def shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
