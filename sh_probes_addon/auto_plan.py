@@ -19,6 +19,7 @@ from .quality import (
     AUTO_REFERENCE_ORDER,
     LAMP_BAKE_SLACK,
     MAX_SAMPLE_FACTOR,
+    RESOLUTION_STEP,
     SURFACE_P90_AIM,
     VISIBILITY_SHARE,
     again_limit,
@@ -82,7 +83,7 @@ class AutoPlan:
         values = settings.to_dict()
         values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
                       gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC",
-                      capture_resolution=settings.capture_resolution + settings.capture_resolution % 2,
+                      capture_resolution=-(-settings.capture_resolution // RESOLUTION_STEP) * RESOLUTION_STEP,
                       lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode,
                       visibility_refinement=(1, 1, 1))  # Auto chooses the refinement from the check probes
         self.working_settings = BakeSettings.from_dict(values)
@@ -118,7 +119,7 @@ class AutoPlan:
         ``resolution_errors`` must meet the resolution target in ``budget_statistic`` (median within it,
         p90 within SURFACE_P90_AIM x it). When it does not, the valid probes above the ``again_limit``
         go again, at the resolution that brings the statistic to the target (``resolution_for``: every
-        error, and so the statistic, falls as 1 / R), with the rays that their noise needs
+        error, and so the statistic, falls as R^-p, p the batch's measured order), with the rays that their noise needs
         (``samples_at_resolution``). Returns (again (n,) bool, resolution, samples per copy).
         """
         mean, copy_a, copy_b = first
@@ -130,7 +131,7 @@ class AutoPlan:
             self._set_budget(*shared_budget(self.settings.tolerance, needed))
             self.report["budget"] = {"truncation_needed_first_pass": needed}
         # The estimates, their noise taken out: a probe's is noisy, the median and p90 over probes are not.
-        errors, _ = resolution_errors(copy_a, copy_b, height, width, basis)
+        errors, _, order = resolution_errors(copy_a, copy_b, height, width, basis, valid)
         self.resolution_error[flat] = errors
         counted = errors[valid]
         level = budget_statistic(counted)
@@ -141,11 +142,12 @@ class AutoPlan:
                   "error_median": float(np.median(counted)) if counted.size else 0.0,
                   "error_p90": float(np.percentile(counted, 90)) if counted.size else 0.0, "error_level": level,
                   "limit": limit if math.isfinite(limit) else None,
-                  "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}
+                  "order": order, "resolution": resolution, "capped": False, "samples_per_copy": int(samples)}
         self.captures.append(record)
         if not np.any(again):
             return again, resolution, int(samples)
-        chosen, capped = resolution_for(level, resolution, self.resolution_target, self.settings.capture_resolution)
+        chosen, capped = resolution_for(level, resolution, self.resolution_target, self.settings.capture_resolution,
+                                        order)
         if chosen == resolution:  # the cap is the resolution already: more pixels are not allowed
             record["capped"] = True
             return np.zeros_like(again), resolution, int(samples)
@@ -157,9 +159,10 @@ class AutoPlan:
 
     def record_capture(self, flat, copy_a, copy_b, height, width, basis):
         """The resolution errors of probes captured again (``flat``), measured at their new capture."""
-        errors, _ = resolution_errors(copy_a, copy_b, height, width, basis)
+        errors, _, order = resolution_errors(copy_a, copy_b, height, width, basis)
         self.resolution_error[flat] = errors
         record = self.captures[-1]
+        record["order_after"] = order
         record["error_max_after"] = max(record.get("error_max_after", 0.0), float(errors.max()))
 
     def progress_state(self, captures_from=0, samples_from=0):

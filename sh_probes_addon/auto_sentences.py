@@ -108,11 +108,11 @@ def _resolution_sentences(section, modelled, skipped):
     target = section["target"]
     if working != requested:
         modelled.append(f"capture resolution {working} instead of {requested}: the resolution "
-                        "check bins pixels 2 x 2, which needs an even resolution")
+                        "check bins pixels 2 x 2 twice, which needs a multiple of 4")
     first = (f"the first pass at capture {working} left a discretisation error of median "
              f"{section['error_median_first']:.3g}, p90 {section['error_p90_first']:.3g} (the render batch with "
-             f"the most), max {section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2, "
-             "first order)")
+             f"the most), max {section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2 and "
+             f"4 x 4: error ~ R^-p, p {min(record['order'] for record in section['chunks']):.2f} at least)")
     if not section["probes_again"]:
         modelled.append(f"capture resolution {working}: {first}, within the resolution target {target:.3g} "
                         f"(median; p90 within {SURFACE_P90_AIM:g}x)")
@@ -120,7 +120,7 @@ def _resolution_sentences(section, modelled, skipped):
         modelled.append(
             f"capture resolution {chosen} for {section['probes_again']} probes: {first}, above the resolution "
             f"target {target:.3g} (median; p90 within {SURFACE_P90_AIM:g}x), so the probes above "
-            f"{section['limit']:.3g} went again, and error ~ 1 / R asks for {chosen}; measured again there: "
+            f"{section['limit']:.3g} went again, and error ~ R^-p asks for {chosen}; measured again there: "
             f"{section['error_max_again']:.3g} at most; the samples were spread over the finer pixels "
             "(noise follows rays, not pixels)")
     if any(record["capped"] for record in section["chunks"]) and section["error_level"] > target:

@@ -39,6 +39,9 @@ __all__ = [
     "TRUNCATION_FLOOR",
     "MAX_RESOLUTION_FACTOR",
     "MAX_CAPTURE_RESOLUTION",
+    "RESOLUTION_STEP",
+    "CONVERGENCE_ORDER_MIN",
+    "CONVERGENCE_ORDER_MAX",
     "MIN_SAMPLES_PER_COPY",
     "GRADIENT_GAIN",
     "MAX_SAMPLE_FACTOR",
@@ -60,6 +63,8 @@ __all__ = [
     "relative_irradiance_error",
     "truncation_errors",
     "binned",
+    "level_changes",
+    "convergence_order",
     "resolution_errors",
     "resolution_cap",
     "resolution_for",
@@ -91,6 +96,9 @@ TRUNCATION_MARGIN = 1.5  # after the first pass truncation keeps this times what
 TRUNCATION_FLOOR = 0.25  # ... and at least this fraction of the tolerance
 MAX_RESOLUTION_FACTOR = 4  # Auto captures at most this many times the requested resolution ...
 MAX_CAPTURE_RESOLUTION = 48  # ... and at most this (unless the request is finer)
+RESOLUTION_STEP = 4  # Auto's capture resolutions are multiples of this: the order check bins pixels twice
+CONVERGENCE_ORDER_MIN = 1.0  # the resolution error falls at least as 1 / R (an emitter smaller than a pixel) ...
+CONVERGENCE_ORDER_MAX = 2.0  # ... and at most as 1 / R^2 (edges and smooth light: benchmarks/capture_resolution.py)
 MIN_SAMPLES_PER_COPY = 4  # fewer and Cycles samples every pixel at the same spot: copies alike, edges biased
 GRADIENT_GAIN = 0.5  # gradients stay when their Taylor prediction at least halves the neighbour error
 MAX_SAMPLE_FACTOR = 16  # adaptive sampling renders at most this many times the requested samples
@@ -211,42 +219,81 @@ def choose_order(coefficients, target, max_order=AUTO_MAX_ORDER, mask=None):
     return min(int(max_order), needed), needed, per_probe, errors
 
 
-def binned(images, height, width):
-    """Captures (n, H*W, C), rows top to bottom, with every pixel replaced by the mean of its 2 x 2
-    block: the same pixels at half the resolution, kept on the fine grid.
+def binned(images, height, width, factor=2):
+    """Captures (n, H*W, C), rows top to bottom, with every pixel replaced by the mean of its ``factor`` x
+    ``factor`` block: the same pixels at 1 / factor the resolution, kept on the fine grid.
 
-    Both layouts nest: a coarse tile pixel is the union of four fine ones (the equal-area map cuts
+    Both layouts nest: a coarse tile pixel is the union of factor^2 fine ones (the equal-area map cuts
     [-1, 1]^2 into R x R equal squares), and so is a coarse panorama pixel. Cycles' value of a pixel
-    is the mean over its raster area, so the block mean is what the half-resolution render would
-    hold, and its coarse basis integral is the sum of the four fine ones: projecting this through
-    the fine basis is the exact half-resolution projection.
+    is the mean over its raster area, so the block mean is what the coarser render would hold, and its
+    coarse basis integral is the sum of the fine ones: projecting this through the fine basis is the
+    exact coarser projection.
     """
     images = np.asarray(images, dtype=np.float64)
-    if height % 2 or width % 2:
-        raise ValueError(f"binning needs an even capture, got {height} x {width}")
-    blocks = images.reshape(images.shape[0], height // 2, 2, width // 2, 2, images.shape[-1])
+    if height % factor or width % factor:
+        raise ValueError(f"binning {factor} x {factor} needs a capture of multiples of {factor}, got {height} x {width}")
+    blocks = images.reshape(images.shape[0], height // factor, factor, width // factor, factor, images.shape[-1])
     means = blocks.mean(axis=(2, 4), keepdims=True)
     return np.broadcast_to(means, blocks.shape).reshape(images.shape)
 
 
-def resolution_errors(copy_a, copy_b, height, width, basis):
-    """Discretisation error (n,) of each probe's capture at its resolution, in err's measure, and the
-    noise (n,) of that estimate.
+def level_changes(copy_a, copy_b, height, width, basis, levels=2):
+    """How each probe's projection changes from one resolution to half of it, in err's measure:
+    (changes (n, levels), noise (n, levels)), column j the change from R / 2^j to R / 2^(j+1).
 
-    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its
-    projection. With first-order convergence, e(R) = C / R, the half-resolution projection errs
-    by 2 e(R), so c_R - c_(R/2) = -e(R): err of that difference estimates the error at R. Faster
-    convergence makes it an overestimate (3x for second order). The difference's own noise is
-    removed in quadrature: (a - b) / 2 has the noise of the copies' mean; that noise is returned,
+    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its projection.
+    Each change is measured on the copies' mean with its own noise removed in quadrature: the copies'
+    half difference (a - b) / 2, binned the same way, has the noise of their mean; that noise is returned,
     because on a noisy capture it is as large as what is left.
     """
     mean, half_difference = 0.5 * (copy_a + copy_b), 0.5 * (copy_a - copy_b)
-    coarse_change = project(mean - binned(mean, height, width), basis)
-    noise_change = project(half_difference - binned(half_difference, height, width), basis)
     reference = project(mean, basis[:, :1])
-    signal = relative_irradiance_error(coarse_change, reference)
-    noise = relative_irradiance_error(noise_change, reference)
-    return np.sqrt(np.maximum(signal**2 - noise**2, 0.0)), noise
+    changes, noises = [], []
+    fine_mean, fine_noise = np.asarray(mean, dtype=np.float64), np.asarray(half_difference, dtype=np.float64)
+    for level in range(levels):
+        factor = 2 ** (level + 1)
+        coarse_mean, coarse_noise = binned(mean, height, width, factor), binned(half_difference, height, width, factor)
+        signal = relative_irradiance_error(project(fine_mean - coarse_mean, basis), reference)
+        noise = relative_irradiance_error(project(fine_noise - coarse_noise, basis), reference)
+        changes.append(np.sqrt(np.maximum(signal**2 - noise**2, 0.0)))
+        noises.append(noise)
+        fine_mean, fine_noise = coarse_mean, coarse_noise
+    return np.stack(changes, axis=-1), np.stack(noises, axis=-1)
+
+
+def convergence_order(changes, valid=None):
+    """The order p with e(R) ~ R^-p of a batch's resolution error, from ``level_changes`` (n, 2) of the
+    probes that count (``valid`` (n,) bool): with e(R) = C R^-p the change from R/2 to R/4 is 2^p times
+    the change from R to R/2, so p = log2 of their ratio, pooled over the probes (root sum of squares: one
+    probe's ratio is noisy), within [CONVERGENCE_ORDER_MIN, CONVERGENCE_ORDER_MAX]; the minimum when the
+    batch's pixels do not change at all. At R/4 = 3 px the coarsest level is far from the asymptote and
+    reads a lower order than the true one (1.3-1.7 where it is 2, benchmarks/capture_resolution.py):
+    the estimate errs high there, never low."""
+    changes = np.asarray(changes, dtype=np.float64)
+    if valid is not None:
+        changes = changes[np.asarray(valid, dtype=bool)]
+    fine, coarse = np.sum(changes[:, 0] ** 2), np.sum(changes[:, 1] ** 2)
+    if not fine > 0.0:
+        return CONVERGENCE_ORDER_MIN
+    return float(np.clip(0.5 * math.log2(max(coarse / fine, 1.0)), CONVERGENCE_ORDER_MIN, CONVERGENCE_ORDER_MAX))
+
+
+def resolution_errors(copy_a, copy_b, height, width, basis, valid=None):
+    """Discretisation error (n,) of each probe's capture at its resolution, in err's measure, the noise
+    (n,) of that estimate and the batch's convergence order p.
+
+    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its
+    projection; ``valid`` (n,) bool the probes whose order counts. With e(R) = C R^-p the capture at
+    R / 2 errs by 2^p e(R), so c_R - c_(R/2) = -(2^p - 1) e(R): err of that difference over 2^p - 1
+    estimates the error at R (Richardson). The order is the batch's (``convergence_order``, from a
+    second binning: R / 4) and CONVERGENCE_ORDER_MIN, which bounds the error, where R is not a multiple
+    of 4. The difference's own noise is removed in quadrature (``level_changes``).
+    """
+    measurable = height % 4 == 0 and width % 4 == 0
+    changes, noise = level_changes(copy_a, copy_b, height, width, basis, levels=2 if measurable else 1)
+    order = convergence_order(changes, valid) if measurable else CONVERGENCE_ORDER_MIN
+    scale = 2.0**order - 1.0
+    return changes[:, 0] / scale, noise[:, 0] / scale, order
 
 
 def resolution_cap(requested):
@@ -255,20 +302,20 @@ def resolution_cap(requested):
     return max(int(requested), min(MAX_RESOLUTION_FACTOR * int(requested), MAX_CAPTURE_RESOLUTION))
 
 
-def resolution_for(error, resolution, target, requested=None):
+def resolution_for(error, resolution, target, requested=None, order=CONVERGENCE_ORDER_MIN):
     """(capture resolution, capped) meeting ``target`` from a discretisation ``error`` at ``resolution``.
 
-    First order: the error at R' is error * R / R', so R' = R * error / target, rounded up to even
-    (binning, and the tile map's kink along pixel diagonals, need even R), within ``resolution_cap``
-    of ``requested`` (default ``resolution``) rounded down to even; ``capped`` says the cap stopped
-    short of the target.
+    The error falls as R^-order (``resolution_errors``' order): R' = R (error / target)^(1 / order), rounded
+    up to a multiple of RESOLUTION_STEP (binning twice, and the tile map's kink along pixel diagonals,
+    need it), within ``resolution_cap`` of ``requested`` (default ``resolution``) rounded down to that
+    step; ``capped`` says the cap stopped short of the target.
     """
     cap = resolution_cap(resolution if requested is None else requested)
-    cap -= cap % 2
+    cap -= cap % RESOLUTION_STEP
     if error <= target:
         return int(resolution), False
-    wanted = math.ceil(resolution * error / target * (1.0 - 1e-12))  # an exact multiple is not rounded up
-    wanted += wanted % 2
+    wanted = math.ceil(resolution * (error / target) ** (1.0 / order) * (1.0 - 1e-12))  # an exact fit is not rounded up
+    wanted = -(-wanted // RESOLUTION_STEP) * RESOLUTION_STEP
     return max(int(resolution), min(wanted, cap)), wanted > cap
 
 
@@ -277,8 +324,8 @@ def again_limit(errors, target):
     probes that count: inf when their ``budget_statistic`` s meets ``target`` already; ``target`` when their
     median misses it (every probe above it goes); else SURFACE_P90_AIM x ``target``, the p90 aim: only
     the tail above it goes, which brings the p90 within the aim and leaves the median as it is. Captured
-    again at R s / target (errors ~ 1 / R), the probes at or under the median (or the p90) end within the
-    target (or its aim), so the statistic meets the target."""
+    again at R (s / target)^(1 / p) (errors ~ R^-p, one p for the batch), the probes at or under the
+    median (or the p90) end within the target (or its aim), so the statistic meets the target."""
     errors = np.asarray(errors, dtype=np.float64).reshape(-1)
     if budget_statistic(errors) <= target:
         return math.inf

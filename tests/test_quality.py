@@ -149,18 +149,39 @@ def cap_truth(half_angle, lmax=quality.AUTO_REFERENCE_ORDER):
     return grey(sh.disc(CAP_AXIS, half_angle, lmax) + CAP_SKY * sh.disc(CAP_AXIS, math.pi, lmax))[None]
 
 
-def cap_error(resolution, half_angle):
-    """(true error of the capture's projection against the closed form, the estimate from its pixels)."""
-    image, basis = cap_capture(resolution, half_angle), capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER)
-    truth = cap_truth(half_angle)
-    true = quality.relative_irradiance_error(capture.project(image, basis) - truth, truth)[0]
-    return true, quality.resolution_errors(image, image, resolution, resolution, basis)[0][0]
+def cap_batch(resolution, count=16, fine=480, seed=3):
+    """A render batch of ``count`` caps (random axes, half angles 0.08-0.6) over CAP_SKY as tiles would hold
+    them, each pixel the mean over its area by the midpoint rule on (fine / R)^2 points: (tiles (n, R*R, 3),
+    their closed-form SH (n, K, 3))."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(count, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(0.08, 0.6, count)
+    sub = fine // resolution
+    directions = capture.tile_directions(resolution * sub)
+    inside = (directions @ axes.T >= np.cos(angles)).reshape(resolution, sub, resolution, sub, count)
+    tiles = inside.mean(axis=(1, 3)).reshape(resolution * resolution, count).T + CAP_SKY
+    truth = [grey(sh.disc(axis, angle, quality.AUTO_REFERENCE_ORDER) + CAP_SKY * sh.disc(axis, math.pi,
+                                                                                          quality.AUTO_REFERENCE_ORDER))
+             for axis, angle in zip(axes, angles)]
+    return np.repeat(tiles[..., None], 3, axis=-1), np.stack(truth)
+
+
+def batch_errors(resolution, **caps):
+    """(true errors (n,), estimates (n,), measured order, first-order estimates (n,)) of ``cap_batch``."""
+    tiles, truth = cap_batch(resolution, **caps)
+    basis = capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER)
+    true = quality.relative_irradiance_error(capture.project(tiles, basis) - truth, truth)
+    estimate, _, order = quality.resolution_errors(tiles, tiles, resolution, resolution, basis)
+    first_order = quality.level_changes(tiles, tiles, resolution, resolution, basis, levels=1)[0][:, 0]
+    return true, estimate, order, first_order
 
 
 def test_binned_pixels_are_the_half_resolution_capture(rng):
     """2 x 2 binning nests on both layouts: the four fine pixels' basis integrals sum to the coarse pixel's
     (each by its own quadrature, within its 1e-5), so a binned capture projected through the fine basis is
-    the half-resolution capture projected through its own basis; binning keeps every block's mean."""
+    the half-resolution capture projected through its own basis; binning keeps every block's mean, and
+    binning twice is binning 4 x 4."""
     for fine, coarse, shape in ((capture.pixel_basis(16, 8), capture.pixel_basis(8, 8), (8, 8)),
                                 (capture.panorama_basis(32, 64, 8), capture.panorama_basis(16, 32, 8), (16, 32))):
         summed = fine.reshape(shape[0], 2, shape[1], 2, -1).sum(axis=(1, 3)).reshape(coarse.shape)
@@ -174,54 +195,88 @@ def test_binned_pixels_are_the_half_resolution_capture(rng):
         binned = quality.binned(jittered, 2 * shape[0], 2 * shape[1])
         np.testing.assert_allclose(binned.reshape(blocks).mean(axis=(2, 4)),
                                    jittered.reshape(blocks).mean(axis=(2, 4)))
-    with pytest.raises(ValueError, match="even"):
+        np.testing.assert_allclose(quality.binned(binned, 2 * shape[0], 2 * shape[1]), binned)
+        twice = jittered.reshape(2, shape[0] // 2, 4, shape[1] // 2, 4, 3).mean(axis=(2, 4))
+        np.testing.assert_allclose(quality.binned(jittered, 2 * shape[0], 2 * shape[1], 4).reshape(
+            2, shape[0] // 2, 4, shape[1] // 2, 4, 3)[:, :, 0, :, 0], twice)
+    with pytest.raises(ValueError, match="multiples of 2"):
         quality.binned(np.zeros((1, 7 * 16, 3)), 7, 16)
 
 
-@pytest.mark.parametrize("half_angle", [0.15, 0.4])
-def test_resolution_error_bounds_the_true_error_of_a_captured_cap(half_angle):
-    """A cap rendered exactly into tiles at several R, projected, against sh's closed-form disc: the
-    first-order estimate from the pixels alone is never below the true error, and at most 5x it (the true
-    convergence is faster than first order; measured ratios 2.0-4.7)."""
-    for resolution in (8, 12, 16, 24):
-        true, estimate = cap_error(resolution, half_angle)
-        assert true <= estimate <= 5.0 * true, (resolution, true, estimate)
+def test_resolution_error_tracks_the_true_error_of_captured_caps():
+    """A batch of 16 caps rendered exactly into tiles at several R, projected, against sh's closed-form
+    disc: from the pixels alone (binned to R/2 and R/4, the batch's order) the estimate's median and p90
+    are within 0.85x-1.6x of the true ones at R = 12-24 (measured 0.94-1.52; at 8 px the 2 px level reads
+    order 1.2, 2.35x). The first-order estimate it replaced, c_R - c_(R/2) itself, reads 2.6-2.9x."""
+    for resolution in (12, 16, 24):
+        true, estimate, order, first_order = batch_errors(resolution)
+        assert quality.CONVERGENCE_ORDER_MIN < order <= quality.CONVERGENCE_ORDER_MAX
+        for statistic in (np.median, lambda values: np.percentile(values, 90)):
+            assert 0.85 * statistic(true) <= statistic(estimate) <= 1.6 * statistic(true), (resolution, order)
+            assert statistic(first_order) > 2.4 * statistic(true), resolution
+    # The true error converges at about the order measured from the pixels (1.9 at 16 and 24).
+    true_16, true_24 = batch_errors(16)[0], batch_errors(24)[0]
+    assert 1.6 < math.log(np.median(true_16) / np.median(true_24)) / math.log(1.5) < 2.4
+
+
+def test_convergence_order_is_the_ratio_of_successive_changes():
+    """Changes that shrink 2^p from R/4 to R/2 give p (pooled over probes by their squares), clamped to
+    [CONVERGENCE_ORDER_MIN, CONVERGENCE_ORDER_MAX]; a batch that does not change at all reads the minimum."""
+    fine = np.array([1.0, 2.0, 0.5])
+    for order in (1.3, 1.7, 2.0):
+        assert quality.convergence_order(np.stack([fine, 2.0**order * fine], axis=-1)) == pytest.approx(order)
+    assert quality.convergence_order(np.stack([fine, 8.0 * fine], axis=-1)) == quality.CONVERGENCE_ORDER_MAX
+    assert quality.convergence_order(np.stack([fine, 0.5 * fine], axis=-1)) == quality.CONVERGENCE_ORDER_MIN
+    assert quality.convergence_order(np.zeros((3, 2))) == quality.CONVERGENCE_ORDER_MIN
+    mixed = np.array([[1.0, 4.0], [1.0, 100.0]])  # an invalid probe does not count
+    assert quality.convergence_order(mixed, valid=[True, False]) == pytest.approx(2.0)
+    # Where R is not a multiple of 4 the order cannot be measured: first order, the old bound.
+    tiles, _ = cap_batch(12, count=4)  # a 12 x 12 tile's pixels read as 6 rows of 24: 6 is not a multiple of 4
+    errors, _, order = quality.resolution_errors(tiles, tiles, 6, 24, capture.pixel_basis(12, 4))
+    assert order == quality.CONVERGENCE_ORDER_MIN and np.all(errors > 0.0)
 
 
 def test_the_resolution_chosen_from_the_estimate_meets_the_target():
-    """From R = 8, resolution_for's R' (first order) brings the cap's true error under the target."""
-    for half_angle, target in ((0.4, 0.02), (0.15, 0.01)):
-        true, estimate = cap_error(8, half_angle)
-        chosen, capped = quality.resolution_for(estimate, 8, target)
-        assert not capped and chosen % 2 == 0 and chosen > 8 and estimate * 8 / chosen <= target
-        assert cap_error(chosen, half_angle)[0] <= target < true
+    """From R = 12, resolution_for's R' (the measured order) brings the caps' true error statistic under the
+    target; at first order it asks for far more pixels."""
+    true, estimate, order, _ = batch_errors(12)
+    for target in (0.01, 0.005):
+        chosen, capped = quality.resolution_for(quality.budget_statistic(estimate), 12, target, order=order)
+        assert not capped and chosen % quality.RESOLUTION_STEP == 0 and chosen > 12
+        assert quality.budget_statistic(batch_errors(chosen)[0]) <= target < quality.budget_statistic(true)
+        first, _ = quality.resolution_for(quality.budget_statistic(estimate) * (2.0**order - 1.0), 12, target,
+                                          requested=96)
+        assert first > 1.5 * chosen, (first, chosen)
     assert quality.resolution_for(0.01, 12, 0.02) == (12, False)
     assert quality.resolution_for(0.2, 12, 0.025) == (48, True)  # 96 wanted, 4 x 12 = 48 allowed
     assert quality.resolution_for(0.2, 12, 0.1) == (24, False)  # exactly 24, despite rounding
+    assert quality.resolution_for(0.04, 12, 0.01, order=2.0) == (24, False)  # second order: twice, not four times
+    assert quality.resolution_for(0.02, 12, 0.01, order=2.0) == (20, False)  # 17.0, up to a multiple of 4
     assert quality.resolution_for(0.5, 20, 0.025) == (48, True)  # 48 is the cap below 4 x 20
     assert quality.resolution_for(0.5, 64, 0.025, requested=64) == (64, True)  # never below the request
 
 
 def test_resolution_error_takes_the_noise_out(rng):
-    """White noise in the copies adds to the binned difference in quadrature; the two copies' half
-    difference measures that and the estimate removes it: the mean square over trials stays near the
-    noise-free estimate (clipping at 0 lifts it a little), where leaving the noise in almost triples it."""
+    """White noise in the copies adds to the binned differences in quadrature; the two copies' half
+    difference measures that and the estimate removes it: over a batch of 80 noisy copies of one cap (one
+    order for the batch) the mean square stays near the noise-free estimate (clipping at 0 lifts it a
+    little), where leaving the noise in almost triples it."""
     resolution, basis = 12, capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
     image = cap_capture(resolution, 0.4)
-    _, clean = cap_error(resolution, 0.4)
-    noisy, naive = [], []
-    for _ in range(80):
-        a, b = (image + 0.2 * rng.standard_normal(image.shape[:2])[..., None] for _ in range(2))
-        noisy.append(quality.resolution_errors(a, b, resolution, resolution, basis)[0][0])
-        mean = 0.5 * (a + b)
-        residual = mean - quality.binned(mean, resolution, resolution)
-        naive.append(quality.relative_irradiance_error(capture.project(residual, basis),
-                                                       capture.project(mean, basis))[0])
+    clean, _, clean_order = quality.resolution_errors(image, image, resolution, resolution, basis)
+    clean = clean[0]
+    a, b = (image + 0.2 * rng.standard_normal((80, image.shape[1]))[..., None] for _ in range(2))
+    noisy, _, order = quality.resolution_errors(a, b, resolution, resolution, basis)
+    assert order == pytest.approx(clean_order, abs=0.15)
+    mean = 0.5 * (a + b)
+    residual = mean - quality.binned(mean, resolution, resolution)
+    naive = quality.relative_irradiance_error(capture.project(residual, basis),
+                                              capture.project(mean, basis)) / (2.0**clean_order - 1.0)
     assert 0.8 * clean**2 <= np.mean(np.square(noisy)) <= 1.45 * clean**2
     assert np.mean(np.square(naive)) > 2.2 * clean**2
     # One estimate is noisy (it falls under the noise-free value about half the time), their median is not:
     # Auto holds the median and p90 over probes against the target.
-    assert np.mean(np.array(noisy) < clean) > 0.25 and 0.8 * clean <= np.median(noisy) <= 1.25 * clean
+    assert np.mean(noisy < clean) > 0.25 and 0.8 * clean <= np.median(noisy) <= 1.25 * clean
 
 
 def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
@@ -233,12 +288,12 @@ def test_samples_at_a_finer_resolution_keep_the_rays_the_noise_needs():
 
 
 def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
-    """Render chunks at 12 px of a small cap (too coarse: error 0.0155 against the resolution target 0.0024 at
-    T = 0.005), smooth skies (exact) and an invalid probe with the cap (does not count). Where the median
+    """Render chunks at 12 px of a small cap (too coarse: error 0.0059 against the resolution target 0.0009 at
+    T = 0.002), smooth skies (exact) and an invalid probe with the cap (does not count). Where the median
     misses the target, every probe above the target goes again (the cap, not the sky: the old rule sent every
     valid probe); where only the p90 misses 3x it, the probes above 3x go; where a lone cap among nine skies
     leaves the median and the p90 within, nothing goes again although the cap misses the target."""
-    settings = BakeSettings(resolution=(20, 1, 1), quality="AUTO", tolerance=0.005, samples=32, capture_resolution=12)
+    settings = BakeSettings(resolution=(20, 1, 1), quality="AUTO", tolerance=0.002, samples=32, capture_resolution=12)
     plan = auto_plan.AutoPlan(settings)
     cap, sky = cap_capture(12, 0.15)[0], np.full((144, 3), CAP_SKY)
     copies = np.stack([cap, sky, cap])
@@ -246,30 +301,36 @@ def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
     solid_angles = np.full(144, capture.pixel_solid_angle(12))
     again, resolution, samples = plan.choose_capture(
         np.arange(3), (copies, copies, copies), 12, 12, basis, solid_angles, [True, True, False], 16)
-    expected = quality.resolution_errors(copies, copies, 12, 12, basis)[0]
+    expected, _, order = quality.resolution_errors(copies, copies, 12, 12, basis)
     target = plan.resolution_target
     assert expected[0] / 2 > target and expected[1] < 1e-12  # the median of the two valid probes misses
     assert again.tolist() == [True, False, False] and plan.captures[0]["limit"] == target
-    # The statistic (here the median, 0.0078) sets the resolution: 12 x 0.0078 / 0.0024, to even.
-    assert (resolution, False) == quality.resolution_for(quality.budget_statistic(expected[:2]), 12, target)
-    assert resolution == 40 < quality.resolution_for(expected[0], 12, target)[0]  # the cap's own: 48, capped
+    assert plan.captures[0]["order"] == order and 1.5 < order < 2.0  # the cap's pixels: 1.87
+    # The statistic (here the median, 0.0029) sets the resolution at the measured order: 12 (0.0029 / 0.0009)^(1 /
+    # 1.87) = 22, up to 24; first order would have asked for 12 x 0.0029 x (2^1.87 - 1) / 0.0009, capped at 48.
+    assert (resolution, False) == quality.resolution_for(quality.budget_statistic(expected[:2]), 12, target,
+                                                         order=order)
+    assert resolution == 24 < quality.resolution_for(quality.budget_statistic(expected[:2]) * (2.0**order - 1.0),
+                                                     12, target)[0] == 48
     # Noiseless copies: the first pass's rays, spread, at least MIN_SAMPLES_PER_COPY a pixel.
     assert samples == max(quality.MIN_SAMPLES_PER_COPY, math.ceil(16 * 12**2 / resolution**2))
     np.testing.assert_allclose(plan.resolution_error[:3], expected)
     fine = cap_capture(resolution, 0.15)
-    plan.record_capture(np.array([0]), fine, fine, resolution, resolution,
-                        capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER))
-    assert plan.resolution_error[0] < expected[0] * 12 / resolution * 1.5
-    assert plan.captures[0]["error_max_after"] == plan.resolution_error[0]
-    # Four skies and the cap: median 0, p90 0.6 x 0.0155 = 0.0093 > 3 x 0.0024; the cap alone goes again.
+    fine_basis = capture.pixel_basis(resolution, quality.AUTO_REFERENCE_ORDER)
+    plan.record_capture(np.array([0]), fine, fine, resolution, resolution, fine_basis)
+    assert plan.resolution_error[0] == quality.resolution_errors(fine, fine, resolution, resolution, fine_basis)[0][0]
+    assert plan.resolution_error[0] < expected[0] and plan.captures[0]["error_max_after"] == plan.resolution_error[0]
+    # Four skies and the cap: median 0, p90 0.6 x 0.0059 = 0.0035 > 3 x 0.0009; the cap alone goes again.
     chunk = np.stack([sky] * 4 + [cap])
     again, resolution, _ = plan.choose_capture(np.arange(3, 8), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
                                                [True] * 5, 16)
     assert again.tolist() == [False] * 4 + [True] and plan.captures[1]["limit"] == quality.SURFACE_P90_AIM * target
-    # At 12 x 0.0031 / 0.0024 = 16 px the cap's error falls to about 3 x the target: the p90 aim. Its own error
-    # would have asked for 12 x 0.0155 / 0.0024 = 78, capped at 48.
-    assert resolution == 16 == quality.resolution_for(0.6 * expected[0] / quality.SURFACE_P90_AIM, 12, target)[0]
-    # Nine skies and the cap: p90 0.00155, a third of it under the target; nothing goes again.
+    # At 12 (0.0012 / 0.0009)^(1 / 1.87) = 14, up to 16 px, the cap's error falls to about 3 x the target: the p90
+    # aim. Its own error would have asked for 12 (0.0059 / 0.0009)^(1 / 1.87) = 33, up to 36.
+    assert resolution == 16 == quality.resolution_for(0.6 * expected[0] / quality.SURFACE_P90_AIM, 12, target,
+                                                      order=order)[0]
+    assert quality.resolution_for(expected[0], 12, target, order=order)[0] == 36
+    # Nine skies and the cap: p90 0.00059, a third of it under the target; nothing goes again.
     chunk = np.stack([sky] * 9 + [cap])
     again, kept, _ = plan.choose_capture(np.arange(8, 18), (chunk, chunk, chunk), 12, 12, basis, solid_angles,
                                          [True] * 10, 16)
@@ -504,7 +565,8 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     chunks = [record for record in resolution["chunks"] if record["again"]]
     assert resolution["error_median_first"] > resolution["target"] and probes // 2 < resolution["probes_again"]
     assert all(record["limit"] == resolution["target"] for record in chunks)
-    chosen = max(quality.resolution_for(record["error_level"], 8, resolution["target"])[0] for record in chunks)
+    chosen = max(quality.resolution_for(record["error_level"], 8, resolution["target"], order=record["order"])[0]
+                 for record in chunks)
     assert resolution["chosen_max"] == report["samples"]["at_resolution"] == chosen
     assert resolution["error_max_again"] <= resolution["error_max_first"] * 8 / chosen
     # Its rays are what the noise needs, spread over the finer pixels.
