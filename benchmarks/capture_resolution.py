@@ -34,7 +34,7 @@ import common  # noqa: E402  (puts the repository on sys.path)
 
 import numpy as np  # noqa: E402
 
-from sh_probes_addon import capture, quality, sh  # noqa: E402
+from sh_probes_addon import capture, quality, sh, surface_error  # noqa: E402
 
 RESOLUTIONS = (8, 12, 16, 24)
 CAP_AXIS = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
@@ -63,7 +63,7 @@ def real_and_estimate(copy_a, copy_b, reference):
         signal = quality.relative_irradiance_error(capture.project(0.5 * (a + b), coarse_basis) - fine, fine)
         noise = quality.relative_irradiance_error(capture.project(0.5 * (a - b), coarse_basis) - fine_noise, fine)
         estimate, _, order = quality.resolution_errors(a, b, resolution, resolution, coarse_basis)
-        result[resolution] = (np.sqrt(np.maximum(signal**2 - noise**2, 0.0)), estimate, order)
+        result[resolution] = (surface_error.removed_in_quadrature(signal, noise), estimate, order)
     return result
 
 

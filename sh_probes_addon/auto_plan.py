@@ -17,6 +17,7 @@ from .lamps import add_shadowed_lamps
 from .quality import (
     AUTO_MAX_ORDER,
     AUTO_REFERENCE_ORDER,
+    CONVERGENCE_ORDER_MIN,
     LAMP_BAKE_SLACK,
     MAX_SAMPLE_FACTOR,
     RESOLUTION_STEP,
@@ -495,6 +496,7 @@ class AutoPlan:
                    "limit": min((record["limit"] for record in again), default=None),
                    "error_max_first": first["error_max"], "error_median_first": first["error_median"],
                    "error_p90_first": first["error_p90"],
+                   "order_min": min((record["order"] for record in self.captures), default=CONVERGENCE_ORDER_MIN),
                    "error_max_again": max((record.get("error_max_after", 0.0) for record in again), default=0.0),
                    "error_level": budget_statistic(errors),
                    "error_max": float(errors.max()) if errors.size else 0.0, "chunks": self.captures}

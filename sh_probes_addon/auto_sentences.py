@@ -112,7 +112,7 @@ def _resolution_sentences(section, modelled, skipped):
     first = (f"the first pass at capture {working} left a discretisation error of median "
              f"{section['error_median_first']:.3g}, p90 {section['error_p90_first']:.3g} (the render batch with "
              f"the most), max {section['error_max_first']:.3g} (this pass against its pixels binned 2 x 2 and "
-             f"4 x 4: error ~ R^-p, p {min(record['order'] for record in section['chunks']):.2f} at least)")
+             f"4 x 4: error ~ R^-p, p {section['order_min']:.2f} at least)")
     if not section["probes_again"]:
         modelled.append(f"capture resolution {working}: {first}, within the resolution target {target:.3g} "
                         f"(median; p90 within {SURFACE_P90_AIM:g}x)")

@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from . import sh, visibility_grid
+from .surface_error import removed_in_quadrature
 from .capture import LUMINANCE, noise_estimate, project
 from .sh.checks import finite_array
 
@@ -221,14 +222,10 @@ def choose_order(coefficients, target, max_order=AUTO_MAX_ORDER, mask=None):
 
 def binned(images, height, width, factor=2):
     """Captures (n, H*W, C), rows top to bottom, with every pixel replaced by the mean of its ``factor`` x
-    ``factor`` block: the same pixels at 1 / factor the resolution, kept on the fine grid.
-
-    Both layouts nest: a coarse tile pixel is the union of factor^2 fine ones (the equal-area map cuts
-    [-1, 1]^2 into R x R equal squares), and so is a coarse panorama pixel. Cycles' value of a pixel
-    is the mean over its raster area, so the block mean is what the coarser render would hold, and its
-    coarse basis integral is the sum of the fine ones: projecting this through the fine basis is the
-    exact coarser projection.
-    """
+    ``factor`` block: the same pixels at 1 / factor the resolution, kept on the fine grid. Both layouts
+    nest (the equal-area map cuts [-1, 1]^2 into R x R equal squares; so does a panorama) and Cycles'
+    pixel value is the mean over its area, so this projected through the fine basis is exactly the
+    coarser capture's projection."""
     images = np.asarray(images, dtype=np.float64)
     if height % factor or width % factor:
         raise ValueError(f"binning {factor} x {factor} needs a capture of multiples of {factor}, got {height} x {width}")
@@ -238,24 +235,20 @@ def binned(images, height, width, factor=2):
 
 
 def level_changes(copy_a, copy_b, height, width, basis, levels=2):
-    """How each probe's projection changes from one resolution to half of it, in err's measure:
-    (changes (n, levels), noise (n, levels)), column j the change from R / 2^j to R / 2^(j+1).
-
-    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its projection.
-    Each change is measured on the copies' mean with its own noise removed in quadrature: the copies'
-    half difference (a - b) / 2, binned the same way, has the noise of their mean; that noise is returned,
-    because on a noisy capture it is as large as what is left.
-    """
+    """How each probe's projection changes from R / 2^j to R / 2^(j+1), in err's measure: (changes (n, levels),
+    their noise (n, levels)) of two independent copies (n, H*W, 3) of a capture projected by ``basis``.
+    The copies' half difference (a - b) / 2, binned the same way, has the noise of their mean: it is
+    removed in quadrature and returned (on a noisy capture it is as large as what is left)."""
     mean, half_difference = 0.5 * (copy_a + copy_b), 0.5 * (copy_a - copy_b)
     reference = project(mean, basis[:, :1])
     changes, noises = [], []
-    fine_mean, fine_noise = np.asarray(mean, dtype=np.float64), np.asarray(half_difference, dtype=np.float64)
+    fine_mean, fine_noise = mean, half_difference
     for level in range(levels):
         factor = 2 ** (level + 1)
         coarse_mean, coarse_noise = binned(mean, height, width, factor), binned(half_difference, height, width, factor)
         signal = relative_irradiance_error(project(fine_mean - coarse_mean, basis), reference)
         noise = relative_irradiance_error(project(fine_noise - coarse_noise, basis), reference)
-        changes.append(np.sqrt(np.maximum(signal**2 - noise**2, 0.0)))
+        changes.append(removed_in_quadrature(signal, noise))
         noises.append(noise)
         fine_mean, fine_noise = coarse_mean, coarse_noise
     return np.stack(changes, axis=-1), np.stack(noises, axis=-1)
