@@ -557,9 +557,9 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     report = result.report["auto"]
     assert result.report["renders"] >= 2 and "geometry ('floor')" in report["distant_light"]
     assert report["samples"]["noise_level"] <= report["samples"]["noise_target_l00"]
-    # The card's edges are too coarse at 8 px (0.34 at most against 0.024, measured): the median misses the
-    # target, so the probes above it go again (15 of 16 on the last grid), at the resolution the batch's
-    # statistic asks (the cap, 4 x 8 = 32), where the worst is within the first-order prediction.
+    # The card's edges are too coarse at 8 px: the median misses the target, so the probes above it go again,
+    # at the resolution the batch's statistic asks at its measured order, where the worst is within the
+    # first-order prediction (the measured order is at least 1).
     resolution = report["resolution"]
     probes = int(np.prod(result.volume.resolution))
     chunks = [record for record in resolution["chunks"] if record["again"]]
@@ -667,7 +667,7 @@ def test_auto_capture_again_restores_the_scene_when_it_fails_or_finishes(blender
     monkeypatch.setattr(capture_render.CaptureRenderer, "render", failing_render)
     with pytest.raises(BakeError, match="injected failure"):
         bake_module.bake_volume(scene, volume_object, settings)
-    assert sizes[-1][0] > 2 * 8 * capture.COPIES  # it was the finer capture that failed
+    assert sizes[-1][0] > sizes[0][0]  # it was the finer capture that failed (two tiles a row, wider than 8 px)
     assert scene_state.snapshot(scene) == before
     monkeypatch.setattr(capture_render.CaptureRenderer, "render", original)
     result = bake_module.bake_volume(scene, volume_object, settings)
