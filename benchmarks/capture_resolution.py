@@ -21,7 +21,13 @@ The analytic check needs no render: a unit-radiance cap over a dim sky rendered 
 each R (each pixel the mean of its area, by the midpoint rule on a 960 x 960 sub-grid), projected, against
 sh's closed-form disc: the real error there is independent of the capture's code path.
 
+With ``--auto-tolerances`` it also bakes each scene with Auto at those tolerances and prints what the
+estimate decided there (the report's ``resolution`` section): the first pass's median and p90, the order
+measured, the capture resolution chosen, the probes captured again, the kept grid and the CPU seconds
+(benchmarks/surface_accuracy.py measures the same bakes' error at surfaces).
+
 Run: nice .venv/bin/python benchmarks/capture_resolution.py [--scenes outdoor courtyard room] [--probes 48]
+     [--auto-tolerances 0.03 0.01]
 """
 
 import argparse
@@ -108,8 +114,8 @@ def report(name, rows):
         table.append([resolution, len(real), f"{order:.2f}"] + [f"{value:.4f}" for value in r + e]
                      + [f"{e[0] / r[0]:.2f}", f"{e[1] / r[1]:.2f}", f"{np.median(ratio):.2f}",
                         f"{np.percentile(ratio, 10):.2f}", f"{e[0] * (2.0**order - 1.0) / r[0]:.2f}"])
-    print(common.markdown_table(["R", "probes", "measured order", "real median", "real p90", "real max", "estimate median",
-                                 "estimate p90", "estimate max", "ratio of medians", "ratio of p90s",
+    print(common.markdown_table(["R", "probes", "measured order", "real median", "real p90", "real max",
+                                 "estimate median", "estimate p90", "estimate max", "ratio of medians", "ratio of p90s",
                                  "median ratio", "p10 ratio", "first order: ratio of medians"], table))
     resolutions = list(rows)
     orders = []
@@ -143,6 +149,31 @@ def scene_captures(name, probes, reference, samples):
     return copy_a, copy_b
 
 
+def auto_decisions(name, tolerances):
+    """Bake ``name`` with Auto at each tolerance; print the capture-resolution decisions of its kept grid."""
+    import dataclasses
+
+    from benchmarks import scenes
+    from sh_probes_addon.blender.bake import bake_volume
+
+    rows = []
+    for tolerance in tolerances:
+        scene = common.fresh_scene()
+        bench = scenes.build(name, scene)
+        settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
+        timing = common.Timing()
+        result = timing.run(bake_volume, scene, bench.volume, settings)
+        section = result.report["auto"]["resolution"]
+        orders = [record["order"] for record in section["chunks"]]
+        rows.append([name, tolerance, section["working"], f"{section['error_median_first']:.4f}",
+                     f"{section['error_p90_first']:.4f}", f"{min(orders):.2f}-{max(orders):.2f}",
+                     f"{section['target']:.4f}", section["chosen_max"], section["probes_again"],
+                     "x".join(map(str, result.volume.resolution)), f"{timing.cpu:.1f}"])
+    print(f"\n## Auto's decisions: {name}\n")
+    print(common.markdown_table(["scene", "T", "first pass px", "first median", "first p90", "order", "target",
+                                 "capture chosen", "probes again", "grid", "CPU s"], rows))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", nargs="*", default=["outdoor", "courtyard", "room"])
@@ -150,6 +181,8 @@ def main(argv=None):
     parser.add_argument("--reference", type=int, default=96, help="reference capture resolution (a multiple of 48)")
     parser.add_argument("--samples", type=int, default=16, help="samples per pixel of the reference, both copies")
     parser.add_argument("--cache", help="folder for the reference captures (.npz per scene), read when present")
+    parser.add_argument("--auto-tolerances", nargs="*", type=float, default=[],
+                        help="also bake each scene with Auto at these tolerances and print its decisions")
     args = parser.parse_args(argv)
     if args.reference % 48:
         parser.error("--reference must be a multiple of 48")
@@ -168,6 +201,8 @@ def main(argv=None):
                 np.savez(path, copy_a=copy_a, copy_b=copy_b)
         report(f"{name} ({args.reference} px reference, {args.samples} spp)",
                real_and_estimate(copy_a, copy_b, args.reference))
+        if args.auto_tolerances:
+            auto_decisions(name, args.auto_tolerances)
 
 
 if __name__ == "__main__":

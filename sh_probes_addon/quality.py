@@ -27,9 +27,9 @@ import math
 import numpy as np
 
 from . import sh, visibility_grid
-from .surface_error import removed_in_quadrature
 from .capture import LUMINANCE, noise_estimate, project
 from .sh.checks import finite_array
+from .surface_error import removed_in_quadrature
 
 __all__ = [
     "AUTO_REFERENCE_ORDER",
@@ -228,7 +228,8 @@ def binned(images, height, width, factor=2):
     coarser capture's projection."""
     images = np.asarray(images, dtype=np.float64)
     if height % factor or width % factor:
-        raise ValueError(f"binning {factor} x {factor} needs a capture of multiples of {factor}, got {height} x {width}")
+        raise ValueError(f"binning {factor} x {factor} needs a capture of multiples of {factor}, "
+                         f"got {height} x {width}")
     blocks = images.reshape(images.shape[0], height // factor, factor, width // factor, factor, images.shape[-1])
     means = blocks.mean(axis=(2, 4), keepdims=True)
     return np.broadcast_to(means, blocks.shape).reshape(images.shape)
