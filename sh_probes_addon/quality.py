@@ -256,16 +256,12 @@ def level_changes(copy_a, copy_b, height, width, basis, levels=2):
 
 
 def convergence_order(changes, valid=None):
-    """The order p with e(R) ~ R^-p of a batch's resolution error, from ``level_changes`` (n, 2) of the
-    probes that count (``valid`` (n,) bool): with e(R) = C R^-p the change from R/2 to R/4 is 2^p times
-    the change from R to R/2, so p = log2 of their ratio, pooled over the probes (root sum of squares: one
-    probe's ratio is noisy), within [CONVERGENCE_ORDER_MIN, CONVERGENCE_ORDER_MAX]; the minimum when the
-    batch's pixels do not change at all. At R/4 = 3 px the coarsest level is far from the asymptote and
-    reads a lower order than the true one (1.3-1.7 where it is 2, benchmarks/capture_resolution.py):
-    the estimate errs high there, never low."""
-    changes = np.asarray(changes, dtype=np.float64)
-    if valid is not None:
-        changes = changes[np.asarray(valid, dtype=bool)]
+    """The order p, e(R) ~ R^-p, of a batch's resolution error from the ``level_changes`` (n, 2) of the probes
+    that count (``valid`` (n,) bool): the change from R/2 to R/4 is 2^p times that from R to R/2, pooled
+    over the probes by their squares (one probe's ratio is noisy), within [CONVERGENCE_ORDER_MIN,
+    CONVERGENCE_ORDER_MAX], the minimum where nothing changes. A 3 px coarsest level (R = 12) reads low
+    (1.36-1.62 where the real order is 2: benchmarks/capture_resolution.py), so the estimate errs high."""
+    changes = np.asarray(changes, dtype=np.float64)[slice(None) if valid is None else np.asarray(valid, dtype=bool)]
     fine, coarse = np.sum(changes[:, 0] ** 2), np.sum(changes[:, 1] ** 2)
     if not fine > 0.0:
         return CONVERGENCE_ORDER_MIN
@@ -276,13 +272,11 @@ def resolution_errors(copy_a, copy_b, height, width, basis, valid=None):
     """Discretisation error (n,) of each probe's capture at its resolution, in err's measure, the noise
     (n,) of that estimate and the batch's convergence order p.
 
-    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its
-    projection; ``valid`` (n,) bool the probes whose order counts. With e(R) = C R^-p the capture at
-    R / 2 errs by 2^p e(R), so c_R - c_(R/2) = -(2^p - 1) e(R): err of that difference over 2^p - 1
-    estimates the error at R (Richardson). The order is the batch's (``convergence_order``, from a
-    second binning: R / 4) and CONVERGENCE_ORDER_MIN, which bounds the error, where R is not a multiple
-    of 4. The difference's own noise is removed in quadrature (``level_changes``).
-    """
+    copy_a, copy_b (n, H*W, 3): two independent copies of the capture; ``basis`` (H*W, K) its projection;
+    ``valid`` (n,) bool the probes whose order counts. With e(R) = C R^-p, c_R - c_(R/2) = -(2^p - 1) e(R):
+    err of that difference over 2^p - 1 is the error at R (Richardson). p is the batch's
+    (``convergence_order``, binned again to R / 4), CONVERGENCE_ORDER_MIN (a bound) where R is not a
+    multiple of 4. The difference's own noise is removed in quadrature (``level_changes``)."""
     measurable = height % 4 == 0 and width % 4 == 0
     changes, noise = level_changes(copy_a, copy_b, height, width, basis, levels=2 if measurable else 1)
     order = convergence_order(changes, valid) if measurable else CONVERGENCE_ORDER_MIN
