@@ -82,21 +82,18 @@ def cap_tile(resolution, half_angle, fine=960):
 
 
 def cap_rows():
-    """{R: (real (caps,), estimate (caps,), measured order)} of the analytic caps against sh's closed form; each
-    cap is its own batch (its own order), as a probe alone in a render batch would be."""
+    """{R: (real (caps,), estimate (caps,), measured order)} of the analytic caps, one render batch (one order),
+    against sh's closed form."""
     truths = [np.repeat((sh.disc(CAP_AXIS, angle, LMAX) + CAP_SKY * sh.disc(CAP_AXIS, math.pi, LMAX))[:, None], 3,
                         axis=1)[None] for angle in CAP_HALF_ANGLES]
     result = {}
     for resolution in RESOLUTIONS:
         basis = capture.pixel_basis(resolution, LMAX)
-        real, estimate, orders = [], [], []
-        for angle, truth in zip(CAP_HALF_ANGLES, truths):
-            tile = cap_tile(resolution, angle)
-            real.append(quality.relative_irradiance_error(capture.project(tile, basis) - truth, truth)[0])
-            errors, _, order = quality.resolution_errors(tile, tile, resolution, resolution, basis)
-            estimate.append(errors[0])
-            orders.append(order)
-        result[resolution] = (np.array(real), np.array(estimate), float(np.median(orders)))
+        tiles = np.concatenate([cap_tile(resolution, angle) for angle in CAP_HALF_ANGLES])
+        real = quality.relative_irradiance_error(capture.project(tiles, basis) - np.concatenate(truths),
+                                                 np.concatenate(truths))
+        estimate, _, order = quality.resolution_errors(tiles, tiles, resolution, resolution, basis)
+        result[resolution] = (real, estimate, order)
     return result
 
 
