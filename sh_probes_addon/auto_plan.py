@@ -331,7 +331,8 @@ class AutoPlan:
 
     def report_grid(self, rounds, requested):
         """The report's ``grid`` section (and its sentences): the ``requested`` resolution and every grid
-        baked (``rounds``: resolution and surface-error median each), the last one kept."""
+        baked (``rounds``: resolution, surface-error median and p90 each, and for a grid refined the
+        statistics that asked for the next, ``refined_for``), the last one kept."""
         chosen = tuple(rounds[-1]["resolution"])
         self.report["grid"] = {"requested": list(requested), "chosen": list(chosen), "rounds": rounds}
         self._write_sentences()
@@ -455,7 +456,9 @@ class AutoPlan:
     def check_surfaces(self, volume, view, baked=None):
         """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of
         ``view`` (``CheckView``, or None when the bake captured none), the check probes' own noise taken
-        out (docs/quality.md); ``baked`` marks the view's lamps baked into ``volume``'s SH."""
+        out (docs/quality.md), with the medians and p90s of its two parts over the same pooled (point, normal)
+        errors: what a probe at each check point would leave (``at_probe_*``) and what interpolation adds to
+        it in quadrature (``interpolation_*``); ``baked`` marks the view's lamps baked into ``volume``'s SH."""
         if view is None:
             self.report["surface"] = None
             return
@@ -470,9 +473,10 @@ class AutoPlan:
         at_probe = surface_error.surface_errors(surface_error.check_irradiance(
             own[:, :sh.coeff_count(volume.lmax)], volume.lamps, checks.visibility[~baked], checks.points,
             view.normals), view.truth)
-        estimate["at_probe_median"] = float(np.median(at_probe))
-        estimate["interpolation_median"] = float(np.median(surface_error.removed_in_quadrature(
-            errors, at_probe, view.noise[:, None])))
+        interpolation = surface_error.removed_in_quadrature(errors, at_probe, view.noise[:, None])
+        estimate.update(at_probe_median=float(np.median(at_probe)), at_probe_p90=float(np.percentile(at_probe, 90)),
+                        interpolation_median=float(np.median(interpolation)),
+                        interpolation_p90=float(np.percentile(interpolation, 90)))
         margin = surface_error.surface_margin(volume.world_from_grid, volume.resolution)
         estimate.update(margin=margin, normals_per_point=surface_error.CHECK_NORMALS,
                         met=estimate["median"] <= self.settings.tolerance)

@@ -11,13 +11,13 @@ from .quality import (
     MAX_CAPTURE_RESOLUTION,
     MAX_RESOLUTION_FACTOR,
     MAX_SAMPLE_FACTOR,
-    NOISE_AIM,
     SURFACE_P90_AIM,
     TRUNCATION_FLOOR,
     TRUNCATION_MARGIN,
     VISIBILITY_NODES_MAX,
     VISIBILITY_SHARE,
     resolution_cap,
+    surface_misses,
 )
 
 __all__ = ["auto_sentences"]
@@ -163,7 +163,8 @@ def _surface_sentences(estimate, tolerance, modelled, skipped):
                 f"{estimate['margin']:.3g} m from geometry, {estimate['normals_per_point']} random normals each, "
                 f"interpolation included): median {estimate['median']:.3g}, p90 {estimate['p90']:.3g}, max "
                 f"{estimate['max']:.3g}; a probe at each point would leave {estimate['at_probe_median']:.3g}, "
-                f"interpolation adds {estimate['interpolation_median']:.3g} (medians)")
+                f"interpolation adds {estimate['interpolation_median']:.3g} (medians; p90s "
+                f"{estimate['at_probe_p90']:.3g} and {estimate['interpolation_p90']:.3g})")
     if estimate["met"]:
         modelled.append(f"{sentence}; within the tolerance {tolerance:g}")
     else:
@@ -171,17 +172,22 @@ def _surface_sentences(estimate, tolerance, modelled, skipped):
 
 
 def _grid_sentences(grid, surface, tolerance, modelled, skipped):
-    if surface is not None and not surface["met"]:
+    for statistic, (aim, grid_helps) in ({} if surface is None else surface_misses(surface, tolerance)).items():
+        missed = f"the surface error's {statistic} aim {aim:.3g} ({statistic} {surface[statistic]:.3g})"
         skipped.append(
-            f"a finer grid: a probe at each check point would leave {surface['at_probe_median']:.3g} by itself "
-            "(order, noise, capture), which no grid removes" if surface["at_probe_median"] >= NOISE_AIM * tolerance
-            else f"finer grids: at most {GRID_ROUNDS_MAX} refinements and {GRID_PROBES_FACTOR}x the requested probes")
+            f"{missed}: a probe at each check point would leave {surface[f'at_probe_{statistic}']:.3g} by itself "
+            "(order, noise, capture), which no finer grid removes" if not grid_helps
+            else f"{missed}: finer grids: at most {GRID_ROUNDS_MAX} refinements and {GRID_PROBES_FACTOR}x the "
+            "requested probes")
     rounds = grid["rounds"]
     if len(rounds) == 1:
         return
-    history = ", ".join(f"{'x'.join(map(str, entry['resolution']))}: {entry['surface_median']:.3g}"
-                        for entry in rounds)
+    history = ", ".join(
+        f"{'x'.join(map(str, entry['resolution']))}: {entry['surface_median']:.3g} / {entry['surface_p90']:.3g}"
+        + (f", {' and '.join(entry['refined_for'])} asked for a finer grid" if entry.get("refined_for") else "")
+        for entry in rounds)
     modelled.append(
         f"probe grid {'x'.join(map(str, grid['chosen']))} instead of {'x'.join(map(str, grid['requested']))}: the "
-        f"surface error missed the tolerance, so the spacing shrank along the axes whose neighbours disagree most "
-        f"(surface-error median per grid: {history})")
+        f"surface error missed its aim (median {tolerance:g}, p90 {SURFACE_P90_AIM * tolerance:.3g}), so the "
+        f"spacing shrank along the axes whose neighbours disagree most (surface-error median / p90 per grid: "
+        f"{history})")

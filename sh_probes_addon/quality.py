@@ -73,6 +73,7 @@ __all__ = [
     "neighbour_errors",
     "axis_disagreement",
     "refined_grid",
+    "surface_misses",
     "gradient_decision",
     "zonal_fit",
     "window_cost",
@@ -410,21 +411,35 @@ def axis_disagreement(coefficients, gradients=None, world_from_grid=None, valid=
     return result
 
 
+def surface_misses(surface, tolerance):
+    """The statistics of the surface error (``surface``, the report's section) that miss what T promises,
+    its median ``tolerance`` and its p90 SURFACE_P90_AIM x that: {'median' and/or 'p90': (aim, whether a
+    finer grid can help)}. It can when the part a probe at the check points would leave by itself is under
+    the aim by NOISE_AIM (the estimate is itself noisy); otherwise order, noise or capture miss it."""
+    aims = {"median": float(tolerance), "p90": SURFACE_P90_AIM * float(tolerance)}
+    return {statistic: (aim, surface[f"at_probe_{statistic}"] < NOISE_AIM * aim)
+            for statistic, aim in aims.items() if surface[statistic] > aim}
+
+
 def refined_grid(resolution, surface, tolerance, disagreement, max_probes):
-    """The grid Auto bakes next when the surface error's median (``surface``, the report's section)
-    exceeds ``tolerance``, or None when it does not, when the error is not interpolation's (a probe at
-    the check points would miss the tolerance by itself) or when the grid cannot grow. Interpolation's
-    part is taken to fall as the spacing (first order: a shadow edge's blurred band narrows with the
-    cell) down to what the at-probe part leaves, sqrt(T^2 - at_probe^2): the spacing shrinks by F, their
-    ratio, along the axis whose neighbours disagree most (``axis_disagreement``) and by F times its
-    share of that disagreement along the others (at least 1, at most GRID_FACTOR_MAX per round); then
-    the grid is scaled down, if needed, to ``max_probes``. Returns (resolution tuple, capped bool) or None."""
-    if surface["median"] <= tolerance or surface["at_probe_median"] >= NOISE_AIM * tolerance:
+    """The grid Auto bakes next when the surface error (``surface``, the report's section) misses what T
+    promises, its median ``tolerance`` or its p90 SURFACE_P90_AIM x that, or None when neither misses, when
+    the error that misses is not interpolation's (a probe at the check points would miss, by NOISE_AIM,
+    by itself) or when the grid cannot grow. Interpolation's part of a statistic is taken to fall as the
+    spacing (first order: a shadow edge's blurred band narrows with the cell) down to what the at-probe
+    part leaves of its aim A, sqrt(A^2 - at_probe^2); F is the larger of the missing statistics' ratios
+    (interpolation / that). The spacing shrinks by F along the axis whose neighbours disagree most
+    (``axis_disagreement``) and by F times its share of that disagreement along the others (at least 1, at
+    most GRID_FACTOR_MAX per round); then the grid is scaled down, if needed, to ``max_probes``. Returns
+    (resolution tuple, capped bool, the statistics that asked: a tuple of 'median' and/or 'p90') or None."""
+    factors = {statistic: surface[f"interpolation_{statistic}"]
+               / math.sqrt(aim**2 - surface[f"at_probe_{statistic}"] ** 2)
+               for statistic, (aim, grid_helps) in surface_misses(surface, tolerance).items() if grid_helps}
+    if not factors:
         return None
     resolution = np.asarray(resolution, dtype=np.int64)
     disagreement = np.asarray(disagreement, dtype=np.float64)
-    left = math.sqrt(tolerance**2 - surface["at_probe_median"] ** 2)
-    factor = min(GRID_FACTOR_MAX, max(1.0, surface["interpolation_median"] / left))
+    factor = min(GRID_FACTOR_MAX, max(1.0, *factors.values()))
     share = disagreement / disagreement.max() if disagreement.max() > 0.0 else np.ones(3)
     scales = np.clip(factor * share, 1.0, GRID_FACTOR_MAX)
     chosen = np.ceil(resolution * scales - 1e-9).astype(np.int64)
@@ -435,7 +450,7 @@ def refined_grid(resolution, surface, tolerance, disagreement, max_probes):
         chosen = np.maximum(resolution, np.floor(resolution * scales * shrink).astype(np.int64))
     if np.array_equal(chosen, resolution):
         return None
-    return tuple(int(n) for n in chosen), capped
+    return tuple(int(n) for n in chosen), capped, tuple(factors)
 
 
 def gradient_decision(constant, taylor, target):

@@ -28,7 +28,7 @@ class AutoRounds:
 
     def refine_grid(self):
         """Auto after a grid's last batch: its check probes, the volume it keeps (``kept``) and the surface
-        error there; when that misses the tolerance and ``quality.refined_grid`` allows a finer grid, a
+        error there; when its median or p90 misses its aim and ``quality.refined_grid`` allows a finer grid, a
         new AutoPlan for that grid and its batches laid out (True), else False. The checkpoint keeps the
         first grid's batches only (``step``), so a resume takes those up and refines again from them."""
         auto = self.auto
@@ -38,7 +38,8 @@ class AutoRounds:
         surface = auto.report["surface"]
         requested = auto.settings if not self.grid_rounds else self.grid_rounds[0]["settings"]
         self.grid_rounds.append({"settings": auto.settings, "resolution": list(auto.settings.resolution),
-                                 "surface_median": surface["median"] if surface else None})
+                                 "surface_median": surface["median"] if surface else None,
+                                 "surface_p90": surface["p90"] if surface else None})
         refined = None
         if surface is not None and len(self.grid_rounds) <= quality.GRID_ROUNDS_MAX:
             valid = volume.probe_state != validity.INVALID
@@ -52,15 +53,16 @@ class AutoRounds:
                               for entry in self.grid_rounds], requested.resolution)
             self.kept = self.kept.replace(metadata=dict(self.kept.metadata, auto=auto.report))
             return False
-        resolution, capped = refined
-        self.grid_rounds[-1]["capped_next"] = capped
+        resolution, capped, asked = refined
+        self.grid_rounds[-1].update(capped_next=capped, refined_for=list(asked))
         self.auto = auto_plan.AutoPlan(dataclasses.replace(requested, resolution=resolution))
         self.auto.distant, self.auto.report["distant_light"] = auto.distant, auto.report["distant_light"]
         self.settings = self.auto.working_settings
         self.lay_out()
         self.allocate()
         self.memory = self.estimate_memory()  # the finer grid's arrays; the report gives the last grid's estimate
-        self.report_progress(f"surface error {surface['median']:.3g} above the tolerance: baking a "
+        missed = " and ".join(f"{statistic} {surface[statistic]:.3g}" for statistic in asked)
+        self.report_progress(f"surface error ({missed}) above its aim: baking a "
                              f"{'x'.join(map(str, resolution))} grid; {self.memory.describe()}")
         return True
 
