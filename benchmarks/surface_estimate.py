@@ -9,7 +9,8 @@ of a finer partition of the box, which nests Auto's), and measures the held-back
 - the check probes' cost: the wall and CPU seconds of Auto's ``bake_checks`` calls against the bake's;
 - (a) sampling: how often the estimate from ``n`` check points drawn from the pool lands within 1.5x of
   the held-back median (and of the pool's own median), for uniform random points and for one point per
-  stratum of ``surface_error.check_strata`` (Auto's sampling), and with fewer normals per point;
+  stratum of ``surface_error.check_strata`` (Auto's sampling), and with fewer normals per point; for the
+  stratified sets also the p90 against the held-back and the pool's p90 (what Auto's grid rule reads);
   the spread (5-95%) of the median of 16 of the held-back errors and of the 120-point median itself;
 - (b) the points: heights above the ground of check and held-back points, the error by height band on
   both sides, and the estimate at the check points that also keep the held-back points' rule (the
@@ -138,6 +139,8 @@ def main(argv=None):
           f"{percent(report['median'])} (raw {percent(report['median_raw'])}); recomputed "
           f"{percent(np.median(auto_errors))}")
     print(f"  ratio estimate / measured                         {report['median'] / measured:.2f}")
+    print(f"  p90: estimate {percent(report['p90'])}, measured {percent(np.percentile(held, 90))}, ratio "
+          f"{report['p90'] / np.percentile(held, 90):.2f}")
     print(f"  check probes' cost: {check_seconds[0]:.1f} s wall, {check_seconds[1]:.1f} s CPU of the bake's "
           f"{seconds[0]:.1f} s wall, {seconds[1]:.1f} s CPU: {check_seconds[0] / seconds[0]:.0%} wall, "
           f"{check_seconds[1] / seconds[1]:.0%} CPU")
@@ -151,12 +154,14 @@ def main(argv=None):
         print(f"  estimate per further set of {report['points']} (Auto's sampling)      "
               + " ".join(percent(np.median(corrected(v, volume))) for v in extras))
 
-    def summary(label, drawn):
+    def summary(label, drawn, statistic="median"):
         drawn = np.asarray(drawn)
+        reference, pool_reference = ((measured, np.median(pooled)) if statistic == "median"
+                                     else (np.percentile(held, 90), np.percentile(pooled, 90)))
         with np.errstate(divide="ignore"):  # a median of 0 (noise taken out) is never within 1.5x
-            within = np.mean(np.abs(np.log(drawn / measured)) <= np.log(1.5))
-            within_pool = np.mean(np.abs(np.log(drawn / np.median(pooled))) <= np.log(1.5))
-        print(f"  {label:<44} {spread(drawn)}; within 1.5x of the measured median {within:.0%}, "
+            within = np.mean(np.abs(np.log(drawn / reference)) <= np.log(1.5))
+            within_pool = np.mean(np.abs(np.log(drawn / pool_reference)) <= np.log(1.5))
+        print(f"  {label:<44} {spread(drawn)}; within 1.5x of the measured {statistic} {within:.0%}, "
               f"of the pool's {within_pool:.0%}")
 
     for count in RANDOM_COUNTS:
@@ -177,6 +182,8 @@ def main(argv=None):
         strata = "x".join(map(str, surface_error.check_strata(world_from_grid, resolution, count)))
         summary(f"{count} stratified ({strata}, {len(filled)} with pool points), 5-95%",
                 [np.median(pooled[chosen]) for chosen in sets])
+        summary(f"  the same, p90 (pool p90 {percent(np.percentile(pooled, 90))})",
+                [np.percentile(pooled[chosen], 90) for chosen in sets], "p90")
         if count == STRATIFIED_COUNTS[0]:
             for normals_kept in NORMAL_COUNTS:
                 summary(f"  the same, {normals_kept} normals per point",
