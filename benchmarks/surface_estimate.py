@@ -133,6 +133,12 @@ def main(argv=None):
 
     print(f"{args.scene}, auto {args.tolerance:g}: grid {'x'.join(map(str, volume.resolution))}, "
           f"{len(volume.lamps)} on the fly, margin {margin:.3f} m; errors in %")
+    rounds = result.report["auto"]["grid"]["rounds"]
+    print("  grids baked (estimated median / p90, the statistics that asked for the next): " + ", ".join(
+        f"{'x'.join(map(str, entry['resolution']))} {percent(entry['surface_median'])} / "
+        f"{percent(entry['surface_p90'])}"
+        + (f" ({' and '.join(entry['refined_for'])})" if "refined_for" in entry else "")
+        for entry in rounds))
     print(f"  measured median at {len(held)} held-back points       {percent(measured)} "
           f"(raw {percent(np.median(raw))}, truth noise median {percent(np.median(truth_noise))})")
     print(f"  Auto's estimate (report), {report['points']} check probes x {report['normals_per_point']} normals "

@@ -182,9 +182,9 @@ def _grid_sentences(grid, surface, tolerance, modelled, skipped):
     rounds = grid["rounds"]
     if len(rounds) == 1:
         return
-    history = ", ".join(
+    history = "; ".join(
         f"{'x'.join(map(str, entry['resolution']))}: {entry['surface_median']:.3g} / {entry['surface_p90']:.3g}"
-        + (f", {' and '.join(entry['refined_for'])} asked for a finer grid" if entry.get("refined_for") else "")
+        + (f" ({' and '.join(entry['refined_for'])} asked for a finer grid)" if entry.get("refined_for") else "")
         for entry in rounds)
     modelled.append(
         f"probe grid {'x'.join(map(str, grid['chosen']))} instead of {'x'.join(map(str, grid['requested']))}: the "
