@@ -518,6 +518,11 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     assert rounds[0]["resolution"] == [2, 1, 1] and rounds[0]["surface_median"] > 0.05
     assert len(rounds) == 1 + quality.GRID_ROUNDS_MAX and probes > 2 and result.volume.resolution[2] > 1
     assert min(entry["surface_median"] for entry in rounds[1:]) < rounds[0]["surface_median"]
+    # Each grid refined records the statistics that asked (the first: its median, 0.26 against 0.05), as the
+    # grid's sentence says.
+    assert "median" in rounds[0]["refined_for"] and all(entry["refined_for"] for entry in rounds[:-1])
+    assert "refined_for" not in rounds[-1]
+    assert any("(median" in line and "asked for a finer grid" in line for line in report["modelled"])
     assert report["surface"]["median"] == rounds[-1]["surface_median"] and report["surface"]["points"] > 0
 
 
