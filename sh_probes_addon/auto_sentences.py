@@ -2,11 +2,10 @@
 decided, from the report's data sections alone (docs/quality.md)."""
 
 from . import sh, visibility_grid
+from .grid_refinement import GRID_PROBES_FACTOR, GRID_ROUNDS_MAX, surface_misses
 from .quality import (
     AT_PROBE_SHARE,
     AUTO_MAX_ORDER,
-    GRID_PROBES_FACTOR,
-    GRID_ROUNDS_MAX,
     LAMP_BAKE_SLACK,
     MAX_CAPTURE_RESOLUTION,
     MAX_RESOLUTION_FACTOR,
@@ -17,7 +16,6 @@ from .quality import (
     VISIBILITY_NODES_MAX,
     VISIBILITY_SHARE,
     resolution_cap,
-    surface_misses,
 )
 
 __all__ = ["auto_sentences"]

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from sh_probes_addon import auto_plan, capture, environment, quality, sh
+from sh_probes_addon import auto_plan, capture, environment, grid_refinement, quality, sh
 from sh_probes_addon.errors import BakeError
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
@@ -578,7 +578,7 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     # the tolerance, so Auto bakes finer grids, refining the axes of one probe too (the gradients see them).
     rounds = report["grid"]["rounds"]
     assert rounds[0]["resolution"] == [2, 1, 1] and rounds[0]["surface_median"] > 0.05
-    assert len(rounds) == 1 + quality.GRID_ROUNDS_MAX and probes > 2 and result.volume.resolution[2] > 1
+    assert len(rounds) == 1 + grid_refinement.GRID_ROUNDS_MAX and probes > 2 and result.volume.resolution[2] > 1
     assert min(entry["surface_median"] for entry in rounds[1:]) < rounds[0]["surface_median"]
     # Each grid refined records the statistics that asked (the first: its median, 0.26 against 0.05), as the
     # grid's sentence says.

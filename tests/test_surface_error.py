@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sh_probes_addon import auto_plan, environment, quality, sh, surface_error, visibility_grid
+from sh_probes_addon.grid_refinement import GRID_FACTOR_MAX, axis_disagreement, refined_grid, surface_misses
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
@@ -144,8 +145,8 @@ def test_axis_disagreement_is_the_median_neighbour_change_along_each_axis():
     err(c_j - c_i) over the pair's mean irradiance is |2 - 1| / 1.5 along x and 0 elsewhere."""
     coefficients = np.zeros((3, 2, 2, 1, 3))
     coefficients[..., 0, :] = (2.0 ** np.arange(3))[:, None, None, None]
-    np.testing.assert_allclose(quality.axis_disagreement(coefficients), [1.0 / 1.5, 0.0, 0.0], rtol=1e-12)
-    assert quality.axis_disagreement(coefficients[:1])[0] == 1.0  # one probe along x: unknown, refinable
+    np.testing.assert_allclose(axis_disagreement(coefficients), [1.0 / 1.5, 0.0, 0.0], rtol=1e-12)
+    assert axis_disagreement(coefficients[:1])[0] == 1.0  # one probe along x: unknown, refinable
 
 
 def test_axis_disagreement_from_gradients_is_the_change_over_one_cell():
@@ -155,7 +156,7 @@ def test_axis_disagreement_from_gradients_is_the_change_over_one_cell():
     gradients = np.zeros((1, 8, 1, 3, 1, 3))
     gradients[:, :, :, 1] = 0.5
     world_from_grid = local_from_grid((1, 8, 1))  # box [-1, 1]^3
-    np.testing.assert_allclose(quality.axis_disagreement(coefficients, gradients, world_from_grid),
+    np.testing.assert_allclose(axis_disagreement(coefficients, gradients, world_from_grid),
                                [0.0, 0.125, 0.0], atol=1e-12)
 
 
@@ -164,16 +165,16 @@ def test_refined_grid_shrinks_the_spacing_where_neighbours_disagree():
     surface = {"median": 0.05, "at_probe_median": 0.006, "interpolation_median": 0.048,
                "p90": 0.05, "at_probe_p90": 0.01, "interpolation_p90": 0.049}
     left = math.sqrt(0.02**2 - 0.006**2)  # what interpolation may use: 0.0191, so F = 2.5, capped at 2
-    assert 0.048 / left > quality.GRID_FACTOR_MAX
-    assert quality.refined_grid((4, 4, 3), surface, 0.02, [0.2, 0.1, 0.02], 1000) == ((8, 4, 3), False, ("median",))
+    assert 0.048 / left > GRID_FACTOR_MAX
+    assert refined_grid((4, 4, 3), surface, 0.02, [0.2, 0.1, 0.02], 1000) == ((8, 4, 3), False, ("median",))
     # A smaller miss: F = 0.03 / 0.0191 = 1.57 along x, 1.57 / 2 < 1 along y.
     surface = dict(surface, median=0.031, interpolation_median=0.03)
-    assert quality.refined_grid((4, 4, 3), surface, 0.02, [0.2, 0.1, 0.02], 1000) == ((7, 4, 3), False, ("median",))
+    assert refined_grid((4, 4, 3), surface, 0.02, [0.2, 0.1, 0.02], 1000) == ((7, 4, 3), False, ("median",))
     # The probe cap scales the whole grid down; within the tolerance, or an at-probe miss, nothing changes.
-    assert quality.refined_grid((4, 4, 3), dict(surface, interpolation_median=0.048), 0.02, [1, 1, 1], 100) == (
+    assert refined_grid((4, 4, 3), dict(surface, interpolation_median=0.048), 0.02, [1, 1, 1], 100) == (
         (5, 5, 3), True, ("median",))  # 8 x 8 x 6 scaled by (100 / 384)^(1/3) = 0.64, rounded down
-    assert quality.refined_grid((4, 4, 3), dict(surface, median=0.019), 0.02, [1, 1, 1], 1000) is None
-    assert quality.refined_grid((4, 4, 3), dict(surface, at_probe_median=0.019), 0.02, [1, 1, 1], 1000) is None
+    assert refined_grid((4, 4, 3), dict(surface, median=0.019), 0.02, [1, 1, 1], 1000) is None
+    assert refined_grid((4, 4, 3), dict(surface, at_probe_median=0.019), 0.02, [1, 1, 1], 1000) is None
 
 
 def test_refined_grid_refines_for_the_p90_at_three_times_the_tolerance():
@@ -183,25 +184,25 @@ def test_refined_grid_refines_for_the_p90_at_three_times_the_tolerance():
                "p90": 0.06, "at_probe_p90": 0.012, "interpolation_p90": 0.04}
     left = math.sqrt((quality.SURFACE_P90_AIM * 0.01) ** 2 - 0.012**2)
     assert 0.04 / left == pytest.approx(1.4548, abs=1e-4)
-    assert quality.surface_misses(surface, 0.01) == {"p90": (pytest.approx(0.03), True)}
-    assert quality.refined_grid((4, 4, 3), surface, 0.01, [0.2, 0.1, 0.02], 1000) == ((6, 4, 3), False, ("p90",))
+    assert surface_misses(surface, 0.01) == {"p90": (pytest.approx(0.03), True)}
+    assert refined_grid((4, 4, 3), surface, 0.01, [0.2, 0.1, 0.02], 1000) == ((6, 4, 3), False, ("p90",))
     # Both miss: the median's F, 0.0145 / sqrt(0.01^2 - 0.004^2) = 1.58 (4 -> 7), is the larger ...
     both = dict(surface, median=0.015, interpolation_median=0.0145)
-    assert quality.refined_grid((4, 4, 3), both, 0.01, [0.2, 0.1, 0.02], 1000) == (
+    assert refined_grid((4, 4, 3), both, 0.01, [0.2, 0.1, 0.02], 1000) == (
         (7, 4, 3), False, ("median", "p90"))
     # ... until the p90's is: 0.05 / 0.0275 = 1.82 (4 -> 8).
-    assert quality.refined_grid((4, 4, 3), dict(both, interpolation_p90=0.05), 0.01, [0.2, 0.1, 0.02], 1000) == (
+    assert refined_grid((4, 4, 3), dict(both, interpolation_p90=0.05), 0.01, [0.2, 0.1, 0.02], 1000) == (
         (8, 4, 3), False, ("median", "p90"))
     # A probe at the check points would leave a p90 of 0.028, within NOISE_AIM of the aim: no grid helps it.
     at_probe = dict(surface, at_probe_p90=0.028)
-    assert quality.surface_misses(at_probe, 0.01) == {"p90": (pytest.approx(0.03), False)}
-    assert quality.refined_grid((4, 4, 3), at_probe, 0.01, [0.2, 0.1, 0.02], 1000) is None
+    assert surface_misses(at_probe, 0.01) == {"p90": (pytest.approx(0.03), False)}
+    assert refined_grid((4, 4, 3), at_probe, 0.01, [0.2, 0.1, 0.02], 1000) is None
     # ... while the median still may ask, with its own factor.
-    assert quality.refined_grid((4, 4, 3), dict(both, at_probe_p90=0.028), 0.01, [0.2, 0.1, 0.02], 1000) == (
+    assert refined_grid((4, 4, 3), dict(both, at_probe_p90=0.028), 0.01, [0.2, 0.1, 0.02], 1000) == (
         (7, 4, 3), False, ("median",))
     # Within both aims nothing changes.
-    assert quality.surface_misses(dict(surface, p90=0.029), 0.01) == {}
-    assert quality.refined_grid((4, 4, 3), dict(surface, p90=0.029), 0.01, [1, 1, 1], 1000) is None
+    assert surface_misses(dict(surface, p90=0.029), 0.01) == {}
+    assert refined_grid((4, 4, 3), dict(surface, p90=0.029), 0.01, [1, 1, 1], 1000) is None
 
 
 def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from .. import auto_plan, capture, probe_batch, quality, sh, surface_error, validity
+from .. import auto_plan, capture, grid_refinement, probe_batch, quality, sh, surface_error, validity
 
 __all__ = ["AutoRounds"]
 
@@ -30,7 +30,7 @@ class AutoRounds:
 
     def refine_grid(self):
         """Auto after a grid's last batch: its check probes, the volume it keeps (``kept``) and the surface
-        error there; when its median or p90 misses its aim and ``quality.refined_grid`` allows a finer grid, a
+        error there; when its median or p90 misses its aim and ``grid_refinement.refined_grid`` allows a finer grid, a
         new AutoPlan for that grid and its batches laid out (True), else False. The checkpoint keeps the
         first grid's batches only (``step``), so a resume takes those up and refines again from them."""
         auto = self.auto
@@ -44,13 +44,15 @@ class AutoRounds:
                                  "surface_median": surface["median"] if surface else None,
                                  "surface_p90": surface["p90"] if surface else None})
         refined = None
-        if surface is not None and len(self.grid_rounds) <= quality.GRID_ROUNDS_MAX:
+        if surface is not None and len(self.grid_rounds) <= grid_refinement.GRID_ROUNDS_MAX:
             valid = volume.probe_state != validity.INVALID
-            refined = quality.refined_grid(
+            refined = grid_refinement.refined_grid(
                 auto.settings.resolution, surface, auto.settings.tolerance,
-                quality.axis_disagreement(volume.coefficients.astype(np.float64), None if volume.gradients is None
-                                          else volume.gradients.astype(np.float64), volume.world_from_grid, valid),
-                quality.GRID_PROBES_FACTOR * int(np.prod(requested.resolution)))
+                grid_refinement.axis_disagreement(
+                    volume.coefficients.astype(np.float64),
+                    None if volume.gradients is None else volume.gradients.astype(np.float64),
+                    volume.world_from_grid, valid),
+                grid_refinement.GRID_PROBES_FACTOR * int(np.prod(requested.resolution)))
         if refined is None:
             auto.report_grid([{key: value for key, value in entry.items() if key != "settings"}
                               for entry in self.grid_rounds], requested.resolution)
