@@ -142,6 +142,9 @@ def main(argv=None):
                          f"{cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
+            if report["surface"]:  # what the estimate's noise removal worked against
+                print(f"{name} auto {tolerance:g}: estimate's raw median {percent(estimate['median_raw'])} %, check "
+                      f"probes' noise RMS {percent(estimate['check_noise_rms'])} %", flush=True)
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(held[3]))} %", flush=True)
 

@@ -309,6 +309,8 @@ class AutoPlan:
                                    "neighbour_error_constant_median":
                                        float(np.median(constant)) if constant.size else 0.0,
                                    "neighbour_error_taylor_median": float(np.median(taylor)) if taylor.size else 0.0}
+            if view is not None:  # measured where T is promised: the check probes decide
+                keep = self._gradients_lower_the_surface_error(truncated(volume, order), view)
             if keep:
                 gradients = grid_gradients.reshape(-1, 3, count, 3)
 
@@ -340,6 +342,26 @@ class AutoPlan:
             kept = self.choose_visibility(kept, view, rows, node_visibility)
         self.check_surfaces(kept, view, baked)
         return kept
+
+    def _gradients_lower_the_surface_error(self, volume, view):
+        """Whether ``volume``'s gradients lower the surface error at the check probes of ``view``: the
+        estimate's ``budget_statistic`` form, max(median, p90 / SURFACE_P90_AIM), with them against without
+        (both at the check points, so the comparison is paired). A gradient costs storage and preview
+        reads, not renders (analytic gradients come from the capture), so it stays wherever it helps.
+        Rewrites the report's ``gradients`` reason with both estimates."""
+        def statistic(trial):
+            estimate = surface_error.surface_estimate(view.errors(trial), view.noise)
+            return estimate["median"], estimate["p90"], max(estimate["median"], estimate["p90"] / SURFACE_P90_AIM)
+
+        with_them, without = statistic(volume), statistic(volume.replace(gradients=None))
+        keep = with_them[2] < without[2]
+        section = self.report["gradients"]
+        section.update(kept=keep, surface_median_with=with_them[0], surface_p90_with=with_them[1],
+                       surface_median_without=without[0], surface_p90_without=without[1])
+        section["reason"] = (f"{'kept' if keep else 'dropped'}: at the check probes the surface error's median / p90 "
+                             f"is {with_them[0]:.3g} / {with_them[1]:.3g} with them, {without[0]:.3g} / "
+                             f"{without[1]:.3g} without")
+        return keep
 
     def report_grid(self, rounds, requested):
         """The report's ``grid`` section (and its sentences): the ``requested`` resolution and every grid

@@ -29,6 +29,7 @@ __all__ = [
     "CHECK_GRID_SHARE",
     "CHECK_CANDIDATES",
     "CHECK_NORMALS",
+    "CHECK_NOISE_SHARE",
     "SURFACE_MARGIN_FRACTION",
     "surface_margin",
     "check_count",
@@ -49,6 +50,8 @@ CHECK_PROBES_MAX = 32  # and at most (98-100%)
 CHECK_GRID_SHARE = 8  # grid probes per check probe between the two: each costs a capture
 CHECK_CANDIDATES = 3  # candidates drawn per stratum: the ones too close to geometry are dropped
 CHECK_NORMALS = 64  # random normals per check probe (they cost no render)
+CHECK_NOISE_SHARE = 0.5  # check probes are sampled to this x the probes' noise target: their noise is taken out
+# of the estimate in quadrature, which holds only well under the error it is taken from
 SURFACE_MARGIN_FRACTION = 0.05  # points keep this fraction of the box's shortest side from geometry
 
 

@@ -326,6 +326,43 @@ def test_auto_visibility_trials_cast_only_the_nodes_the_check_points_read(rng):
         np.prod(kept.visibility_refinement))
 
 
+def field_volume(field, slope, rng, tolerance=0.01, resolution=(4, 2, 2)):
+    """An AutoPlan, its working volume and check probes for a box [-1, 1]^3 under isotropic radiance
+    ``field(x)`` (x the world x) with gradients ``slope(x)`` at the probes; the check points lie between
+    the outer probes, their truth the field itself."""
+    settings = BakeSettings(resolution=resolution, quality="AUTO", tolerance=tolerance, gradient_mode="ANALYTIC")
+    plan = auto_plan.AutoPlan(settings)
+    world_from_grid = local_from_grid(resolution)
+    sky = environment.constant_environment((0.1, 0.2, 0.3), 16)
+    positions = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1) @ world_from_grid[:3, :3].T \
+        + world_from_grid[:3, 3]
+    x = positions[..., 0]
+    gradients = np.zeros(resolution + (3,) + sky.shape)
+    gradients[..., 0, :, :] = slope(x)[..., None, None] * sky
+    volume = ProbeVolume(resolution, world_from_grid, 16, field(x)[..., None, None] * sky, gradients=gradients,
+                         settings=plan.working_settings.to_dict())
+    points = rng.uniform(-0.75, 0.75, size=(32, 3))  # between the outer probes at +-0.75
+    check_probes = surface_error.CheckProbes(points, field(points[:, 0])[:, None, None] * sky, np.ones((0, 32)),
+                                             np.zeros(32))
+    return plan, volume, check_probes
+
+
+def test_auto_keeps_gradients_where_they_lower_the_surface_error_at_the_check_probes(rng):
+    """A quadratic field is what the volume's half-step gradient blend reproduces exactly, and trilinear
+    interpolation alone misses between probes: the check probes see the gradients help, so they stay. A
+    linear field needs none (both read it exactly) and gradients twice too steep hurt: dropped, both."""
+    plan, volume, checks = field_volume(lambda x: 1.0 + x**2, lambda x: 2.0 * x, rng)
+    kept = plan.decide(volume, checks)
+    section = plan.report["gradients"]
+    assert kept.gradients is not None and section["kept"]
+    assert section["surface_median_with"] < 1e-6 < 0.01 < section["surface_median_without"]
+    for slope in (0.3, 0.6):
+        plan, volume, checks = field_volume(lambda x: 1.0 + 0.3 * x, lambda x, slope=slope: np.full_like(x, slope), rng)
+        kept = plan.decide(volume, checks)
+        assert kept.gradients is None and not plan.report["gradients"]["kept"]
+        assert plan.report["gradients"]["surface_median_without"] < 1e-6
+
+
 def test_auto_keeps_the_probe_grid_for_visibility_that_interpolates_exactly(rng):
     """Visibility linear in position (a soft penumbra wider than the box) is what trilinear interpolation
     reproduces: refinement 1 adds nothing at the check points, and no shadow ray is cast."""

@@ -130,8 +130,8 @@ class AutoRounds:
         (surface_error.check_count of the grid unless given), one random point per stratum of a
         multi-jittered partition of the box at least the surface margin from geometry (the geometry
         pass's nearest hit; surface_error.choose_checks), captured at the finest capture resolution the
-        bake chose and sampled to its noise target. Returns (positions, layout, survey, captured) for
-        ``bake_checks``; positions is empty when none fits."""
+        bake chose and sampled to CHECK_NOISE_SHARE of its noise target. Returns (positions, layout, survey,
+        captured) for ``bake_checks``; positions is empty when none fits."""
         settings, auto = self.settings, self.auto
         probes, candidates = self._check_candidates(probes)
         candidates = candidates.reshape(-1, 3)
@@ -153,7 +153,7 @@ class AutoRounds:
             first = renderer.radiance(positions, seed, self.samples_per_copy)
             captured, _, _ = quality.sample_to_target(
                 lambda count, number: renderer.radiance(positions, seed + number, count), first,
-                self.samples_per_copy, layout.solid_angles, auto.noise_target_l00,
+                self.samples_per_copy, layout.solid_angles, surface_error.CHECK_NOISE_SHARE * auto.noise_target_l00,
                 max(self.samples_per_copy, auto.max_rays() // resolution**2))
         finally:
             renderer.layout = used
