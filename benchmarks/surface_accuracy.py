@@ -83,17 +83,20 @@ def timed_bake(bench, settings, held):
 
 
 def parse_variant(text):
-    """'resolution=8,8,6:lamp_mode=ON_THE_FLY' -> {'resolution': (8, 8, 6), 'lamp_mode': 'ON_THE_FLY'}."""
+    """'resolution=8,8,6:lamp_mode=ON_THE_FLY' -> {'resolution': (8, 8, 6), 'lamp_mode': 'ON_THE_FLY'}; numbers
+    read as int, else float ('quality=AUTO:tolerance=0.03:lamp_mode=ON_THE_FLY' is Auto with every lamp on the fly)."""
     values = {}
     for item in text.split(":"):
         key, value = item.split("=")
         if "," in value:
             values[key] = tuple(int(part) for part in value.split(","))
         else:
-            try:
-                values[key] = int(value)
-            except ValueError:
-                values[key] = value
+            for kind in (int, float, str):
+                try:
+                    values[key] = kind(value)
+                    break
+                except ValueError:
+                    continue
     return values
 
 

@@ -391,12 +391,13 @@ class AutoPlan:
 
     def choose_lamp_storage(self, volume, view, at_probes):
         """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
-        instead unless keeping it on the fly lowers the surface-error estimate's median at the check probes (``view``)
-        by more than LAMP_BAKE_SLACK of the tolerance, or their p90 by more than LAMP_BAKE_SLACK of
-        SURFACE_P90_AIM x the tolerance (a baked lamp costs the preview nothing; its shadow edges are the
-        SH's). Both are compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in
-        order. A baked lamp is shadowed by ``at_probes`` (lamps, probes), its visibility at each probe.
-        Returns (volume, baked (lamps,) bool); fills the report's ``lamps``."""
+        instead while the lamps baked so far, it included, raise the surface-error estimate's median at the
+        check probes (``view``) by at most LAMP_BAKE_SLACK of the tolerance over every lamp on the fly, and
+        their p90 by at most LAMP_BAKE_SLACK of SURFACE_P90_AIM x the tolerance (a baked lamp costs the
+        preview nothing; its shadow edges are the SH's). The slack is one for all the lamps, so lamp by
+        lamp they cannot add up to more. Compared at AUTO_MAX_ORDER, the most a baked lamp
+        can keep; lamp by lamp, in order. A baked lamp is shadowed by ``at_probes`` (lamps, probes), its
+        visibility at each probe. Returns (volume, baked (lamps,) bool); fills the report's ``lamps``."""
         lamps = list(volume.lamps)
         positions = volume.probe_positions().reshape(-1, 3)
         shape, count = volume.resolution, sh.coeff_count(volume.lmax)
@@ -408,7 +409,7 @@ class AutoPlan:
             estimate = surface_error.surface_estimate(view.errors(truncated(trial, AUTO_MAX_ORDER)), view.noise)
             return estimate["median"], estimate["p90"]
 
-        current = median_and_p90(volume)
+        on_the_fly = current = median_and_p90(volume)
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
             seen = np.asarray(at_probes[number], dtype=np.float64)
@@ -422,8 +423,8 @@ class AutoPlan:
                                    lamps=[volume.lamps[other] for other in rest],
                                    lamp_visibility=volume.lamp_visibility[rest] if rest else None)
             error = median_and_p90(trial)
-            choice = (error[0] <= current[0] + LAMP_BAKE_SLACK * tolerance
-                      and error[1] <= current[1] + LAMP_BAKE_SLACK * SURFACE_P90_AIM * tolerance)
+            choice = (error[0] <= on_the_fly[0] + LAMP_BAKE_SLACK * tolerance
+                      and error[1] <= on_the_fly[1] + LAMP_BAKE_SLACK * SURFACE_P90_AIM * tolerance)
             entries.append({"name": lamp.name, "kind": lamp.kind, "mode": "BAKED" if choice else "ON_THE_FLY",
                             "surface_median_baked": error[0], "surface_median_on_the_fly": current[0],
                             "surface_p90_baked": error[1], "surface_p90_on_the_fly": current[1]})

@@ -238,25 +238,26 @@ def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):
 
 
 def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64, within_probes=False,
-                 lamp_mode="ON_THE_FLY"):
+                 lamp_mode="ON_THE_FLY", suns=1):
     """An AutoPlan, its working volume and check probes for a box [-1, 1]^3 under a constant sky with an
     on-the-fly sun whose visibility at world points is ``visibility_of(points)`` (n, 3) -> (n,); the
     volume holds it at its probes (refinement 1), the check probes at their points, and the bake's
     ``node_visibility`` callable casts it at the block nodes of the probes asked for (recorded in
     ``asked``). ``within_probes`` keeps the check points between the outer probes (beyond them the
-    visibility is held, not interpolated)."""
+    visibility is held, not interpolated). ``suns`` alike suns share that visibility."""
     settings = BakeSettings(resolution=resolution, quality="AUTO", tolerance=tolerance, gradient_mode="NONE",
                             lamp_mode=lamp_mode)
     plan = auto_plan.AutoPlan(settings)
     assert plan.working_settings.visibility_refinement == (1, 1, 1)  # Auto chooses it after the bake
     world_from_grid = local_from_grid(resolution)
     sky = environment.constant_environment((0.1, 0.1, 0.1), 16)
-    sun = Lamp("SUN", name="sun", power=1.0, angle=math.radians(0.5), matrix_world=np.eye(4), mode="ON_THE_FLY")
+    lamps = [Lamp("SUN", name="sun" if number == 0 else f"sun {number}", power=1.0, angle=math.radians(0.5),
+                  matrix_world=np.eye(4), mode="ON_THE_FLY") for number in range(suns)]
     positions = np.moveaxis(np.indices(resolution, dtype=np.float64), 0, -1) @ world_from_grid[:3, :3].T \
         + world_from_grid[:3, 3]
     volume = ProbeVolume(resolution, world_from_grid, 16, np.broadcast_to(sky, resolution + sky.shape),
-                         lamps=[sun],
-                         lamp_visibility=visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution),
+                         lamps=lamps, lamp_visibility=np.repeat(
+                             visibility_of(positions.reshape(-1, 3)).reshape((1,) + resolution), suns, axis=0),
                          settings=plan.working_settings.to_dict())
     # Uniform random check points in the box [-1, 1]^3: the shadow edge's blur, not the sampling, is tested here.
     points = rng.uniform(-1.0, 1.0, size=(checks, 3))
@@ -264,15 +265,16 @@ def sun_over_sky(visibility_of, rng, tolerance, resolution=(4, 2, 2), checks=64,
         grid = volume.grid_coordinates(points)
         points = points[np.all((grid >= 0.0) & (grid <= np.asarray(resolution) - 1.0), axis=1)]
     check_probes = surface_error.CheckProbes(points, np.broadcast_to(sky, (len(points),) + sky.shape),
-                                             visibility_of(points)[None], np.zeros(len(points)))
+                                             np.repeat(visibility_of(points)[None], suns, axis=0),
+                                             np.zeros(len(points)))
     asked = []
 
     def node_visibility(probes, nodes, refinement, rows):
-        assert list(rows) == [0]
         asked.extend((tuple(refinement), probe, node) for probe, node in zip(probes, nodes))
         offsets = visibility_grid.block_offsets(refinement)[nodes]
         grid = np.stack(np.unravel_index(probes, resolution), axis=-1) + offsets
-        return visibility_of(grid @ world_from_grid[:3, :3].T + world_from_grid[:3, 3])[None]
+        seen = visibility_of(grid @ world_from_grid[:3, :3].T + world_from_grid[:3, 3])
+        return np.repeat(seen[None], len(rows), axis=0)
 
     return plan, volume, check_probes, node_visibility, asked
 
@@ -391,6 +393,30 @@ def test_auto_keeps_a_sun_on_the_fly_when_baking_its_shadow_edge_raises_the_p90(
         quality.LAMP_BAKE_SLACK * quality.SURFACE_P90_AIM * 0.03)
     assert kept.visibility_refinement[0] > 1 and plan.report["visibility"]["met"]
     assert kept.settings["visibility_refinement"] == list(kept.visibility_refinement)
+
+
+def test_auto_lamp_storage_slack_is_one_for_all_the_lamps(rng, monkeypatch):
+    """Two alike suns whose shadow edge crosses the cells: baking either raises the check probes' surface
+    error by some amount, baking both by about twice that. With the slack between the two, the first sun is
+    baked and the second stays on the fly: it is judged against every lamp on the fly, not against the
+    volume with the first already baked, so lamp by lamp the slack cannot add up."""
+    def step(points):
+        return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
+
+    monkeypatch.setattr(auto_plan, "LAMP_BAKE_SLACK", 100.0)
+    plan, volume, checks, node_visibility, _ = sun_over_sky(step, rng, 0.03, lamp_mode="AUTO", suns=2)
+    plan.decide(volume, checks, node_visibility)
+    first, both = plan.report["lamps"]
+    on_the_fly = (first["surface_median_on_the_fly"], first["surface_p90_on_the_fly"])
+    one = max(first["surface_median_baked"] - on_the_fly[0], first["surface_p90_baked"] - on_the_fly[1])
+    two = max(both["surface_median_baked"] - on_the_fly[0], both["surface_p90_baked"] - on_the_fly[1])
+    assert 0.0 < one < two and [first["mode"], both["mode"]] == ["BAKED", "BAKED"]
+    monkeypatch.setattr(auto_plan, "LAMP_BAKE_SLACK", 0.5 * (one + two) / 0.03)  # the p90's is 3x that: one
+    monkeypatch.setattr(auto_plan, "SURFACE_P90_AIM", 1.0)  # slack for both statistics here
+    plan, volume, checks, node_visibility, _ = sun_over_sky(step, rng, 0.03, lamp_mode="AUTO", suns=2)
+    kept = plan.decide(volume, checks, node_visibility)
+    assert [entry["mode"] for entry in plan.report["lamps"]] == ["BAKED", "ON_THE_FLY"]
+    assert [lamp.name for lamp in kept.lamps] == ["sun 1"]
 
 
 def test_auto_keeps_lamps_on_the_fly_when_the_volume_with_them_baked_misses_the_tolerance(rng, monkeypatch):
