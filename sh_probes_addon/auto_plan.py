@@ -304,13 +304,16 @@ class AutoPlan:
             grid_gradients = volume.gradients[..., :count, :].astype(np.float64)
             constant, taylor = neighbour_errors(coefficients.reshape(shape + (count, 3)), grid_gradients,
                                                 volume.world_from_grid, valid.reshape(shape))
-            keep, reason = gradient_decision(constant, taylor, error_budget(settings.tolerance)[0])
+            if view is None:
+                keep, reason = gradient_decision(constant, taylor, error_budget(settings.tolerance)[0])
+                measured = {}
+            else:  # measured where T is promised: the check probes decide
+                keep, reason, measured = self._gradients_at_checks(truncated(volume, order), view)
             report["gradients"] = {"kept": keep, "reason": reason,
                                    "neighbour_error_constant_median":
                                        float(np.median(constant)) if constant.size else 0.0,
-                                   "neighbour_error_taylor_median": float(np.median(taylor)) if taylor.size else 0.0}
-            if view is not None:  # measured where T is promised: the check probes decide
-                keep = self._gradients_lower_the_surface_error(truncated(volume, order), view)
+                                   "neighbour_error_taylor_median": float(np.median(taylor)) if taylor.size else 0.0,
+                                   **measured}
             if keep:
                 gradients = grid_gradients.reshape(-1, 3, count, 3)
 
@@ -343,25 +346,22 @@ class AutoPlan:
         self.check_surfaces(kept, view, baked)
         return kept
 
-    def _gradients_lower_the_surface_error(self, volume, view):
-        """Whether ``volume``'s gradients lower the surface error at the check probes of ``view``: the
-        estimate's ``budget_statistic`` form, max(median, p90 / SURFACE_P90_AIM), with them against without
-        (both at the check points, so the comparison is paired). A gradient costs storage and preview
-        reads, not renders (analytic gradients come from the capture), so it stays wherever it helps.
-        Rewrites the report's ``gradients`` reason with both estimates."""
+    def _gradients_at_checks(self, volume, view):
+        """Whether to keep ``volume``'s gradients, from the surface error at the check probes of ``view``:
+        (keep, reason, the estimates). They stay when they lower the estimate's max(median, p90 /
+        SURFACE_P90_AIM), with them against without (both at the check points, so the comparison is
+        paired). A gradient costs storage and preview reads, not renders (analytic gradients come from
+        the capture), so it stays wherever it helps."""
         def statistic(trial):
             estimate = surface_error.surface_estimate(view.errors(trial), view.noise)
             return estimate["median"], estimate["p90"], max(estimate["median"], estimate["p90"] / SURFACE_P90_AIM)
 
         with_them, without = statistic(volume), statistic(volume.replace(gradients=None))
         keep = with_them[2] < without[2]
-        section = self.report["gradients"]
-        section.update(kept=keep, surface_median_with=with_them[0], surface_p90_with=with_them[1],
-                       surface_median_without=without[0], surface_p90_without=without[1])
-        section["reason"] = (f"{'kept' if keep else 'dropped'}: at the check probes the surface error's median / p90 "
-                             f"is {with_them[0]:.3g} / {with_them[1]:.3g} with them, {without[0]:.3g} / "
-                             f"{without[1]:.3g} without")
-        return keep
+        reason = (f"{'kept' if keep else 'dropped'}: at the check probes the surface error's median / p90 is "
+                  f"{with_them[0]:.3g} / {with_them[1]:.3g} with them, {without[0]:.3g} / {without[1]:.3g} without")
+        return keep, reason, {"surface_median_with": with_them[0], "surface_p90_with": with_them[1],
+                              "surface_median_without": without[0], "surface_p90_without": without[1]}
 
     def report_grid(self, rounds, requested):
         """The report's ``grid`` section (and its sentences): the ``requested`` resolution and every grid
