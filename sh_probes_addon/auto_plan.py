@@ -466,7 +466,7 @@ class AutoPlan:
             count = int(np.prod(refinement))
             field, cast = blocks.setdefault(refinement, (np.ones((len(view.lamps), total, count)),
                                                          np.zeros((len(view.lamps), total, count), bool)))
-            needed = ~np.all(cast[rows][:, probes, nodes], axis=0)
+            needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
             if np.any(needed):
                 probes, nodes = probes[needed], nodes[needed]
                 field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
@@ -480,9 +480,10 @@ class AutoPlan:
         candidates, budget_capped = refinement_candidates(resolution)
         normals = view.normals
         points = np.broadcast_to(checks.points[:, None, :], normals.shape)
+        read = {}  # per refinement, the nodes the check points read
         for refinement in candidates:
-            seen = with_nodes(refinement, *_corner_nodes(grid, resolution, refinement)).visibility_at(
-                points, normals)  # read as irradiance reads it
+            read[refinement] = _corner_nodes(grid, resolution, refinement)
+            seen = with_nodes(refinement, *read[refinement]).visibility_at(points, normals)  # as irradiance reads it
             errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
             trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
                            "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
@@ -492,9 +493,8 @@ class AutoPlan:
         met = trials[-1]["rms"] <= target
         chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
         refinement = tuple(chosen["refinement"])
-        every = (np.repeat(np.arange(total), int(np.prod(refinement))),
-                 np.tile(np.arange(int(np.prod(refinement))), total))
-        kept = with_nodes(refinement, *(every if everywhere else _corner_nodes(grid, resolution, refinement)))
+        kept = with_nodes(refinement, *(visibility_grid.block_nodes(np.arange(total), refinement) if everywhere
+                                        else read[refinement]))
         self.report["visibility"] = {
             "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
             "budget_capped": budget_capped,

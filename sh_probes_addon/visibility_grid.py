@@ -28,7 +28,7 @@ import numpy as np
 from .validity import relocation_offsets
 
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
-           "block_offsets", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
+           "block_offsets", "block_nodes", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
            "reads_open_side", "open_side_coordinates",
            "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
@@ -74,6 +74,14 @@ def block_offsets(refinement):
     ((a + 1/2) / k - 1/2 per axis), in block order: probe 0's block."""
     nodes = np.moveaxis(np.indices(checked_refinement(refinement), dtype=np.float64), 0, -1).reshape(-1, 3)
     return grid_from_fine(nodes, refinement)
+
+
+def block_nodes(probes, refinement):
+    """Every node of the blocks of probes ``probes`` (n,) as (probes (n K,), nodes (n K,)) pairs, probe by
+    probe in block order: a node as its probe's flat number and its number in ``block_offsets``."""
+    count = int(np.prod(checked_refinement(refinement)))
+    probes = np.asarray(probes, dtype=np.int64)
+    return np.repeat(probes, count), np.tile(np.arange(count), len(probes))
 
 
 def blocks_from_fine(field, refinement):

@@ -111,3 +111,10 @@ def test_a_face_between_node_layers_reads_the_layer_in_front_of_it_alone():
     assert not visibility_grid.reads_open_side(coarse.visibility_refinement)
     at_point = visibility_grid.interpolate(coarse.lamp_visibility, coarse.grid_coordinates(points))
     assert np.array_equal(coarse.irradiance(points, normals), at_point[0][:, None] * lit)
+
+
+def test_block_nodes_list_every_node_of_each_block_in_block_order():
+    probes, nodes = visibility_grid.block_nodes([5, 2], (2, 1, 3))
+    np.testing.assert_array_equal(probes, [5] * 6 + [2] * 6)
+    np.testing.assert_array_equal(nodes, list(range(6)) * 2)
+    assert len(visibility_grid.block_offsets((2, 1, 3))) == 6

@@ -29,10 +29,8 @@ class ShadowRays:
     def node_visibility(self, flat, refinement):
         """The on-the-fly lamps' visibility (len(on_the_fly), n, kx ky kz) at the visibility-grid nodes of
         the blocks of probes ``flat`` (n,) for ``refinement`` (``visibility_at_nodes`` at every node)."""
-        count = int(np.prod(refinement))
-        flat = np.asarray(flat, dtype=np.int64)
-        visibility = self.visibility_at_nodes(np.repeat(flat, count), np.tile(np.arange(count), len(flat)), refinement)
-        return visibility.reshape(len(visibility), len(flat), count)
+        visibility = self.visibility_at_nodes(*visibility_grid.block_nodes(flat, refinement), refinement)
+        return visibility.reshape(len(visibility), len(flat), int(np.prod(refinement)))
 
     def visibility_at_nodes(self, probes, nodes, refinement, rows=None):
         """The visibility (len(rows), m) of the on-the-fly lamps ``rows`` (numbers in ``on_the_fly``, all by
