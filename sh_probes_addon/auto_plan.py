@@ -21,7 +21,6 @@ from .quality import (
     FIRST_PASS_SAMPLES_PER_COPY,
     LAMP_BAKE_SLACK,
     MAX_SAMPLE_FACTOR,
-    RESOLUTION_STEP,
     SURFACE_P90_AIM,
     VISIBILITY_SHARE,
     again_limit,
@@ -35,6 +34,7 @@ from .quality import (
     refinement_candidates,
     resolution_errors,
     resolution_for,
+    resolution_step_up,
     sample_to_target,
     samples_at_resolution,
     shared_budget,
@@ -85,7 +85,7 @@ class AutoPlan:
         values = settings.to_dict()
         values.update(lmax=AUTO_REFERENCE_ORDER, window="NONE",
                       gradient_mode="NONE" if settings.gradient_mode == "NONE" else "ANALYTIC",
-                      capture_resolution=-(-settings.capture_resolution // RESOLUTION_STEP) * RESOLUTION_STEP,
+                      capture_resolution=resolution_step_up(settings.capture_resolution),
                       lamp_mode="ON_THE_FLY" if settings.lamp_mode == "AUTO" else settings.lamp_mode,
                       visibility_refinement=(1, 1, 1))  # Auto chooses the refinement from the check probes
         self.working_settings = BakeSettings.from_dict(values)

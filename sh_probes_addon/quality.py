@@ -66,6 +66,7 @@ __all__ = [
     "convergence_order",
     "resolution_errors",
     "resolution_cap",
+    "resolution_step_up",
     "resolution_for",
     "again_limit",
     "samples_at_resolution",
@@ -284,6 +285,12 @@ def resolution_cap(requested):
     return max(int(requested), min(MAX_RESOLUTION_FACTOR * int(requested), MAX_CAPTURE_RESOLUTION))
 
 
+def resolution_step_up(resolution):
+    """The smallest multiple of RESOLUTION_STEP at or above ``resolution``: a capture resolution Auto can
+    check (its order is measured from pixels binned twice)."""
+    return -(-int(resolution) // RESOLUTION_STEP) * RESOLUTION_STEP
+
+
 def resolution_for(error, resolution, target, requested=None, order=CONVERGENCE_ORDER_MIN):
     """(capture resolution, capped) meeting ``target`` from a discretisation ``error`` at ``resolution``.
 
@@ -297,7 +304,7 @@ def resolution_for(error, resolution, target, requested=None, order=CONVERGENCE_
     if error <= target:
         return int(resolution), False
     wanted = math.ceil(resolution * (error / target) ** (1.0 / order) * (1.0 - 1e-12))  # an exact fit is not rounded up
-    wanted = -(-wanted // RESOLUTION_STEP) * RESOLUTION_STEP
+    wanted = resolution_step_up(wanted)
     return max(int(resolution), min(wanted, cap)), wanted > cap
 
 

@@ -97,10 +97,9 @@ class AutoRounds:
             groups.append((kept, layout, survey.subset(~again), captured))
         if not np.any(again):
             return groups
-        fine = renderer.layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
         per_render = capture.probes_per_render(resolution, settings.probes_per_render, settings.memory_budget_mb)
         numbers = np.flatnonzero(again)
-        try:
+        with renderer.using_layout(probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)) as fine:
             for part, start in enumerate(range(0, len(numbers), per_render)):
                 chosen = numbers[start : start + per_render]
                 part_seed = capture.render_seed(seed, 1 + part)
@@ -110,8 +109,6 @@ class AutoRounds:
                     renderer.radiance(positions[chosen], part_seed, samples), samples, fine.solid_angles, resolution)
                 auto.record_capture(flat[chosen], captured[1], captured[2], fine.height, fine.width, fine.basis)
                 groups.append((chosen, fine, fine_survey, captured))
-        finally:
-            renderer.layout = layout
         return groups
 
     def _check_candidates(self, probes):
@@ -140,9 +137,7 @@ class AutoRounds:
                          default=settings.capture_resolution)
         layout = probe_batch.CaptureLayout(self.capture_path, resolution, settings.lmax)
         margin = surface_error.surface_margin(self.world_from_grid, settings.resolution)
-        used = renderer.layout
-        renderer.layout = layout
-        try:
+        with renderer.using_layout(layout):
             survey = renderer.survey(candidates, seed)
             clear = (survey.distances.min(axis=1) >= margin) & ~validity.invalid_mask(
                 survey.backface_fraction, settings.validity_threshold)
@@ -155,8 +150,6 @@ class AutoRounds:
                 lambda count, number: renderer.radiance(positions, seed + number, count), first,
                 self.samples_per_copy, layout.solid_angles, surface_error.CHECK_NOISE_SHARE * auto.noise_target_l00,
                 max(self.samples_per_copy, auto.max_rays() // resolution**2))
-        finally:
-            renderer.layout = used
         return positions, layout, survey.subset(chosen), captured
 
     def bake_checks(self, rendered=None, probes=None):

@@ -8,6 +8,7 @@ geometry pass renders the survey material and world with no bounces. ``CaptureRe
 one place a bake renders: tests wrap it to count renders and inject faults. docs/capture.md describes the passes.
 """
 
+import contextlib
 import os
 import time
 
@@ -260,6 +261,15 @@ class CaptureRenderer:
         if self.bake.capture_path == 'TILED':
             return self._tiles(positions, seed, samples)
         return self._panoramas(positions, seed, samples)
+
+    @contextlib.contextmanager
+    def using_layout(self, layout):
+        """Capture with ``layout`` (a probe_batch.CaptureLayout) inside the block; the layout before it after."""
+        before, self.layout = self.layout, layout
+        try:
+            yield layout
+        finally:
+            self.layout = before
 
     def survey(self, positions, seed):
         """Geometry pass at ``positions`` (n, 3): a capture.Survey. Raises BakeError when the camera
