@@ -113,7 +113,7 @@ def percent(value):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES + scenes.MORE_SCENES)
-    parser.add_argument("--tolerances", nargs="+", type=float, default=[0.03])
+    parser.add_argument("--tolerances", nargs="*", type=float, default=[0.03])
     add_truth_arguments(parser)
     parser.add_argument("--variants", nargs="*", default=[],
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")

@@ -61,11 +61,20 @@ class CheckView(NamedTuple):
     truth: np.ndarray
     noise: np.ndarray
 
+    def irradiance(self, volume):
+        """``volume``'s irradiance (n, M, 3) at the check points and normals."""
+        points = np.repeat(self.checks.points, self.normals.shape[1], axis=0)
+        return volume.irradiance(points, self.normals.reshape(-1, 3)).reshape(self.normals.shape)
+
     def errors(self, volume):
         """Relative irradiance errors (n, M) of ``volume`` at the check points and normals."""
-        points = np.repeat(self.checks.points, self.normals.shape[1], axis=0)
-        predicted = volume.irradiance(points, self.normals.reshape(-1, 3)).reshape(self.normals.shape)
-        return surface_error.surface_errors(predicted, self.truth)
+        return surface_error.surface_errors(self.irradiance(volume), self.truth)
+
+    def change_rms(self, volume, reference):
+        """The RMS over the check points and normals of |E_volume - E_reference| / |truth|: what ``volume``
+        changes at surfaces against ``reference``, paired (the check probes' noise is in neither)."""
+        change = self.irradiance(volume) - self.irradiance(reference)
+        return float(np.sqrt(np.mean(surface_error.surface_errors(self.truth + change, self.truth) ** 2)))
 
 
 class AutoPlan:
@@ -391,25 +400,28 @@ class AutoPlan:
 
     def choose_lamp_storage(self, volume, view, at_probes):
         """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
-        instead while the lamps baked so far, it included, raise the surface-error estimate's median at the
-        check probes (``view``) by at most LAMP_BAKE_SLACK of the tolerance over every lamp on the fly, and
-        their p90 by at most LAMP_BAKE_SLACK of SURFACE_P90_AIM x the tolerance (a baked lamp costs the
-        preview nothing; its shadow edges are the SH's). The slack is one for all the lamps, so lamp by
-        lamp they cannot add up to more. Compared at AUTO_MAX_ORDER, the most a baked lamp
-        can keep; lamp by lamp, in order. A baked lamp is shadowed by ``at_probes`` (lamps, probes), its
-        visibility at each probe. Returns (volume, baked (lamps,) bool); fills the report's ``lamps``."""
+        instead while the lamps baked so far, it included, change the irradiance at the check probes
+        (``view``) against every lamp on the fly by an RMS (``CheckView.change_rms``) of at most
+        LAMP_BAKE_SLACK x the tolerance. Paired: both volumes are read at the same points and normals, so
+        the check probes' noise is in neither, and an RMS sees a shadow edge blurred over a probe cell at
+        the few points it crosses, which a median or a p90 of 32 points does not. One slack for all the
+        lamps, so lamp by lamp they cannot add up to more. A baked lamp costs the preview nothing; its shadow
+        edges are the SH's. Compared at AUTO_MAX_ORDER, the most a baked lamp can keep; lamp by lamp, in
+        order. A baked lamp is shadowed by ``at_probes`` (lamps, probes), its visibility at each probe.
+        Returns (volume, baked (lamps,) bool); fills the report's ``lamps``."""
         lamps = list(volume.lamps)
         positions = volume.probe_positions().reshape(-1, 3)
         shape, count = volume.resolution, sh.coeff_count(volume.lmax)
         remaining = list(range(len(lamps)))  # the lamps of ``volume`` still on the fly, as numbers in ``lamps``
         entries = []
-        tolerance = self.settings.tolerance
+        slack = LAMP_BAKE_SLACK * self.settings.tolerance
 
         def median_and_p90(trial):  # the check probes' own noise taken out, as in the surface estimate
-            estimate = surface_error.surface_estimate(view.errors(truncated(trial, AUTO_MAX_ORDER)), view.noise)
+            estimate = surface_error.surface_estimate(view.errors(trial), view.noise)
             return estimate["median"], estimate["p90"]
 
-        on_the_fly = current = median_and_p90(volume)
+        on_the_fly = truncated(volume, AUTO_MAX_ORDER)
+        current = median_and_p90(on_the_fly)
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
             seen = np.asarray(at_probes[number], dtype=np.float64)
@@ -422,10 +434,11 @@ class AutoPlan:
             trial = volume.replace(coefficients=coefficients.reshape(shape + (count, 3)), gradients=gradients,
                                    lamps=[volume.lamps[other] for other in rest],
                                    lamp_visibility=volume.lamp_visibility[rest] if rest else None)
-            error = median_and_p90(trial)
-            choice = (error[0] <= on_the_fly[0] + LAMP_BAKE_SLACK * tolerance
-                      and error[1] <= on_the_fly[1] + LAMP_BAKE_SLACK * SURFACE_P90_AIM * tolerance)
+            change = view.change_rms(truncated(trial, AUTO_MAX_ORDER), on_the_fly)
+            error = median_and_p90(truncated(trial, AUTO_MAX_ORDER))
+            choice = change <= slack
             entries.append({"name": lamp.name, "kind": lamp.kind, "mode": "BAKED" if choice else "ON_THE_FLY",
+                            "surface_change_rms": change, "slack": slack,
                             "surface_median_baked": error[0], "surface_median_on_the_fly": current[0],
                             "surface_p90_baked": error[1], "surface_p90_on_the_fly": current[1]})
             if choice:

@@ -30,12 +30,12 @@ def auto_sentences(report, settings, distant_only=False):
     tolerance = settings.tolerance
     for entry in report.get("lamps", []):
         modelled.append(
-            f"lamp {entry['name']!r} ({entry['kind']}) {entry['mode'].lower().replace('_', ' ')}: surface-error "
-            f"median / p90 at order {AUTO_MAX_ORDER} {entry['surface_median_baked']:.3g} / "
-            f"{entry['surface_p90_baked']:.3g} baked, {entry['surface_median_on_the_fly']:.3g} / "
-            f"{entry['surface_p90_on_the_fly']:.3g} on the fly (baked while the lamps baked raise the median over "
-            f"every lamp on the fly by at most {LAMP_BAKE_SLACK:g} x the tolerance and the p90 by at most "
-            f"{LAMP_BAKE_SLACK * SURFACE_P90_AIM:g} x)")
+            f"lamp {entry['name']!r} ({entry['kind']}) {entry['mode'].lower().replace('_', ' ')}: baked with the "
+            f"lamps before it, it changes the irradiance at the check probes by an RMS of "
+            f"{entry['surface_change_rms']:.3g} against every lamp on the fly (baked within {LAMP_BAKE_SLACK:g} x "
+            f"the tolerance, {entry['slack']:.3g}); surface-error median / p90 at order {AUTO_MAX_ORDER} "
+            f"{entry['surface_median_baked']:.3g} / {entry['surface_p90_baked']:.3g} baked, "
+            f"{entry['surface_median_on_the_fly']:.3g} / {entry['surface_p90_on_the_fly']:.3g} on the fly")
     if "lamps_on_the_fly" in report:
         fallback = report["lamps_on_the_fly"]
         modelled.append(f"every lamp kept on the fly: with the lamps Auto would bake, the kept volume's surface-error "

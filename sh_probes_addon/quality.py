@@ -105,8 +105,8 @@ VISIBILITY_SHARE = 1.0  # on-the-fly lamps' interpolated visibility may add an R
 VISIBILITY_NODES_MAX = 2**17  # visibility-grid nodes per on-the-fly lamp Auto casts shadow rays at, at most
 NOISE_AIM = 0.9  # adaptive sampling aims this far under the target: the two-copy estimate is itself noisy
 REJECT_NON_FINITE_FRACTION = 0.01  # a probe with more non-finite pixels than this is rejected, not repaired
-LAMP_BAKE_SLACK = 0.25  # Auto bakes lamps while they raise the surface error's median by this x T at most (p90: x 3T)
-SURFACE_P90_AIM = 3.0  # ... or its p90 by this x as much: the p90 at surfaces is aimed at 3 T (issue 16)
+LAMP_BAKE_SLACK = 0.5  # Auto bakes lamps while they change the check probes' irradiance by an RMS of this x T at most
+SURFACE_P90_AIM = 3.0  # the p90 of the surface error is aimed at this x T (issue 16)
 
 
 def _luminance(coefficients):

@@ -377,11 +377,11 @@ def test_auto_keeps_the_probe_grid_for_visibility_that_interpolates_exactly(rng)
     assert len(checks.points) > 8 and plan.report["visibility"]["trials"][0]["rms"] < 1e-6
 
 
-def test_auto_keeps_a_sun_on_the_fly_when_baking_its_shadow_edge_raises_the_p90(rng):
+def test_auto_keeps_a_sun_on_the_fly_when_baking_blurs_its_shadow_edge(rng):
     """The same step-shadowed sun with the lamp storage Auto's: baked into the SH, its edge is blurred over a
     probe cell whatever the visibility grid; on the fly, at the refinement Auto chooses for it first, the
-    edge stays sharp. The p90 at the check probes tells them apart, so the sun stays on the fly and the
-    kept volume carries the refined grid."""
+    edge stays sharp. The paired change at the check probes tells them apart, so the sun stays on the fly and
+    the kept volume carries the refined grid."""
     def step(points):
         return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
 
@@ -389,15 +389,34 @@ def test_auto_keeps_a_sun_on_the_fly_when_baking_its_shadow_edge_raises_the_p90(
     kept = plan.decide(volume, checks, node_visibility)
     entry = plan.report["lamps"][0]
     assert entry["mode"] == "ON_THE_FLY" and [lamp.name for lamp in kept.lamps] == ["sun"]
-    assert entry["surface_p90_baked"] > entry["surface_p90_on_the_fly"] + (
-        quality.LAMP_BAKE_SLACK * quality.SURFACE_P90_AIM * 0.03)
+    assert entry["surface_change_rms"] > entry["slack"] == pytest.approx(quality.LAMP_BAKE_SLACK * 0.03)
+    assert entry["surface_p90_baked"] > entry["surface_p90_on_the_fly"] + 0.03
     assert kept.visibility_refinement[0] > 1 and plan.report["visibility"]["met"]
     assert kept.settings["visibility_refinement"] == list(kept.visibility_refinement)
 
 
+def test_auto_keeps_a_sun_on_the_fly_whose_patch_the_p90_of_the_check_probes_misses(rng):
+    """A sun patch on a few check points only (lit for x > 0.8, a tenth of the box; most normals there face
+    away from the sun or are lit either way): baked, its edge is blurred over the outer cell, far off at
+    those points and nowhere else, so the pooled median and p90 barely move (the room's sun through its
+    window at T = 0.03: p90 +1.4 points at the check probes, +6.5 at held-back points). The paired RMS of
+    the change sees the points the patch crosses: the sun stays on the fly."""
+    def patch(points):
+        return (np.asarray(points)[:, 0] > 0.8).astype(np.float64)
+
+    plan, volume, checks, node_visibility, _ = sun_over_sky(patch, rng, 0.03, lamp_mode="AUTO")
+    kept = plan.decide(volume, checks, node_visibility)
+    entry = plan.report["lamps"][0]
+    # What the median and p90 alone allowed before (0.25 T on the median, 0.75 T on the p90) would bake it.
+    assert entry["surface_median_baked"] - entry["surface_median_on_the_fly"] <= 0.25 * 0.03
+    assert entry["surface_p90_baked"] - entry["surface_p90_on_the_fly"] <= 0.75 * 0.03
+    assert entry["surface_change_rms"] > 2 * entry["slack"]
+    assert entry["mode"] == "ON_THE_FLY" and [lamp.name for lamp in kept.lamps] == ["sun"]
+
+
 def test_auto_lamp_storage_slack_is_one_for_all_the_lamps(rng, monkeypatch):
-    """Two alike suns whose shadow edge crosses the cells: baking either raises the check probes' surface
-    error by some amount, baking both by about twice that. With the slack between the two, the first sun is
+    """Two alike suns whose shadow edge crosses the cells: baking either changes the irradiance at the check
+    probes by some RMS, baking both by about twice that. With the slack between the two, the first sun is
     baked and the second stays on the fly: it is judged against every lamp on the fly, not against the
     volume with the first already baked, so lamp by lamp the slack cannot add up."""
     def step(points):
@@ -407,12 +426,9 @@ def test_auto_lamp_storage_slack_is_one_for_all_the_lamps(rng, monkeypatch):
     plan, volume, checks, node_visibility, _ = sun_over_sky(step, rng, 0.03, lamp_mode="AUTO", suns=2)
     plan.decide(volume, checks, node_visibility)
     first, both = plan.report["lamps"]
-    on_the_fly = (first["surface_median_on_the_fly"], first["surface_p90_on_the_fly"])
-    one = max(first["surface_median_baked"] - on_the_fly[0], first["surface_p90_baked"] - on_the_fly[1])
-    two = max(both["surface_median_baked"] - on_the_fly[0], both["surface_p90_baked"] - on_the_fly[1])
-    assert 0.0 < one < two and [first["mode"], both["mode"]] == ["BAKED", "BAKED"]
-    monkeypatch.setattr(auto_plan, "LAMP_BAKE_SLACK", 0.5 * (one + two) / 0.03)  # the p90's is 3x that: one
-    monkeypatch.setattr(auto_plan, "SURFACE_P90_AIM", 1.0)  # slack for both statistics here
+    one, two = first["surface_change_rms"], both["surface_change_rms"]
+    assert 0.0 < one and two == pytest.approx(2 * one, rel=1e-6) and [first["mode"], both["mode"]] == ["BAKED"] * 2
+    monkeypatch.setattr(auto_plan, "LAMP_BAKE_SLACK", 0.5 * (one + two) / 0.03)
     plan, volume, checks, node_visibility, _ = sun_over_sky(step, rng, 0.03, lamp_mode="AUTO", suns=2)
     kept = plan.decide(volume, checks, node_visibility)
     assert [entry["mode"] for entry in plan.report["lamps"]] == ["BAKED", "ON_THE_FLY"]
