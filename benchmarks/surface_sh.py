@@ -8,7 +8,7 @@ baking). Errors against the truth, its noise taken out in quadrature per point, 
 - whole: ``volume.irradiance`` as it is (SH + on-the-fly lamps with the grid's visibility);
 - SH part: the SH alone plus the lamps with visibility cast at the point (EXACT_VISIBILITY_RAYS rays), so
   only the baked part's error is left;
-- candidates, each SH lookup re-implemented here from the volume's public arrays (``sample_sh``; with
+- candidates, each SH lookup a reweighting of ``ProbeVolume.lattice_corner_values`` (``sample_sh``; with
   every corner weight 1 it reproduces ``ProbeVolume.irradiance``, checked), plus the exact lamps:
   ``front`` (each trilinear corner's weight times max(FRONT_FLOOR, cos) of the direction from the point to
   the probe and the normal, renormalised: probes behind the face fade out), ``smooth`` (times
@@ -100,25 +100,15 @@ def sample_sh(volume, points, normals, corner_weight=None, open_side=False, use_
     """The volume's SH (N, K, 3) at ``points`` as ``ProbeVolume.sample`` blends it, each trilinear corner's
     weight times ``corner_weight(points, normals, corner positions)`` (None: 1) and renormalised;
     ``open_side``: the corner weights taken at the point moved to the probe layer the normal faces."""
-    count = sh.coeff_count(volume.lmax)
-    coefficients = volume.coefficients.reshape(-1, count, 3).astype(np.float64)
-    gradients = None if volume.gradients is None or not use_gradients else volume.gradients.reshape(-1, 3, count, 3)
     grid = volume.grid_coordinates(points)
     if open_side:
         directions = normals @ volume.grid_from_world[:3, :3].T
         grid = visibility_grid.open_side_coordinates(grid, directions)
-    resolution = np.asarray(volume.resolution)
-    step_base = np.clip(grid, -0.5, resolution - 0.5) - 0.5 * np.clip(grid, 0.0, resolution - 1.0)
-    total = np.zeros((len(grid), count, 3))
+    total = np.zeros((len(grid), sh.coeff_count(volume.lmax), 3))
     weights = np.zeros(len(grid))
-    for index, weight in visibility_grid.lattice_corners(grid, volume.resolution):
+    for index, weight, value in volume.lattice_corner_values(grid, use_gradients):
         if corner_weight is not None:
             weight = weight * corner_weight(points, normals, volume.probe_positions()[tuple(index.T)])
-        probe = np.ravel_multi_index(index.T, volume.resolution)
-        value = coefficients[probe].copy()
-        if gradients is not None:
-            offset = (step_base - 0.5 * index) @ volume.world_from_grid[:3, :3].T
-            value += np.einsum("na,nakc->nkc", offset, gradients[probe])
         total += weight[:, None, None] * value
         weights += weight
     return total / weights[:, None, None]

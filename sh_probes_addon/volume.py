@@ -286,6 +286,15 @@ class ProbeVolume:
         return _transform(self.grid_from_world[:3, :3], points) + self.grid_from_world[:3, 3]
 
     def _sample_grid(self, grid, use_gradients):
+        result = np.zeros((len(grid), sh.coeff_count(self.lmax), 3))
+        for _, weight, value in self.lattice_corner_values(grid, use_gradients):
+            result += weight[:, None, None] * value
+        return result
+
+    def lattice_corner_values(self, grid, use_gradients=True):
+        """For each trilinear corner of the lattice around grid coordinates ``grid`` (n, 3): (its probe
+        indices (n, 3), its weight (n,), its SH extrapolated to the point with its gradient (n, K, 3),
+        float64). The weighted sum is what ``sample`` returns; a caller may weight the corners otherwise."""
         count = sh.coeff_count(self.lmax)
         coefficients = self.coefficients.reshape(-1, count, 3)
         with_gradients = use_gradients and self.gradients is not None
@@ -298,7 +307,6 @@ class ProbeVolume:
             weight_point = np.clip(grid, 0.0, np.asarray(self.resolution) - 1.0)
             step_base = taylor_point - 0.5 * weight_point
             world_from_grid_linear = self.world_from_grid[:3, :3]
-        result = np.zeros((len(grid), count, 3))
         for index, weight in visibility_grid.lattice_corners(grid, self.resolution):
             probe = np.ravel_multi_index(index.T, self.resolution)
             value = coefficients[probe].astype(np.float64)
@@ -307,8 +315,7 @@ class ProbeVolume:
                 corner_gradients = gradients[probe]
                 for axis in range(3):
                     value += offset[:, axis, None, None] * corner_gradients[:, axis]
-            result += weight[:, None, None] * value
-        return result
+            yield index, weight, value
 
     # Comparison ------------------------------------------------------------------------------------
 
