@@ -148,6 +148,9 @@ def main(argv=None):
             if report["surface"]:  # what the estimate's noise removal worked against
                 print(f"{name} auto {tolerance:g}: estimate's raw median {percent(estimate['median_raw'])} %, check "
                       f"probes' noise RMS {percent(estimate['check_noise_rms'])} %", flush=True)
+            for lamp in report.get("lamps", []):  # the lamp storage and what decided it
+                print(f"{name} auto {tolerance:g}: lamp {lamp['name']!r} {lamp['mode']}, RMS change baked "
+                      f"{percent(lamp['surface_change_rms'])} % (slack {percent(lamp['slack'])} %)", flush=True)
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(held[3]))} %", flush=True)
 

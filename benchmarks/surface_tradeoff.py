@@ -132,12 +132,15 @@ def main(argv=None):
             points.append(dict(zip(CSV_FIELDS, (name, f"auto {tolerance:g}", autos[tolerance][0], *errors, cpu,
                                                 False))))
         picked = []
+        default = bench.settings
+        default_text = describe(default.resolution, default.lmax, default.samples, default.capture_resolution,
+                                default.visibility_refinement)
         for earlier in earlier_fixed.get(name, []):
             errors = tuple(float(earlier[key]) for key in ("median", "p90", "max"))
             picked.append((earlier["settings"], errors, float(earlier["cpu_s"])))
             measured_row(bake_rows, (name, "FIXED", picked[-1][0], *map(percent, errors), f"{picked[-1][2]:.1f}"))
             points.append(dict(earlier, median=errors[0], p90=errors[1], max=errors[2], cpu_s=picked[-1][2],
-                               is_default=earlier["is_default"] == "True"))
+                               is_default=earlier["settings"] == default_text))  # today's default, not the run's
         for settings in [] if name in earlier_fixed else sweep(bench.settings, args.grid_scales, args.refinements,
                                                                 args.orders, args.samples):
             _, cpu, errors = timed_bake(bench, settings, held)
