@@ -26,7 +26,7 @@ class BakeSettings:
     include_lamps: bool = True  # False: indirect only, for engines that add direct light themselves
     lamp_mode: str = "AUTO"  # AUTO: on the fly, the weakest baked beyond lamps.AUTO_ON_THE_FLY_LIMIT
     shadow_rays: int = 16  # rays per probe and soft lamp
-    visibility_refinement: tuple = (1, 1, 1)  # on-the-fly lamps' visibility nodes per probe cell and axis
+    visibility_refinement: tuple = (4, 4, 4)  # on-the-fly lamps' visibility nodes per probe cell and axis
     emissive_lamps: bool = True  # flat emissive rectangles and discs as area lamps (docs/lamps.md)
     window: str = "NONE"
     window_width: float = 0.0  # 0 picks lmax + 1

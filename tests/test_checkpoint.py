@@ -53,7 +53,7 @@ def test_identical_manifests_agree_after_a_json_round_trip():
     ({"capture_path": "PANORAMA"}, "capture path 'PANORAMA'"),
     ({"probes_per_render": 3}, "probes per render 3"),
     ({"settings": BakeSettings(resolution=(3, 2, 1), visibility_refinement=(2, 1, 3)).to_dict()},
-     "setting visibility_refinement [2, 1, 3] differs from this bake's [1, 1, 1]"),
+     "setting visibility_refinement [2, 1, 3] differs from this bake's [4, 4, 4]"),  # the default
 ])
 def test_every_input_that_changes_the_result_is_named(change, named):
     assert named in checkpoint.manifest_difference(_manifest(**change), _manifest())
@@ -177,7 +177,7 @@ def test_a_checkpoint_from_before_the_visibility_grid_resumes_at_refinement_1(tm
     """Older manifests have no visibility_refinement setting and older batches a (lamps, probes) visibility:
     they resume a bake at refinement 1 with the same values, and a refined bake refuses them."""
     folder = tmp_path / "ck"
-    manifest = _manifest()
+    manifest = _manifest(settings=BakeSettings(resolution=(3, 2, 1), visibility_refinement=1).to_dict())
     old = dict(manifest, settings={key: value for key, value in manifest["settings"].items()
                                    if key != "visibility_refinement"})
     checkpoint.Checkpoint.open(folder, old)

@@ -204,7 +204,7 @@ class Bake(AutoRounds, ShadowRays):
         self.noise = np.zeros(total, dtype=np.float32)
         self.probe_state = np.zeros(total, dtype=np.uint8)
         # (on-the-fly lamps, probes, nodes of a probe's block): visibility_grid's block layout
-        self.lamp_visibility = np.ones((len(self.on_the_fly), total, int(np.prod(settings.visibility_refinement))),
+        self.lamp_visibility = np.ones((len(self.on_the_fly), total, int(np.prod(self.stored_refinement))),
                                        dtype=np.float32)
         self.kept = None  # Auto: the volume it keeps, decided after the grid's check probes
         self.invalid_found = 0
@@ -279,8 +279,8 @@ class Bake(AutoRounds, ShadowRays):
             lamps=self.on_the_fly,
             lamp_visibility=visibility_grid.fine_from_blocks(
                 self.lamp_visibility.reshape((len(self.on_the_fly),) + resolution + self.lamp_visibility.shape[-1:]),
-                settings.visibility_refinement),
-            visibility_refinement=settings.visibility_refinement,
+                self.stored_refinement),
+            visibility_refinement=self.stored_refinement,
             settings=settings.to_dict(),
             metadata=metadata,
         )
@@ -343,7 +343,7 @@ class Bake(AutoRounds, ShadowRays):
             int(np.prod(settings.resolution)),
             sh.coeff_count(settings.lmax), self.gradients is not None, len(self.lamps), len(self.on_the_fly),
             settings.shadow_rays, self.probes_per_render, self.layout.width * self.layout.height,
-            visibility_nodes=int(np.prod(settings.visibility_refinement)))
+            visibility_nodes=int(np.prod(self.stored_refinement)))
 
     # Checkpoint: every finished render batch's share of the bake's arrays and counters.
 
@@ -487,12 +487,12 @@ class Bake(AutoRounds, ShadowRays):
                 coefficients, gradient, self.lamps, visibility, positions, settings.lmax)
         started = self.timer.add("lamps", started)
         if self.refined_visibility:
-            nodes = len(flat) * int(np.prod(settings.visibility_refinement))
+            nodes = len(flat) * int(np.prod(self.stored_refinement))
             rays = nodes * blender_lamps.rays_per_point(self.on_the_fly, settings.shadow_rays)
             if rays >= NODE_RAYS_WORTH_A_LINE:
                 self.report_progress(f"batch {self.done + 1}/{len(self.todo)}: casting {rays:,} shadow rays at "
                                      f"{nodes:,} visibility nodes")
-            self.lamp_visibility[:, flat] = self.node_visibility(flat, settings.visibility_refinement)
+            self.lamp_visibility[:, flat] = self.node_visibility(flat, self.stored_refinement)
             started = self.timer.add("visibility", started)
 
         coefficients, gradient = probe_batch.apply_window(coefficients, gradient, settings)

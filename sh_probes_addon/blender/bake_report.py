@@ -77,7 +77,7 @@ def _lamp_modes(bake):
 def _visibility(bake, node_seconds):
     """The on-the-fly lamps' visibility grid: its refinement, nodes per lamp, and the shadow rays this run
     cast from probes (check probes included) and from the grid's own nodes, with the nodes' seconds."""
-    refinement = bake.settings.visibility_refinement
+    refinement = bake.stored_refinement
     return {"refinement": list(refinement), "on_the_fly_lamps": len(bake.on_the_fly),
             "nodes": int(np.prod(visibility_grid.fine_resolution(bake.settings.resolution, refinement))),
             "shadow_rays": dict(bake.shadow_rays_cast), "node_seconds": round(node_seconds, 6)}

@@ -17,9 +17,15 @@ class ShadowRays:
     _occluders = None  # built on first use
 
     @property
+    def stored_refinement(self):
+        """The visibility grid's refinement: the settings', or (1, 1, 1) with no on-the-fly lamp to refine
+        (so such a volume is written as format version 1, docs/file-format.md)."""
+        return self.settings.visibility_refinement if self.on_the_fly else (1, 1, 1)
+
+    @property
     def refined_visibility(self):
         """Whether on-the-fly lamps have their visibility cast at nodes of their own (refinement above 1)."""
-        return bool(self.on_the_fly) and self.settings.visibility_refinement != (1, 1, 1)
+        return self.stored_refinement != (1, 1, 1)
 
     @property
     def on_the_fly_rows(self):
