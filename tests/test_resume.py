@@ -222,8 +222,9 @@ def test_a_refined_visibility_grid_resumes_to_the_same_bits(scene_file, addon, t
     bpy = addon
     bpy.ops.wm.open_mainfile(filepath=str(scene_file))
     scene, volume = bpy.context.scene, bpy.data.objects["Probes"]
-    unrefined = bake_settings_from_object(volume)
-    settings = BakeSettings.from_dict(dict(unrefined.to_dict(), visibility_refinement=[2, 1, 2]))
+    own = bake_settings_from_object(volume).to_dict()
+    unrefined = BakeSettings.from_dict(dict(own, visibility_refinement=[1, 1, 1]))
+    settings = BakeSettings.from_dict(dict(own, visibility_refinement=[2, 1, 2]))
     folder = tmp_path / "ck"
     truth = bake_volume(scene, volume, settings, checkpoint_folder=str(folder))
     assert truth.volume.visibility_refinement == (2, 1, 2) and truth.volume.lamp_visibility.shape == (1, 8, 1, 2)

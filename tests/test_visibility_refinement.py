@@ -107,6 +107,36 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender, monkeypatch):
     assert 0.0 < refined["node_seconds"] == fine.report["timings"]["visibility"] < fine.report["timings"]["total"]
 
 
+def test_a_default_fixed_bake_refines_by_4_and_writes_what_the_file_format_says(blender):
+    """The default refinement is 4 on every axis: the edge sits where it is, and the file is version 2 with
+    4 x 4 x 4 visibility channels per lamp; without an on-the-fly lamp there is nothing to refine, so the
+    bake stores refinement 1 and the file stays version 1 (docs/file-format.md, "Versioning")."""
+    import io
+
+    import OpenEXR
+    from sh_probes_addon.blender.bake import bake_volume
+    from sh_probes_addon.settings import BakeSettings
+
+    scene, volume = _edge_scene(blender)
+    tiny = dict(resolution=(3, 1, 1), lmax=1, samples=4, capture_resolution=4, gradient_mode="NONE",
+                emissive_lamps=False, shadow_rays=SHADOW_RAYS)
+    lit = bake_volume(scene, volume, BakeSettings(**tiny)).volume
+    assert BakeSettings().visibility_refinement == lit.visibility_refinement == (4, 4, 4)
+    points, normals = _query()
+    np.testing.assert_allclose(lit.irradiance(points, normals), _truth(points), atol=1e-6 * STRENGTH)
+    header = OpenEXR.File(io.BytesIO(lit.to_bytes()), header_only=True).header()
+    assert header["shProbesVersion"] == 2 and header["shProbesLampCount"] == 1
+    np.testing.assert_array_equal(header["shProbesVisibilityRefinement"], [4, 4, 4])
+    channels = OpenEXR.File(io.BytesIO(lit.to_bytes()), separate_channels=True).channels()
+    assert {name for name in channels if name.startswith("lamp.")} == {
+        f"lamp.0.visibility.{a}.{b}.{c}" for a in range(4) for b in range(4) for c in range(4)}
+
+    unlit = bake_volume(scene, volume, BakeSettings(**tiny, include_lamps=False)).volume
+    assert unlit.settings["visibility_refinement"] == [4, 4, 4] and unlit.visibility_refinement == (1, 1, 1)
+    header = OpenEXR.File(io.BytesIO(unlit.to_bytes()), header_only=True).header()
+    assert header["shProbesVersion"] == 1 and "shProbesVisibilityRefinement" not in header
+
+
 def _black_slab_under_a_hard_sun(blender, bottom, top):
     """A black slab from z = ``bottom`` to ``top`` over the whole volume, under a hard sun straight down, in a
     volume of two probes at z = 0.5 and 1.5, baked at refinement 4 along z (nodes z = 0.125, 0.375, ...)."""
