@@ -114,6 +114,7 @@ def test_a_default_fixed_bake_refines_by_4_and_writes_what_the_file_format_says(
     import io
 
     import OpenEXR
+
     from sh_probes_addon.blender.bake import bake_volume
     from sh_probes_addon.settings import BakeSettings
 
