@@ -37,9 +37,11 @@ def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
 
     scene = bpy.context.scene
     room = demo_scene.build_room(scene, resolution=(6, 5, 4), samples=8, capture_resolution=8)
-    # Two parts: a part keeps the raw per-probe gradients, the merge applies the neighbour steps.
-    parts = [bake_volume(scene, room.volume, dataclasses.replace(room.settings, probes_per_render=60,
-                                                                 part=(index, 2))).volume for index in range(2)]
+    # Two parts: a part keeps the raw per-probe gradients, the merge applies the neighbour steps. The lamps'
+    # visibility on the probes' own grid (refinement 1), as when the numbers below were measured.
+    settings = dataclasses.replace(room.settings, probes_per_render=60, visibility_refinement=(1, 1, 1))
+    parts = [bake_volume(scene, room.volume, dataclasses.replace(settings, part=(index, 2))).volume
+             for index in range(2)]
     merged = partition.merge(parts)
     # The cylinder stands where two probes would be: they are relocated, just off its surface.
     assert np.count_nonzero(merged.probe_state == validity.RELOCATED) >= 2
