@@ -12,7 +12,7 @@ gradients. The truth's own noise (standard error from its pixel spread) is print
 known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdoor: sun, sky, wall
 and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default
 BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO, emissive meshes as area
-lamps) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this table alone). The truths are
+lamps, visibility refinement 4) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this table alone). The truths are
 cached in ``--cache`` (shared with accuracy_decomposition.py).
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
@@ -162,7 +162,8 @@ def defaults_table(args, truth_samples):
     defaults = BakeSettings()
     print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, "
           f"capture {defaults.capture_resolution}, "
-          f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}), {POINTS} random points per scene "
+          f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}, visibility refinement "
+          f"{'x'.join(map(str, defaults.visibility_refinement))}), {POINTS} random points per scene "
           f"(seed {args.seed}), truth {truth_samples} samples x 16 pixels.\n")
     print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "bake wall", "bake CPU"),
                                 rows))
