@@ -12,8 +12,8 @@ gradients. The truth's own noise (standard error from its pixel spread) is print
 known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdoor: sun, sky, wall
 and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default
 BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO, emissive meshes as area
-lamps, visibility refinement 4) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this table alone). The truths are
-cached in ``--cache`` (shared with accuracy_decomposition.py).
+lamps, visibility refinement 4) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this
+table alone). The truths are cached in ``--cache`` (shared with accuracy_decomposition.py).
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
 """
