@@ -398,9 +398,9 @@ def test_auto_keeps_a_sun_on_the_fly_when_baking_blurs_its_shadow_edge(rng):
 def test_auto_keeps_a_sun_on_the_fly_whose_patch_the_p90_of_the_check_probes_misses(rng):
     """A sun patch on a few check points only (lit for x > 0.8, a tenth of the box; most normals there face
     away from the sun or are lit either way): baked, its edge is blurred over the outer cell, far off at
-    those points and nowhere else, so the pooled median and p90 barely move (the room's sun through its
-    window at T = 0.03: p90 +1.4 points at the check probes, +6.5 at held-back points). The paired RMS of
-    the change sees the points the patch crosses: the sun stays on the fly."""
+    those points and nowhere else, so the pooled median and p90 barely move (as the benchmark room's sun
+    through its window did: docs/quality.md, "Lamp storage"). The paired RMS of the change sees the points
+    the patch crosses: the sun stays on the fly."""
     def patch(points):
         return (np.asarray(points)[:, 0] > 0.8).astype(np.float64)
 
