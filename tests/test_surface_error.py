@@ -230,6 +230,8 @@ def test_auto_bakes_a_sun_and_keeps_a_near_point_lamp_on_the_fly(rng):
     assert [lamp.name for lamp in kept.lamps] == ["point"]
     entry = plan.report["lamps"][0]
     assert entry["surface_median_baked"] > 3 * entry["surface_median_on_the_fly"]
+    sun = plan.report["lamps"][1]  # order 8 truncates it near the terminator: within the slack 0.5 T = 2.5%
+    assert 0.01 < sun["surface_change_rms"] < 0.02 < sun["slack"] == pytest.approx(0.025)
     # The sun is in the SH now: the probe's irradiance facing it is the sky's plus the sun's (1 W/m^2), to
     # within the tolerance (the order Auto chose truncates the sun).
     facing = kept.irradiance(np.array([[0.5, 0.5, -0.5]]), np.array([[0.0, 0.0, 1.0]]), include_lamps=False)
