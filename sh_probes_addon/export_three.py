@@ -9,7 +9,8 @@ evaluated per point. What this module does to fit a volume into that:
   changes: three.js evaluates E = sum A_l c_lm Y_lm(n) and a white Lambert material shows E / pi, as Cycles.
 - On-the-fly lamps are baked into the probes (their SH at each probe times its visibility there, and
   their SH gradient where the volume has gradients), as the bake's "baked" lamp mode would. A refined
-  visibility grid is read at the probes only: three.js has no visibility channel.
+  visibility grid is read at the probes only, as a surface there facing the lamp reads it
+  (``visibility_towards_lamps``): three.js has no visibility channel.
 - Bands above 2 are dropped; the irradiance they carried is reported (``truncation``).
 - Gradients are dropped, unless the volume is resampled (``resolution``): then ``ProbeVolume.sample``,
   which uses them, gives the new probes, and the lamps are baked at the new probes.
@@ -43,6 +44,7 @@ __all__ = [
     "write_grid",
     "load_three",
     "truncation_error",
+    "visibility_towards_lamps",
 ]
 
 FORMAT_NAME = "sh_probes.three"
@@ -117,11 +119,26 @@ def _with_lamps_baked(volume, source=None):
     coefficients = volume.coefficients.reshape(-1, count, 3).astype(np.float64)
     gradients = None if volume.gradients is None else volume.gradients.reshape(-1, 3, count, 3).astype(np.float64)
     coefficients, gradients = add_shadowed_lamps(coefficients, gradients, source.lamps,
-                                                 source.visibility_at(positions), positions, volume.lmax)
+                                                 visibility_towards_lamps(source, positions), positions, volume.lmax)
     shape = volume.resolution
     return volume.replace(coefficients=coefficients.reshape(shape + (count, 3)),
                           gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
                           lamps=(), lamp_visibility=None, visibility_refinement=(1, 1, 1))
+
+
+def visibility_towards_lamps(source, positions):
+    """Each on-the-fly lamp's visibility (lamps, n) at ``positions`` (n, 3) as ``source.irradiance`` reads it
+    for a surface there facing the lamp: the normals its light reaches most. A refined visibility grid is
+    read on the surface's open side, so a probe between node layers reads the layer towards the lamp; the
+    probes' own grid reads the same at any normal."""
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    rows = []
+    for row, lamp in enumerate(source.lamps):
+        towards = -lamp.emission_direction if lamp.kind == "SUN" else lamp.position - positions
+        towards = np.broadcast_to(towards, positions.shape)
+        facing = np.linalg.norm(towards, axis=-1, keepdims=True) > 0.0  # a lamp at a probe: read at the point
+        rows.append(source.visibility_at(positions, np.where(facing, towards, (0.0, 0.0, 1.0)))[row])
+    return np.array(rows).reshape(len(source.lamps), len(positions))
 
 
 def _axis_aligned(volume, name):

@@ -22,6 +22,7 @@ from sh_probes_addon.export_three import (
     prepare_volume,
     to_three,
     truncation_error,
+    visibility_towards_lamps,
 )
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.volume import ProbeVolume, local_from_grid
@@ -228,6 +229,27 @@ def test_a_refined_visibility_grid_is_read_at_the_probes():
     c = to_three(prepare_volume(refined, resolution=(4, 1, 1))).coefficients[:, 0, 0].astype(np.float64)
     np.testing.assert_allclose(three_irradiance(c, np.tile(blender_to_three(d), (4, 1))),
                                np.outer([0.0, 1.0, 0.2, 0.6], e0 * 1.0625), rtol=1e-5, atol=1e-6 * e0.max())
+
+
+def test_a_refined_visibility_grid_is_read_facing_the_lamp():
+    """The same nodes with the sun low from +x: a surface at a probe facing the sun reads the node layer
+    towards +x on the open side (probe 0: the node at 1/4, seen 1; probe 1: 5/4, seen 0.6), not the blend
+    0.5 and 0.4 at the point, and so does the export: three.js facing the sun shows what
+    ``ProbeVolume.irradiance`` gives there, to the order-2 lobe of the sun."""
+    d = np.array([0.8, 0.0, 0.6])
+    lamp = Lamp("SUN", power=2.0, angle=0.0, mode="ON_THE_FLY",
+                matrix_world=np.block([[_rotation_to(-d), np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
+    refined = uniform_volume(np.zeros((9, 3)), (2, 1, 1), lamps=[lamp], visibility_refinement=(2, 1, 1),
+                             lamp_visibility=np.array([0.0, 1.0, 0.2, 0.6]).reshape(1, 4, 1, 1))
+    positions = refined.probe_positions().reshape(-1, 3)
+    np.testing.assert_allclose(visibility_towards_lamps(refined, positions), [[1.0, 0.6]], atol=1e-12)
+    np.testing.assert_allclose(refined.visibility_at(positions), [[0.5, 0.4]], atol=1e-12)
+    facing = refined.irradiance(positions, np.tile(d, (2, 1)))
+    e0 = lamp.direct_irradiance(np.zeros((1, 3)), d[None])[0]
+    np.testing.assert_allclose(facing, np.outer([1.0, 0.6], e0), rtol=1e-6)  # float32 visibility
+    c = to_three(prepare_volume(refined)).coefficients[:, 0, 0].astype(np.float64)
+    np.testing.assert_allclose(three_irradiance(c, np.tile(blender_to_three(d), (2, 1))),
+                               np.outer([1.0, 0.6], e0 * 1.0625), rtol=1e-5)
 
 
 def _rotation_to(direction):
