@@ -32,7 +32,7 @@ from mathutils.kdtree import KDTree
 from sh_probes_addon import capture
 from sh_probes_addon.blender import osl_camera, scene_building
 from sh_probes_addon.blender.capture_io import render_capture
-from sh_probes_addon.blender.capture_render import render_view_layer, use_capture_film
+from sh_probes_addon.blender.capture_render import render_view_layer, use_capture_film, use_capture_samples
 from sh_probes_addon.blender.scene_state import SceneChanges
 from sh_probes_addon.errors import BakeError
 
@@ -239,7 +239,7 @@ def _configure(scene, changes, samples, seed):
     changes.set(scene.render, "film_transparent", True)  # alpha 1 proves a ray hit its plane
     changes.set(cycles, "sample_clamp_direct", 0.0)
     changes.set(cycles, "sample_clamp_indirect", 0.0)
-    changes.set(cycles, "samples", samples)
+    use_capture_samples(changes, cycles, samples)
     changes.set(cycles, "seed", int(seed))
 
 

@@ -130,7 +130,9 @@ def test_sun_over_a_plane_matches_the_closed_form(blender, roof):
         expected_z = Y1 * (direct - ground * math.pi * view_factor)
         np.testing.assert_allclose(probe[0], expected_00, rtol=5e-3)
         np.testing.assert_allclose(probe[2], expected_z, rtol=2e-2 if roof else 1e-2)
-        np.testing.assert_allclose(probe[[1, 3]], 0.0, atol=2e-3 * expected_00)  # symmetric about Z
+        # Symmetric about Z, to the capture's noise (under the roof c_00 is the ground's light alone, smaller
+        # than the open case's, so the same noise is a larger part of it).
+        np.testing.assert_allclose(probe[[1, 3]], 0.0, atol=(5e-3 if roof else 2e-3) * expected_00)
     assert result.report["lamps"] == [{"name": "sun", "kind": "SUN", "mode": "BAKED"}]
 
 

@@ -140,9 +140,6 @@ class Bake(AutoRounds, ShadowRays):
         self.samples_per_copy = -(-settings.samples // capture.COPIES)
         if self.auto is not None:  # Auto's first pass; adaptive sampling adds what the noise target asks for
             self.samples_per_copy = self.auto.first_pass_samples(self.samples_per_copy)
-        if self.samples_per_copy < 2:
-            self.warn(f"with fewer than {2 * capture.COPIES} samples Cycles puts the one sample of every pixel at "
-                      "the same spot: the capture is point-sampled, edges are biased, and the noise estimate reads 0")
         self.scene_hash = scene_content_hash(self.scene, self.depsgraph())
         self.light_paths = {name: _plain(getattr(self.scene.cycles, name)) for name in LIGHT_PATH_SETTINGS}
         self.capture_light_paths = capture.radiance_light_paths(self.light_paths)

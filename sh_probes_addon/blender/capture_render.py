@@ -21,7 +21,8 @@ from . import osl_camera
 from .capture_io import CAPTURE_LAYER_NAME_BYTES, render_capture, use_exr_output
 from .compat import node_tree, rendered_node_tree
 
-__all__ = ["CaptureRenderer", "LIGHT_PATH_SETTINGS", "render_view_layer", "use_capture_film"]
+__all__ = ["CENTRED_SAMPLES", "CaptureRenderer", "LIGHT_PATH_SETTINGS", "render_view_layer", "use_capture_film",
+           "use_capture_samples"]
 
 # Scene Cycles settings the capture honours and the report lists.
 LIGHT_PATH_SETTINGS = (
@@ -33,6 +34,11 @@ LIGHT_PATH_SETTINGS = (
 # What the geometry pass overrides: no bounces (the survey material is pure emission) and no clamps.
 _SURVEY_LIGHT_PATHS = {"max_bounces": 0, "sample_clamp_direct": 0.0, "sample_clamp_indirect": 0.0}
 
+# Cycles puts every pixel's first sample at its centre, whatever the seed; the capture renders from the
+# second on, whose sub-pixel positions are uniform. Kept, the centre weighs 1/N in an N-sample capture
+# (docs/capture.md, "Sub-pixel positions"; benchmarks/capture_subpixel.py).
+CENTRED_SAMPLES = 1
+
 # The radiance capture's render settings: exact pixel values of the bake's own samples.
 _CYCLES_CAPTURE = {
     "use_denoising": False,
@@ -41,8 +47,7 @@ _CYCLES_CAPTURE = {
     "pixel_filter_type": 'BOX',
     "filter_width": 1.0,  # one-pixel box: samples stay inside their pixel, tiles never bleed
     "time_limit": 0.0,
-    "use_sample_subset": False,
-    "sample_offset": 0,
+    "use_sample_subset": True,  # from CENTRED_SAMPLES on (use_capture_film, use_capture_samples)
     "film_exposure": 1.0,
     "use_layer_samples": 'IGNORE',
     "use_camera_cull": False,
@@ -210,7 +215,7 @@ class CaptureRenderer:
         changes.set(scene.render, "resolution_x", int(width))
         changes.set(scene.render, "resolution_y", int(height))
         changes.set(scene.cycles, "seed", int(seed))
-        changes.set(scene.cycles, "samples", int(samples))
+        use_capture_samples(changes, scene.cycles, samples)
         self._renders += 1
         stem = os.path.join(self.directory, f"capture_{self._renders:05d}")
         changes.set(scene.render, "filepath", stem)
@@ -328,6 +333,13 @@ def render_view_layer(scene):
     return scene.view_layers[0]
 
 
+def use_capture_samples(changes, cycles, samples):
+    """``samples`` per pixel after the centred ones (``CENTRED_SAMPLES``), through ``changes``: with
+    ``use_capture_film``'s sample subset, every render of the capture film is given its samples this way."""
+    changes.set(cycles, "samples", CENTRED_SAMPLES + int(samples))
+    changes.set(cycles, "sample_subset_length", int(samples))
+
+
 def use_capture_film(changes, scene):
     """Cycles with the capture's film and render settings and EXR output, through ``changes``."""
     changes.set(scene.render, "engine", 'CYCLES')
@@ -335,4 +347,5 @@ def use_capture_film(changes, scene):
         changes.set(scene.render, name, value)
     for name, value in _CYCLES_CAPTURE.items():
         changes.set(scene.cycles, name, value)
+    changes.set(scene.cycles, "sample_offset", CENTRED_SAMPLES)
     use_exr_output(changes, scene.render.image_settings)
