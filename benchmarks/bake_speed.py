@@ -43,7 +43,7 @@ from sh_probes_addon import capture, sh  # noqa: E402
 from sh_probes_addon.blender import demo_scene, osl_camera  # noqa: E402
 from sh_probes_addon.blender.bake import Bake, bake_volume  # noqa: E402
 from sh_probes_addon.blender.capture_io import read_capture  # noqa: E402
-from sh_probes_addon.blender.capture_render import use_capture_film  # noqa: E402
+from sh_probes_addon.blender.capture_render import use_capture_film, use_capture_samples  # noqa: E402
 from sh_probes_addon.blender.scene_state import SceneChanges  # noqa: E402
 from sh_probes_addon.volume import local_from_grid  # noqa: E402
 
@@ -60,7 +60,7 @@ def capture_film(changes, scene, directory, stem, side, samples):
     changes.set(scene.render, "filepath", os.path.join(directory, stem))
     changes.set(scene.render, "resolution_x", side)
     changes.set(scene.render, "resolution_y", side)
-    changes.set(scene.cycles, "samples", samples)
+    use_capture_samples(changes, scene.cycles, samples)
 
 
 def render_lit(scene, directory, what):
