@@ -70,10 +70,11 @@ class CheckView(NamedTuple):
         """Relative irradiance errors (n, M) of ``volume`` at the check points and normals."""
         return surface_error.surface_errors(self.irradiance(volume), self.truth)
 
-    def change_rms(self, volume, reference):
-        """The RMS over the check points and normals of |E_volume - E_reference| / |truth|: what ``volume``
-        changes at surfaces against ``reference``, paired (the check probes' noise is in neither)."""
-        change = self.irradiance(volume) - self.irradiance(reference)
+    def change_rms(self, predicted, reference):
+        """The RMS over the check points and normals of |E_predicted - E_reference| / |truth|, both
+        irradiances (n, M, 3) as ``irradiance`` reads them: what one volume changes at surfaces against
+        another, paired (the check probes' noise is in neither)."""
+        change = predicted - reference
         return float(np.sqrt(np.mean(surface_error.surface_errors(self.truth + change, self.truth) ** 2)))
 
 
@@ -416,11 +417,12 @@ class AutoPlan:
         entries = []
         slack = LAMP_BAKE_SLACK * self.settings.tolerance
 
-        def median_and_p90(trial):  # the check probes' own noise taken out, as in the surface estimate
-            estimate = surface_error.surface_estimate(view.errors(trial), view.noise)
+        def median_and_p90(predicted):  # the check probes' own noise taken out, as in the surface estimate
+            errors = surface_error.surface_errors(predicted, view.truth)
+            estimate = surface_error.surface_estimate(errors, view.noise)
             return estimate["median"], estimate["p90"]
 
-        on_the_fly = truncated(volume, AUTO_MAX_ORDER)
+        on_the_fly = view.irradiance(truncated(volume, AUTO_MAX_ORDER))  # read once, the reference of every lamp
         current = median_and_p90(on_the_fly)
         for number, lamp in enumerate(lamps):
             row = remaining.index(number)
@@ -434,8 +436,9 @@ class AutoPlan:
             trial = volume.replace(coefficients=coefficients.reshape(shape + (count, 3)), gradients=gradients,
                                    lamps=[volume.lamps[other] for other in rest],
                                    lamp_visibility=volume.lamp_visibility[rest] if rest else None)
-            change = view.change_rms(truncated(trial, AUTO_MAX_ORDER), on_the_fly)
-            error = median_and_p90(truncated(trial, AUTO_MAX_ORDER))
+            predicted = view.irradiance(truncated(trial, AUTO_MAX_ORDER))
+            change = view.change_rms(predicted, on_the_fly)
+            error = median_and_p90(predicted)
             choice = change <= slack
             entries.append({"name": lamp.name, "kind": lamp.kind, "mode": "BAKED" if choice else "ON_THE_FLY",
                             "surface_change_rms": change, "slack": slack,
