@@ -47,7 +47,7 @@ _CYCLES_CAPTURE = {
     "pixel_filter_type": 'BOX',
     "filter_width": 1.0,  # one-pixel box: samples stay inside their pixel, tiles never bleed
     "time_limit": 0.0,
-    "use_sample_subset": True,  # from CENTRED_SAMPLES on (use_capture_film, use_capture_samples)
+    "use_sample_subset": False,  # use_capture_samples turns it on from CENTRED_SAMPLES, with the count
     "film_exposure": 1.0,
     "use_layer_samples": 'IGNORE',
     "use_camera_cull": False,
@@ -334,8 +334,10 @@ def render_view_layer(scene):
 
 
 def use_capture_samples(changes, cycles, samples):
-    """``samples`` per pixel after the centred ones (``CENTRED_SAMPLES``), through ``changes``: with
-    ``use_capture_film``'s sample subset, every render of the capture film is given its samples this way."""
+    """``samples`` per pixel after the centred ones (``CENTRED_SAMPLES``), through ``changes``: Cycles'
+    sample subset from there on, set together with the count, so the two never disagree."""
+    changes.set(cycles, "use_sample_subset", True)
+    changes.set(cycles, "sample_offset", CENTRED_SAMPLES)
     changes.set(cycles, "samples", CENTRED_SAMPLES + int(samples))
     changes.set(cycles, "sample_subset_length", int(samples))
 
@@ -347,5 +349,4 @@ def use_capture_film(changes, scene):
         changes.set(scene.render, name, value)
     for name, value in _CYCLES_CAPTURE.items():
         changes.set(scene.cycles, name, value)
-    changes.set(scene.cycles, "sample_offset", CENTRED_SAMPLES)
     use_exr_output(changes, scene.render.image_settings)
