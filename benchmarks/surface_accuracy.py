@@ -8,9 +8,11 @@ Cycles plane truth (``truth.plane_truth``). Per point the relative irradiance er
 (RGB) with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's
 default settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error,
 Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU seconds, the
-kept grid and the on-the-fly lamps' visibility refinement Auto chose.
+kept grid and the on-the-fly lamps' visibility refinement Auto chose. The truth renders at 8192 spp here
+(``--truth-samples``; surface_tradeoff.py, which shares the points, keeps 1024).
 
 Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
+     [--repeats 5] (the median CPU time of that many bakes per row)
 """
 
 import argparse
@@ -74,12 +76,16 @@ def measured(volume, points, normals, truth, truth_noise):
     return float(np.median(bake)), float(np.percentile(bake, 90)), float(bake.max())
 
 
-def timed_bake(bench, settings, held):
-    """Bake ``bench`` at ``settings``; returns the bake's result, its CPU seconds and (median, p90, max) of
-    the surface error at ``held`` = (points, normals, truth, truth_noise)."""
-    timing = common.Timing()
-    result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
-    return result, timing.cpu, measured(result.volume, *held)
+def timed_bake(bench, settings, held, repeats=1):
+    """Bake ``bench`` at ``settings`` ``repeats`` times; returns the last bake's result, the median of the
+    bakes' CPU seconds and (median, p90, max) of the surface error at ``held`` = (points, normals, truth,
+    truth_noise)."""
+    seconds = []
+    for _ in range(repeats):
+        timing = common.Timing()
+        result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
+        seconds.append(timing.cpu)
+    return result, float(np.median(seconds)), measured(result.volume, *held)
 
 
 def parse_variant(text):
@@ -115,6 +121,10 @@ def main(argv=None):
     parser.add_argument("--scenes", nargs="+", default=["room", "outdoor"], choices=scenes.SCENES + scenes.MORE_SCENES)
     parser.add_argument("--tolerances", nargs="*", type=float, default=[0.03])
     add_truth_arguments(parser)
+    # At 1024 spp the room's truth noise (1.09% median) was above the error T = 0.01 leaves; 8192 costs 78 s there.
+    parser.set_defaults(truth_samples=8192)
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="bake each row this many times and give the median CPU time (the bakes are the same)")
     parser.add_argument("--variants", nargs="*", default=[],
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")
     args = parser.parse_args(argv)
@@ -124,19 +134,19 @@ def main(argv=None):
     rows = []
     for name in args.scenes:
         bench, held, margin = scene_with_truth(name, args)
-        _, default_cpu, errors = timed_bake(bench, bench.settings, held)
+        _, default_cpu, errors = timed_bake(bench, bench.settings, held, args.repeats)
         measured_row(rows, (name, "default", *map(percent, errors),
                      "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-", "-"))
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
-            result, cpu, errors = timed_bake(bench, settings, held)
+            result, cpu, errors = timed_bake(bench, settings, held, args.repeats)
             volume = result.volume
             measured_row(rows, (name, variant, *map(percent, errors),
                          "-", "-", "-", "-", f"{cpu:.1f}", f"{cpu / default_cpu:.2f}",
                          "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
-            result, cpu, (median, p90, worst) = timed_bake(bench, settings, held)
+            result, cpu, (median, p90, worst) = timed_bake(bench, settings, held, args.repeats)
             report = result.report["auto"]
             estimate = report["surface"] or {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
@@ -154,7 +164,8 @@ def main(argv=None):
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(held[3]))} %", flush=True)
 
-    print(f"\nBlender {bpy.app.version_string}; errors in %, truth noise taken out per point; CPU seconds.\n")
+    print(f"\nBlender {bpy.app.version_string}; errors in %, truth noise taken out per point; CPU seconds"
+          f"{f', the median of {args.repeats} bakes' if args.repeats > 1 else ''}.\n")
     print(common.markdown_table(headers, rows))
 
 

@@ -104,6 +104,7 @@ class AutoPlan:
         self.resolution_error = np.zeros(int(np.prod(settings.resolution)))  # per probe, at its final capture
         self.captures = []  # per render batch: what choose_capture decided, with its numbers
         self.report = {"tolerance": settings.tolerance, "modelled": [], "skipped": []}
+        self._node_blocks, self._view_lamps = {}, []  # decide's shadow rays at visibility nodes, the lamps they serve
 
     def _set_budget(self, truncation, noise, resolution):
         self.truncation_target, self.noise_target, self.resolution_target = truncation, noise, resolution
@@ -230,12 +231,12 @@ class AutoPlan:
         metadata = volume.metadata
         view = self.check_view(volume, checks)
         self._node_blocks = {}  # shadow rays cast at visibility-grid nodes, kept for every choice below
+        self._view_lamps = [] if view is None else view.lamps
         baked = None
         if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
             at_probes = volume.visibility_at(volume.probe_positions().reshape(-1, 3))  # a baked lamp's shadowing
             if node_visibility is not None:  # on the fly is compared at the visibility refinement it would keep
-                volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility,
-                                                everywhere=False)
+                volume = self.choose_visibility(volume, view, np.arange(len(view.lamps)), node_visibility)
             on_the_fly = volume
             volume, baked = self.choose_lamp_storage(volume, view, at_probes)
         kept = self._model(volume, view, baked, node_visibility)
@@ -452,16 +453,16 @@ class AutoPlan:
         baked[remaining] = False
         return volume, baked
 
-    def choose_visibility(self, volume, view, rows, node_visibility, everywhere=True):
+    def choose_visibility(self, volume, view, rows, node_visibility):
         """``volume`` with the on-the-fly lamps' visibility grid at the cheapest refinement of
         ``quality.refinement_candidates`` (one k for every axis) whose interpolated visibility adds an
         RMS surface error of at most VISIBILITY_SHARE x T at the check probes of ``view``, against the
         check probes' own shadow rays (``surface_error.visibility_errors``); else the candidate with the
         least. ``rows`` are ``volume.lamps`` as rows of ``view.lamps`` (the rows ``node_visibility``
-        returns). A trial casts shadow rays at the blocks around the check points only; the chosen
-        refinement then at every probe's block (``everywhere``), or nowhere else when the volume is only
-        compared at the check probes (the lamp storage). Rays cast once in a ``decide`` are not cast again.
-        No renders. Fills the report's ``visibility``."""
+        returns). A trial casts shadow rays at the blocks around the check points only, and so does the
+        volume returned: its other nodes read 1 until ``visibility_everywhere`` casts them, for the grid
+        the bake keeps only. Rays cast once in a ``decide`` are not cast again. No renders. Fills the
+        report's ``visibility``."""
         checks, lamps = view.checks, volume.lamps
         total, resolution = int(np.prod(volume.resolution)), volume.resolution
         rows = np.asarray(rows, dtype=np.int64)
@@ -477,20 +478,6 @@ class AutoPlan:
                 len(lamps), total, count)
             blocks[own][1][rows] = True
 
-        def with_nodes(refinement, probes, nodes):
-            """``volume`` at ``refinement``, the nodes ``nodes`` of probes ``probes``' blocks cast."""
-            count = int(np.prod(refinement))
-            field, cast = blocks.setdefault(refinement, (np.ones((len(view.lamps), total, count)),
-                                                         np.zeros((len(view.lamps), total, count), bool)))
-            needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
-            if np.any(needed):
-                probes, nodes = probes[needed], nodes[needed]
-                field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
-                cast[rows[:, None], probes, nodes] = True
-            fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(lamps),) + resolution + (count,)),
-                                                    refinement)
-            return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
-
         trials = []
         target = VISIBILITY_SHARE * self.settings.tolerance
         candidates, budget_capped = refinement_candidates(resolution)
@@ -498,8 +485,9 @@ class AutoPlan:
         points = np.broadcast_to(checks.points[:, None, :], normals.shape)
         read = {}  # per refinement, the nodes the check points read
         for refinement in candidates:
-            read[refinement] = _corner_nodes(grid, resolution, refinement)
-            seen = with_nodes(refinement, *read[refinement]).visibility_at(points, normals)  # as irradiance reads it
+            read[refinement] = visibility_grid.read_nodes(grid, resolution, refinement)
+            seen = self._with_nodes(volume, rows, refinement, *read[refinement], node_visibility).visibility_at(
+                points, normals)  # as irradiance reads it
             errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
             trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
                            "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
@@ -509,13 +497,40 @@ class AutoPlan:
         met = trials[-1]["rms"] <= target
         chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
         refinement = tuple(chosen["refinement"])
-        kept = with_nodes(refinement, *(visibility_grid.block_nodes(np.arange(total), refinement) if everywhere
-                                        else read[refinement]))
+        kept = self._with_nodes(volume, rows, refinement, *read[refinement], node_visibility)
         self.report["visibility"] = {
             "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
             "budget_capped": budget_capped,
             "trials": trials}
         return kept.replace(settings=dict(kept.settings, visibility_refinement=list(refinement)))
+
+    def _with_nodes(self, volume, rows, refinement, probes, nodes, node_visibility):
+        """``volume`` (its lamps the rows ``rows`` of the check view's) at visibility ``refinement``, with
+        the nodes ``nodes`` of probes ``probes``' blocks cast by ``node_visibility`` unless a ``decide``
+        cast them before (``_node_blocks``); nodes never cast read 1."""
+        total, count = int(np.prod(volume.resolution)), int(np.prod(refinement))
+        shape = (len(self._view_lamps), total, count)
+        field, cast = self._node_blocks.setdefault(refinement, (np.ones(shape), np.zeros(shape, bool)))
+        needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
+        if np.any(needed):
+            probes, nodes = probes[needed], nodes[needed]
+            field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
+            cast[rows[:, None], probes, nodes] = True
+        fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(rows),) + volume.resolution + (count,)),
+                                                refinement)
+        return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
+
+    def visibility_everywhere(self, volume, node_visibility):
+        """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility cast at every node of
+        its refinement (``decide`` casts the nodes its check points read only, so a grid Auto refines
+        again costs no more shadow rays than those); ``node_visibility`` as in ``decide``."""
+        refinement = tuple(volume.visibility_refinement)
+        if not volume.lamps or refinement not in self._node_blocks:
+            return volume  # no refinement chosen: the probes' own rays, cast at every probe
+        rows = np.array([next(row for row, lamp in enumerate(self._view_lamps) if lamp is kept_lamp)
+                         for kept_lamp in volume.lamps], dtype=np.int64)
+        every = visibility_grid.block_nodes(np.arange(int(np.prod(volume.resolution))), refinement)
+        return self._with_nodes(volume, rows, refinement, *every, node_visibility)
 
     def check_surfaces(self, volume, view, baked=None):
         """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of
@@ -578,19 +593,3 @@ class AutoPlan:
         cost = window_cost(coefficients[worst], windowed[worst])
         self.report["window"] = {"kind": settings.window, **{k: float(v) for k, v in cost.items()}}
         return windowed, gradients
-
-
-def _corner_nodes(grid, resolution, refinement):
-    """The visibility-grid nodes an interpolation at probe grid coordinates ``grid`` (n, 3) reads on the grid
-    of ``refinement``, on a finer grid also those of a read on any surface's open side (at most one node
-    layer off per axis): (probes (m,), nodes (m,)), each node once, as its probe's flat number and its
-    number in that probe's block (``visibility_grid.block_offsets``)."""
-    k = np.asarray(refinement)
-    fine = visibility_grid.fine_from_grid(grid, refinement)
-    if visibility_grid.reads_open_side(refinement):
-        steps = np.stack(np.meshgrid(*[(-1.0, 0.0, 1.0)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-        fine = (fine[:, None, :] + steps).reshape(-1, 3)
-    lattice = visibility_grid.fine_resolution(resolution, k)
-    indices = np.unique(np.concatenate([index for index, _ in visibility_grid.lattice_corners(fine, lattice)]), axis=0)
-    return (np.ravel_multi_index((indices // k).T, resolution),
-            np.ravel_multi_index((indices % k).T, tuple(int(n) for n in k)))

@@ -29,7 +29,7 @@ from .validity import relocation_offsets
 
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
            "block_offsets", "block_nodes", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
-           "reads_open_side", "open_side_coordinates",
+           "reads_open_side", "open_side_coordinates", "read_nodes",
            "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
@@ -148,6 +148,19 @@ def open_side_coordinates(fine, fine_normals):
     weight = np.abs(fine_normals) / np.max(np.abs(fine_normals), axis=-1, keepdims=True)
     layer = np.where(fine_normals > 0.0, np.ceil(fine), np.floor(fine))
     return fine + weight * (layer - fine)
+
+
+def read_nodes(grid, resolution, refinement):
+    """The visibility-grid nodes an interpolation at probe grid coordinates ``grid`` (n, 3) reads on the grid
+    of ``refinement``, at any surface normal: the trilinear corners of each point's node cell, since a read
+    on the open side (``open_side_coordinates``) stays inside that cell. Returns (probes (m,), nodes (m,)),
+    each node once, as its probe's flat number and its number in that probe's block (``block_offsets``)."""
+    k = np.asarray(refinement)
+    lattice = fine_resolution(resolution, k)
+    corners = lattice_corners(fine_from_grid(grid, refinement), lattice)
+    indices = np.unique(np.concatenate([index for index, _ in corners]), axis=0)
+    return (np.ravel_multi_index((indices // k).T, resolution),
+            np.ravel_multi_index((indices % k).T, tuple(int(n) for n in k)))
 
 
 def _spherical_fibonacci(count):

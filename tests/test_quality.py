@@ -658,6 +658,9 @@ def test_auto_bake_refines_the_visibility_grid_across_a_sun_shadow_edge(blender)
     k = volume.visibility_refinement[0]
     lit, shadowed = volume.visibility_at(np.array([[0.1 - 2.0 / k, 0.0, 0.0], [0.1 + 2.0 / k, 0.0, 0.0]]))[0]
     assert lit == pytest.approx(1.0) and shadowed == pytest.approx(0.0)
+    # Every node of the kept grid holds the edge: lit left of it only.
+    nodes = volume.visibility_positions().reshape(-1, 3)
+    np.testing.assert_allclose(volume.lamp_visibility[0].reshape(-1), nodes[:, 0] < 0.1, atol=1e-6)
     assert any("shadow-visibility grid" in line for line in result.report["auto"]["modelled"])
 
 

@@ -285,12 +285,12 @@ def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_ed
     """The sun's shadow edge at x = 0.1 (visible for x < 0.1) crosses a cell of the probe grid: trilinear
     visibility between probes blurs it over the cell, which at the check points adds far more than the
     tolerance. Auto refines the visibility grid to the cheapest k that meets VISIBILITY_SHARE x T there,
-    and the kept volume holds the step itself at every node of that grid."""
+    and the kept volume, cast everywhere, holds the step itself at every node of that grid."""
     def step(points):
         return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
 
     plan, volume, checks, node_visibility, asked = sun_over_sky(step, rng, 0.03)
-    kept = plan.decide(volume, checks, node_visibility)
+    kept = plan.visibility_everywhere(plan.decide(volume, checks, node_visibility), node_visibility)
     section = plan.report["visibility"]
     refinement = kept.visibility_refinement
     assert refinement[0] > 1 and section["met"] and list(refinement) == section["chosen"]
@@ -315,8 +315,10 @@ def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_ed
 
 
 def test_auto_visibility_trials_cast_only_the_nodes_the_check_points_read(rng):
-    """A few check points in a large grid: a trial refinement casts the nodes around them (at most 4^3 per
-    point: the trilinear corners and the open side's layer beyond them), not the grid; the kept one every node."""
+    """A few check points in a large grid: a trial refinement casts the nodes around them (at most the 8
+    trilinear corners of each point's node cell, where any normal reads), not the grid, and so does the kept
+    one, until ``visibility_everywhere`` casts every node of its grid (the bake's last grid only: a grid Auto
+    refines again costs no more shadow rays)."""
     def stripes(points):  # shadow edges 0.05 m apart: no refinement meets the tolerance, so every one is tried
         return (np.sin(60.0 * np.asarray(points)[:, 0]) > 0.0).astype(np.float64)
 
@@ -324,10 +326,18 @@ def test_auto_visibility_trials_cast_only_the_nodes_the_check_points_read(rng):
     kept = plan.decide(volume, checks, node_visibility)
     tried = [tuple(trial["refinement"]) for trial in plan.report["visibility"]["trials"]]
     assert len(tried) == 4 and kept.visibility_refinement in tried
-    for refinement in set(tried[1:]) - {kept.visibility_refinement}:
-        assert 0 < sum(chosen == refinement for chosen, _, _ in asked) <= 4**3 * len(checks.points)
-    assert sum(chosen == kept.visibility_refinement for chosen, _, _ in asked) == 128 * int(
-        np.prod(kept.visibility_refinement))
+
+    def cast_at(refinement):
+        return sum(chosen == refinement for chosen, _, _ in asked)
+
+    every_node = 128 * int(np.prod(kept.visibility_refinement))
+    for refinement in tried[1:]:
+        assert 0 < cast_at(refinement) <= 8 * len(checks.points) < every_node
+    everywhere = plan.visibility_everywhere(kept, node_visibility)
+    assert cast_at(kept.visibility_refinement) == every_node and len(set(asked)) == len(asked)
+    nodes = everywhere.visibility_positions().reshape(-1, 3)
+    np.testing.assert_array_equal(everywhere.lamp_visibility[0].reshape(-1), stripes(nodes))
+    assert everywhere.metadata == kept.metadata and everywhere.settings == kept.settings
 
 
 def field_volume(field, slope, rng, tolerance=0.01, resolution=(4, 2, 2)):

@@ -118,3 +118,25 @@ def test_block_nodes_list_every_node_of_each_block_in_block_order():
     np.testing.assert_array_equal(probes, [5] * 6 + [2] * 6)
     np.testing.assert_array_equal(nodes, list(range(6)) * 2)
     assert len(visibility_grid.block_offsets((2, 1, 3))) == 6
+
+
+@pytest.mark.parametrize("refinement", [(1, 1, 1), (2, 2, 2), (4, 2, 3)])
+def test_read_nodes_are_every_node_an_interpolation_on_any_open_side_reads(rng, refinement):
+    """A field that is 1 at ``read_nodes`` and 0 elsewhere reads exactly 1 at the points, whatever the
+    normal (the weights there sum to 1 on the nodes returned alone), and no point asks for more than its
+    cell's 8 corners: the open side is read inside the cell."""
+    resolution = (5, 3, 4)
+    grid = rng.uniform(-0.3, np.array(resolution) - 0.7, size=(6, 3))
+    probes, nodes = visibility_grid.read_nodes(grid, resolution, refinement)
+    count = int(np.prod(refinement))
+    blocks = np.zeros((1, int(np.prod(resolution)), count))
+    blocks[0, probes, nodes] = 1.0
+    field = visibility_grid.fine_from_blocks(blocks.reshape((1,) + resolution + (count,)), refinement)
+    fine = np.repeat(visibility_grid.fine_from_grid(grid, refinement), 32, axis=0)
+    if visibility_grid.reads_open_side(refinement):
+        normals = rng.normal(size=fine.shape)
+        fine = visibility_grid.open_side_coordinates(fine, normals)
+    np.testing.assert_allclose(visibility_grid.interpolate(field, fine), 1.0, atol=1e-12)
+    assert len(probes) <= 8 * len(grid) < field.size
+    if refinement == (1, 1, 1):
+        assert np.all(nodes == 0)

@@ -6,8 +6,8 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
 - ``render_checks`` and ``bake_checks``: the check probes (``surface_error.CheckProbes``) at which Auto
   measures the error at surfaces once a grid is done, rendered in the step of its last render batch;
 - ``refine_grid``: the volume Auto keeps (its on-the-fly lamps' visibility refinement chosen from shadow
-  rays at the visibility grid's nodes, ``timed_visibility_at_nodes``) and, while the surface error misses the
-  tolerance, a finer grid laid out for the next steps.
+  rays at the visibility grid's nodes, ``timed_visibility_at_nodes``, cast at every node for the last grid
+  only) and, while the surface error misses the tolerance, a finer grid laid out for the next steps.
 
 They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
 ``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``visibility_at_nodes``).
@@ -54,6 +54,7 @@ class AutoRounds:
                     volume.world_from_grid, valid),
                 grid_refinement.GRID_PROBES_FACTOR * int(np.prod(requested.resolution)))
         if refined is None:
+            self.kept = auto.visibility_everywhere(self.kept, self.timed_visibility_at_nodes)
             auto.report_grid([{key: value for key, value in entry.items() if key != "settings"}
                               for entry in self.grid_rounds], requested.resolution)
             self.kept = self.kept.replace(metadata=dict(self.kept.metadata, auto=auto.report))
