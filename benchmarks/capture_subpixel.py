@@ -26,8 +26,7 @@ import numpy as np  # noqa: E402
 from benchmarks.surface_accuracy import add_truth_arguments, percent, scene_with_truth  # noqa: E402
 from sh_probes_addon.blender import capture_render  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
-
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+from sh_probes_addon.capture import LUMINANCE  # noqa: E402
 
 
 def main(argv=None):
