@@ -469,14 +469,10 @@ class AutoPlan:
         exact = checks.visibility[rows]
         grid = volume.grid_coordinates(checks.points)
         own = volume.visibility_refinement
-        # Per refinement: (field (view lamps, probes, K), cast (view lamps, probes, K)); unread nodes stay 1.
-        blocks = self._node_blocks
-        if own not in blocks:  # the volume's own grid: the probes' own rays under Auto's working settings
-            count = int(np.prod(own))
-            blocks[own] = (np.ones((len(view.lamps), total, count)), np.zeros((len(view.lamps), total, count), bool))
-            blocks[own][0][rows] = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(
-                len(lamps), total, count)
-            blocks[own][1][rows] = True
+        if own not in self._node_blocks:  # the volume's own grid: the probes' own rays under Auto's working settings
+            field, cast = self._node_field(own, total)
+            field[rows] = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1)
+            cast[rows] = True
 
         trials = []
         target = VISIBILITY_SHARE * self.settings.tolerance
@@ -508,9 +504,8 @@ class AutoPlan:
         """``volume`` (its lamps the rows ``rows`` of the check view's) at visibility ``refinement``, with
         the nodes ``nodes`` of probes ``probes``' blocks cast by ``node_visibility`` unless a ``decide``
         cast them before (``_node_blocks``); nodes never cast read 1."""
-        total, count = int(np.prod(volume.resolution)), int(np.prod(refinement))
-        shape = (len(self._view_lamps), total, count)
-        field, cast = self._node_blocks.setdefault(refinement, (np.ones(shape), np.zeros(shape, bool)))
+        count = int(np.prod(refinement))
+        field, cast = self._node_field(refinement, int(np.prod(volume.resolution)))
         needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
         if np.any(needed):
             probes, nodes = probes[needed], nodes[needed]
@@ -519,6 +514,12 @@ class AutoPlan:
         fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(rows),) + volume.resolution + (count,)),
                                                 refinement)
         return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
+
+    def _node_field(self, refinement, probes):
+        """``_node_blocks``' entry for ``refinement`` on a grid of ``probes`` probes, made on first use: (field
+        (view lamps, probes, K) visibility, cast (same shape) bool); nodes not cast yet read 1."""
+        shape = (len(self._view_lamps), probes, int(np.prod(refinement)))
+        return self._node_blocks.setdefault(refinement, (np.ones(shape), np.zeros(shape, bool)))
 
     def visibility_everywhere(self, volume, node_visibility):
         """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility cast at every node of
