@@ -21,8 +21,8 @@ from . import osl_camera
 from .capture_io import CAPTURE_LAYER_NAME_BYTES, render_capture, use_exr_output
 from .compat import node_tree, rendered_node_tree
 
-__all__ = ["CENTRED_SAMPLES", "CaptureRenderer", "LIGHT_PATH_SETTINGS", "render_view_layer", "use_capture_film",
-           "use_capture_samples"]
+__all__ = ["CENTRED_SAMPLES", "CaptureRenderer", "LIGHT_PATH_SETTINGS", "SAMPLING_PATTERN", "SCRAMBLING_DISTANCE",
+           "render_view_layer", "use_capture_film", "use_capture_samples"]
 
 # Scene Cycles settings the capture honours and the report lists.
 LIGHT_PATH_SETTINGS = (
@@ -39,11 +39,20 @@ _SURVEY_LIGHT_PATHS = {"max_bounces": 0, "sample_clamp_direct": 0.0, "sample_cla
 # (docs/capture.md, "Sub-pixel positions"; benchmarks/capture_subpixel.py).
 CENTRED_SAMPLES = 1
 
+# Cycles' blue-noise pattern (AUTOMATIC) keeps the longest sequence its session has rendered, so a render
+# depends on the ones before it and a resumed bake would not repeat an uninterrupted one; Tabulated
+# Sobol does not (docs/capture.md, "Sampling pattern"; benchmarks/capture_subpixel.py --compare pattern).
+SAMPLING_PATTERN = 'TABULATED_SOBOL'
+# A scrambling distance under 1 shares sample positions between pixels, the two copies' included: the
+# two-copy noise estimate then reads low (0 at distance 0) while the bake's noise grows (docs/capture.md).
+SCRAMBLING_DISTANCE = 1.0
+
 # The radiance capture's render settings: exact pixel values of the bake's own samples.
 _CYCLES_CAPTURE = {
     "use_denoising": False,
     "use_adaptive_sampling": False,
     "use_animated_seed": False,
+    "auto_scrambling_distance": False,  # SCRAMBLING_DISTANCE holds
     "pixel_filter_type": 'BOX',
     "filter_width": 1.0,  # one-pixel box: samples stay inside their pixel, tiles never bleed
     "time_limit": 0.0,
@@ -349,4 +358,6 @@ def use_capture_film(changes, scene):
         changes.set(scene.render, name, value)
     for name, value in _CYCLES_CAPTURE.items():
         changes.set(scene.cycles, name, value)
+    changes.set(scene.cycles, "sampling_pattern", SAMPLING_PATTERN)
+    changes.set(scene.cycles, "scrambling_distance", SCRAMBLING_DISTANCE)
     use_exr_output(changes, scene.render.image_settings)
