@@ -572,7 +572,9 @@ def test_auto_bake_with_geometry_renders_and_reports_its_choices(blender):
     # Its rays are what the noise needs, spread over the finer pixels.
     assert report["samples"]["used_max"] * chosen**2 <= quality.MAX_SAMPLE_FACTOR * 64 * 8**2
     assert result.volume.lmax == report["order"]["chosen"] <= quality.AUTO_MAX_ORDER
-    assert report["order"]["at_probe_median"] <= report["order"]["target"] or report["order"]["needed"] > 8
+    order = report["order"]  # the order meets the truncation target in budget_statistic (noise is not in it)
+    truncation_level = max(order["truncation_median"], order["truncation_p90"] / quality.SURFACE_P90_AIM)
+    assert truncation_level <= order["target"] or order["needed"] > quality.AUTO_MAX_ORDER
     assert report["modelled"] and "gradients" in report
     # Between the floor and the card light changes fast: the surface error at 2 x 1 x 1 (0.26 measured) misses
     # the tolerance, so Auto bakes finer grids, refining the axes of one probe too (the gradients see them).
