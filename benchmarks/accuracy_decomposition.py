@@ -90,7 +90,7 @@ def at_point(scene, point, normal, settings):
         one = dataclasses.replace(settings, resolution=(1, 1, 1), samples=AT_POINT_SAMPLES)
         volume = bake_volume(scene, obj, one).volume
         exact_area = volume.irradiance(point[None], normal[None], include_lamps=False)[0]
-        for lamp, seen in zip(volume.lamps, volume.lamp_visibility.reshape(len(volume.lamps))):
+        for lamp, seen in zip(volume.lamps, volume.visibility_at(point[None], normal[None])[:, 0]):
             model = lamp.exact_irradiance if lamp.kind == "AREA" else lamp.direct_irradiance
             exact_area = exact_area + seen * model(point[None], normal[None])[0]
         return volume.irradiance(point[None], normal[None])[0], exact_area
