@@ -7,12 +7,14 @@ which measures the distance to the geometry itself), each with one uniform rando
 Cycles plane truth (``truth.plane_truth``). Per point the relative irradiance error |E - E_true| / |E_true|
 (RGB) with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's
 default settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error,
-Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU seconds, the
-kept grid and the on-the-fly lamps' visibility refinement Auto chose. The truth renders at 8192 spp here
-(``--truth-samples``; surface_tradeoff.py, which shares the points, keeps 1024).
+Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU and wall
+seconds and their ratios to the default's (CPU time counts numpy's BLAS threads waiting too, wall time the
+machine's other jobs), the kept grid and the on-the-fly lamps' visibility refinement Auto chose. The
+truth renders at 8192 spp here (``--truth-samples``; surface_tradeoff.py, which shares the points, keeps
+1024).
 
 Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
-     [--repeats 5] (the median CPU time of that many bakes per row)
+     [--repeats 5] (the median times of that many bakes per row)
 """
 
 import argparse
@@ -77,15 +79,19 @@ def measured(volume, points, normals, truth, truth_noise):
 
 
 def timed_bake(bench, settings, held, repeats=1):
-    """Bake ``bench`` at ``settings`` ``repeats`` times; returns the last bake's result, the median of the
-    bakes' CPU seconds and (median, p90, max) of the surface error at ``held`` = (points, normals, truth,
-    truth_noise)."""
-    seconds = []
+    """Bake ``bench`` at ``settings`` ``repeats`` times; returns the last bake's result, its
+    ``common.Timing`` (median wall and CPU seconds of the bakes) and (median, p90, max) of the surface
+    error at ``held`` = (points, normals, truth, truth_noise)."""
+    timing = common.Timing()
     for _ in range(repeats):
-        timing = common.Timing()
         result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
-        seconds.append(timing.cpu)
-    return result, float(np.median(seconds)), measured(result.volume, *held)
+    return result, timing, measured(result.volume, *held)
+
+
+def times(timing, default):
+    """Table cells: CPU seconds, their ratio to ``default``'s, wall seconds, their ratio (two Timings)."""
+    return (f"{timing.cpu:.1f}", f"{timing.cpu / default.cpu:.2f}", f"{timing.wall:.1f}",
+            f"{timing.wall / default.wall:.2f}")
 
 
 def parse_variant(text):
@@ -124,35 +130,35 @@ def main(argv=None):
     # At 1024 spp the room's truth noise (1.09% median) was above the error T = 0.01 leaves; 8192 costs 78 s there.
     parser.set_defaults(truth_samples=8192)
     parser.add_argument("--repeats", type=int, default=1,
-                        help="bake each row this many times and give the median CPU time (the bakes are the same)")
+                        help="bake each row this many times and give the median times (the bakes are the same)")
     parser.add_argument("--variants", nargs="*", default=[],
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")
     args = parser.parse_args(argv)
 
     headers = ("scene", "bake", "median", "p90", "max", "Auto est. median", "est. p90", "est. max",
-               "est. / measured median", "CPU s", "x default", "grid", "visibility")
+               "est. / measured median", "CPU s", "x default", "wall s", "x default (wall)", "grid", "visibility")
     rows = []
     for name in args.scenes:
         bench, held, margin = scene_with_truth(name, args)
-        _, default_cpu, errors = timed_bake(bench, bench.settings, held, args.repeats)
+        _, default, errors = timed_bake(bench, bench.settings, held, args.repeats)
         measured_row(rows, (name, "default", *map(percent, errors),
-                     "-", "-", "-", "-", f"{default_cpu:.1f}", "1.00", "-", "-"))
+                     "-", "-", "-", "-", *times(default, default), "-", "-"))
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
-            result, cpu, errors = timed_bake(bench, settings, held, args.repeats)
+            result, timing, errors = timed_bake(bench, settings, held, args.repeats)
             volume = result.volume
             measured_row(rows, (name, variant, *map(percent, errors),
-                         "-", "-", "-", "-", f"{cpu:.1f}", f"{cpu / default_cpu:.2f}",
+                         "-", "-", "-", "-", *times(timing, default),
                          "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
-            result, cpu, (median, p90, worst) = timed_bake(bench, settings, held, args.repeats)
+            result, timing, (median, p90, worst) = timed_bake(bench, settings, held, args.repeats)
             report = result.report["auto"]
             estimate = report["surface"] or {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
-                         f"{estimate['median'] / median:.2f}" if median > 0 else "-", f"{cpu:.1f}",
-                         f"{cpu / default_cpu:.2f}", "x".join(map(str, result.volume.resolution)),
+                         f"{estimate['median'] / median:.2f}" if median > 0 else "-", *times(timing, default),
+                         "x".join(map(str, result.volume.resolution)),
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
             if report["surface"]:  # what the estimate's noise removal worked against
@@ -164,8 +170,8 @@ def main(argv=None):
         print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
               f"its relative noise median {percent(np.median(held[3]))} %", flush=True)
 
-    print(f"\nBlender {bpy.app.version_string}; errors in %, truth noise taken out per point; CPU seconds"
-          f"{f', the median of {args.repeats} bakes' if args.repeats > 1 else ''}.\n")
+    print(f"\nBlender {bpy.app.version_string}; errors in %, truth noise taken out per point; CPU and wall seconds"
+          f"{f', the medians of {args.repeats} bakes' if args.repeats > 1 else ''}.\n")
     print(common.markdown_table(headers, rows))
 
 

@@ -125,7 +125,8 @@ def main(argv=None):
         autos = {}
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
-            result, cpu, errors = timed_bake(bench, settings, held)
+            result, timing, errors = timed_bake(bench, settings, held)
+            cpu = timing.cpu
             autos[tolerance] = (auto_choice(result), errors, cpu)
             measured_row(bake_rows, (name, f"auto {tolerance:g}", autos[tolerance][0], *map(percent, errors),
                                      f"{cpu:.1f}"))
@@ -143,7 +144,8 @@ def main(argv=None):
                                is_default=earlier["settings"] == default_text))  # today's default, not the run's
         for settings in [] if name in earlier_fixed else sweep(bench.settings, args.grid_scales, args.refinements,
                                                                 args.orders, args.samples):
-            _, cpu, errors = timed_bake(bench, settings, held)
+            _, timing, errors = timed_bake(bench, settings, held)
+            cpu = timing.cpu
             picked.append((describe(settings.resolution, settings.lmax, settings.samples, settings.capture_resolution,
                                    settings.visibility_refinement), errors, cpu))
             measured_row(bake_rows, (name, "FIXED", picked[-1][0], *map(percent, errors), f"{cpu:.1f}"))
