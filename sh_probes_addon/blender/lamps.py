@@ -277,7 +277,7 @@ class Occluders:
             offsets = np.cumsum([0] + [len(vertices) for vertices, _ in pieces[:-1]])
             vertices = np.concatenate([vertices for vertices, _ in pieces])
             triangles = np.concatenate([triangles + offset for (_, triangles), offset in zip(pieces, offsets)])
-            tree = BVHTree.FromPolygons(vertices.tolist(), triangles.tolist(), all_triangles=True)
+            tree = BVHTree.FromPolygons(list(_rows(vertices)), list(_rows(triangles)), all_triangles=True)
             self.instances.insert(0, (tree, np.eye(4), vertices.min(axis=0), vertices.max(axis=0)))
         if self.instances:
             self.bounds_min = np.min([item[2] for item in self.instances], axis=0)
@@ -295,7 +295,7 @@ class Occluders:
         """(R,) bool: whether each segment origin + t direction, 0 < t < length (unit directions), hits geometry."""
         hit = np.zeros(len(origins), dtype=bool)
         for tree, candidates, start, step, local_length in self._segments(origins, directions, lengths, hit):
-            for index, o, d, t in zip(candidates.tolist(), start.tolist(), step.tolist(), local_length.tolist()):
+            for index, o, d, t in zip(candidates.tolist(), _rows(start), _rows(step), local_length.tolist()):
                 if t > 0.0 and tree.ray_cast(o, d, t)[0] is not None:
                     hit[index] = True
         return hit
@@ -307,7 +307,7 @@ class Occluders:
         backfacing = np.zeros(len(origins), dtype=bool)
         for tree, candidates, start, step, local_length in self._segments(origins, directions, lengths):
             world_length = lengths[candidates]
-            for index, o, d, t, world in zip(candidates.tolist(), start.tolist(), step.tolist(),
+            for index, o, d, t, world in zip(candidates.tolist(), _rows(start), _rows(step),
                                              local_length.tolist(), world_length.tolist()):
                 if t <= 0.0:
                     continue
@@ -340,6 +340,14 @@ class Occluders:
             end = tips @ local_from_world[:3, :3].T + local_from_world[:3, 3]
             step = end - start
             yield tree, candidates, start, step, np.linalg.norm(step, axis=-1)
+
+
+def _rows(array):
+    """The rows of a 2-D ``array`` as tuples of Python numbers, for mathutils: ``tolist`` of the flat array
+    regrouped, about 3x faster than the nested ``tolist`` (which cost more than the shadow rays it fed)."""
+    array = np.asarray(array)
+    values = iter(array.ravel().tolist())
+    return zip(*[values] * array.shape[1])
 
 
 def _local_triangles(obj, small):
