@@ -264,6 +264,20 @@ def test_collect_lamps_keeps_what_lights_diffuse_surfaces_in_the_render(blender)
     assert {lamp.mode for lamp in forced} == {"BAKED"}
 
 
+def test_collect_lamps_says_when_a_lamp_links_its_light_or_shadows(blender):
+    """Light Linking sets which objects a lamp lights or which cast its shadows; a probe is no object, so
+    the lamp is kept as every object receives it, and the bake says so."""
+    from sh_probes_addon.blender.lamps import collect_lamps
+
+    receivers = blender.data.collections.new("receivers")
+    add_light(blender, "POINT", energy=10.0).light_linking.receiver_collection = receivers
+    add_light(blender, "SUN", energy=2.0)
+    notes = []
+    lamps = collect_lamps(blender.context.evaluated_depsgraph_get(), notes=notes)
+    assert sorted(lamp.kind for lamp in lamps) == ["POINT", "SUN"]
+    assert len(notes) == 1 and "Light Linking" in notes[0] and "every object" in notes[0]
+
+
 def test_lamp_visibility_fractions_determinism_and_bvh_paths(blender):
     from sh_probes_addon.blender.lamps import Occluders, collect_lamps, lamp_visibility
 

@@ -223,6 +223,12 @@ def collect_lamps(depsgraph, lamp_mode="AUTO", notes=None):
             if not obj.visible_diffuse:
                 notes.append(f"lamp {name!r} does not light diffuse surfaces (Ray Visibility), skipped")
                 continue
+            linking = obj.light_linking
+            if linking.receiver_collection is not None or linking.blocker_collection is not None:
+                # A probe is no object, so it cannot be in or out of a receiver set; its shadow rays test all
+                # geometry.
+                notes.append(f"lamp {name!r} links its light or shadows to collections (Light Linking): the "
+                             "probes receive it as every object would, shadowed by all geometry")
             lamp, exact = _lamp_from_light(name, light, instance.matrix_world, lamp_mode)
             if not exact:
                 notes.append(f"lamp {name!r}: its node tree has linked inputs; its colour and strength are used alone")
