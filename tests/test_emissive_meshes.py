@@ -120,3 +120,19 @@ def test_a_bake_next_to_an_emissive_card_matches_plane_truth_and_restores_the_sc
     np.testing.assert_allclose(baked[:, 0], truth[:, 0], rtol=0.03)
     card_only = result.volume.lamps[0].exact_irradiance(point[None], normals[:1])[0, 0]
     assert card_only > 0.8 * truth[0, 0]  # the card dominates facing up: a double count would show
+
+
+def test_an_emissive_mesh_that_links_its_light_stays_in_the_capture(blender):
+    """Light Linking picks which objects an emitter lights: as an area lamp it would light every probe, so
+    a linked emissive card is left to the capture, where Cycles applies its links to what it lights."""
+    import scenes
+    from sh_probes_addon.blender.emissive_meshes import collect_emissive_meshes
+
+    scene = blender.context.scene
+    card = scenes.quad(scene, "card", (0.0, 0.0, 1.6), (0.0, 0.0, -1.0), 0.5,
+                       scenes.material("card", emission=(8.0,) * 3))
+    probes = np.zeros((1, 3))
+    assert [mesh.object.name for mesh in collect_emissive_meshes(blender.context.evaluated_depsgraph_get(), probes)] \
+        == ["card"]
+    card.light_linking.receiver_collection = blender.data.collections.new("receivers")
+    assert collect_emissive_meshes(blender.context.evaluated_depsgraph_get(), probes) == []

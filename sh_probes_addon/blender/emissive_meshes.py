@@ -94,6 +94,9 @@ def collect_emissive_meshes(depsgraph, probe_positions, lamp_mode="AUTO"):
                 continue  # linked objects cannot be hidden from the capture
             if not obj.visible_diffuse or len(obj.data.vertices) > MAX_VERTICES:
                 continue
+            linking = obj.light_linking  # as a lamp it would light every probe: the capture keeps the links
+            if linking.receiver_collection is not None or linking.blocker_collection is not None:
+                continue
             radiance = emission_radiance(_single_material(obj))
             if radiance is None:
                 continue
