@@ -13,7 +13,7 @@ import numpy as np
 from .. import capture
 from ..emissive_meshes import emitter_lamps, emitter_shape
 from . import compat
-from .lamps import instance_renders, render_collections, render_evaluation
+from .lamps import instance_renders, render_collections, render_evaluation, uses_light_linking
 
 __all__ = ["EmissiveMesh", "collect_emissive_meshes", "for_grid", "emission_radiance", "MAX_VERTICES"]
 
@@ -94,8 +94,7 @@ def collect_emissive_meshes(depsgraph, probe_positions, lamp_mode="AUTO"):
                 continue  # linked objects cannot be hidden from the capture
             if not obj.visible_diffuse or len(obj.data.vertices) > MAX_VERTICES:
                 continue
-            linking = obj.light_linking  # as a lamp it would light every probe: the capture keeps the links
-            if linking.receiver_collection is not None or linking.blocker_collection is not None:
+            if uses_light_linking(obj):  # as a lamp it would light every probe: the capture keeps the links
                 continue
             radiance = emission_radiance(_single_material(obj))
             if radiance is None:

@@ -31,7 +31,7 @@ from .compat import rendered_node_tree
 from .scene_state import SceneChanges, ViewLayerHide
 
 __all__ = ["collect_lamps", "lamp_visibility", "rays_per_point", "Occluders", "render_evaluation",
-           "render_collections", "instance_renders", "GEOMETRY_TYPES"]
+           "render_collections", "instance_renders", "uses_light_linking", "GEOMETRY_TYPES"]
 
 GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
 # Triangles merged into one world-space BVH (its Python build lists cost ~250 bytes per triangle, briefly).
@@ -223,10 +223,7 @@ def collect_lamps(depsgraph, lamp_mode="AUTO", notes=None):
             if not obj.visible_diffuse:
                 notes.append(f"lamp {name!r} does not light diffuse surfaces (Ray Visibility), skipped")
                 continue
-            linking = obj.light_linking
-            if linking.receiver_collection is not None or linking.blocker_collection is not None:
-                # A probe is no object, so it cannot be in or out of a receiver set; its shadow rays test all
-                # geometry.
+            if uses_light_linking(obj):  # a probe is no object: neither in nor out of a receiver set
                 notes.append(f"lamp {name!r} links its light or shadows to collections (Light Linking): the "
                              "probes receive it as every object would, shadowed by all geometry")
             lamp, exact = _lamp_from_light(name, light, instance.matrix_world, lamp_mode)
@@ -346,6 +343,12 @@ class Occluders:
             end = tips @ local_from_world[:3, :3].T + local_from_world[:3, 3]
             step = end - start
             yield tree, candidates, start, step, np.linalg.norm(step, axis=-1)
+
+
+def uses_light_linking(obj):
+    """Whether emitter ``obj`` links its light (receivers) or its shadows (blockers) to a collection."""
+    linking = obj.light_linking
+    return linking.receiver_collection is not None or linking.blocker_collection is not None
 
 
 def _rows(array):
