@@ -137,7 +137,7 @@ def visibility_towards_lamps(source, positions):
         towards = -lamp.emission_direction if lamp.kind == "SUN" else lamp.position - positions
         towards = np.broadcast_to(towards, positions.shape)
         facing = np.linalg.norm(towards, axis=-1, keepdims=True) > 0.0  # a lamp at a probe: read at the point
-        rows.append(source.visibility_at(positions, np.where(facing, towards, (0.0, 0.0, 1.0)))[row])
+        rows.append(source.visibility_at(positions, np.where(facing, towards, (0.0, 0.0, 1.0)), lamp=row))
     return np.array(rows).reshape(len(source.lamps), len(positions))
 
 

@@ -255,28 +255,34 @@ class ProbeVolume:
                     result[part] += seen[:, None] * np.asarray(lit, dtype=np.float64)
         return result.reshape(points.shape)
 
-    def visibility_at(self, points, normals=None, open_side=None):
+    def visibility_at(self, points, normals=None, open_side=None, lamp=None):
         """Each on-the-fly lamp's visibility (n_lamps, ...) float64 at world ``points`` (..., 3), trilinearly
         interpolated on the visibility grid and clamped to its outer nodes. With surface ``normals`` (..., 3)
         and ``open_side`` (default ``visibility_grid.reads_open_side`` of the refinement: a finer grid than
         the probes') the grid is read on the surface's open side (``visibility_grid.open_side_coordinates``),
-        as ``irradiance`` reads it."""
+        as ``irradiance`` reads it. ``lamp`` (an index into ``lamps``) reads that lamp's grid alone: (...)."""
         points = _points("points", points)
         flat = points.reshape(-1, 3)
         directions = None
         if normals is not None:
             directions = self._grid_directions(_normals_at(points, normals).reshape(-1, 3))
-        visibility = self._visibility_at_grid(self._grid(flat), directions, open_side)
-        return visibility.reshape((len(self.lamps),) + points.shape[:-1])
+        if lamp is None:
+            rows, lead = slice(None), (len(self.lamps),)
+        else:
+            lamp = range(len(self.lamps))[lamp]  # IndexError past the lamps; negative counts from the end
+            rows, lead = slice(lamp, lamp + 1), ()
+        visibility = self._visibility_at_grid(self._grid(flat), directions, open_side, rows)
+        return visibility.reshape(lead + points.shape[:-1])
 
-    def _visibility_at_grid(self, grid, directions=None, open_side=None):
-        """Visibility at probe grid coordinates ``grid``; ``directions`` the normals in grid coordinates."""
+    def _visibility_at_grid(self, grid, directions=None, open_side=None, rows=slice(None)):
+        """Visibility at probe grid coordinates ``grid``; ``directions`` the normals in grid coordinates;
+        ``rows`` (a slice) the lamps read."""
         fine = visibility_grid.fine_from_grid(grid, self.visibility_refinement)
         if open_side is None:
             open_side = visibility_grid.reads_open_side(self.visibility_refinement)
         if directions is not None and open_side:
             fine = visibility_grid.open_side_coordinates(fine, directions * self.visibility_refinement)
-        return visibility_grid.interpolate(self.lamp_visibility, fine)
+        return visibility_grid.interpolate(self.lamp_visibility[rows], fine)
 
     def _grid_directions(self, vectors):
         """World directions (N, 3) in probe grid coordinates (no translation)."""

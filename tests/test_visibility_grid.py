@@ -74,6 +74,15 @@ def test_visibility_at_reads_the_nodes_and_clamps_outside():
     assert np.allclose(volume.visibility_at(nodes), volume.lamp_visibility, atol=1e-7)
     far = volume.visibility_at(np.array([[5.0, -5.0, 0.0]]))
     assert np.allclose(far[:, 0], volume.lamp_visibility[:, -1, 0, 0], atol=1e-7)
+    # One lamp's read alone equals its row of the full read, with or without normals (the open side).
+    points = np.random.default_rng(4).uniform(-1.0, 1.0, (6, 3))
+    normals = np.random.default_rng(5).normal(size=(6, 3))
+    for lamp in (0, 1, -1):
+        for facing in (None, normals):
+            np.testing.assert_array_equal(volume.visibility_at(points, facing, lamp=lamp),
+                                          volume.visibility_at(points, facing)[lamp])
+    with pytest.raises(IndexError):
+        volume.visibility_at(points, lamp=2)
 
 
 def test_open_side_coordinates_step_to_the_node_layer_the_normal_faces():
