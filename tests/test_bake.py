@@ -250,7 +250,9 @@ def test_probe_positions_follow_a_rotated_scaled_empty(blender):
 
 @pytest.fixture
 def user_scene(blender):
-    """A scene as a user leaves it: EEVEE, own camera, a lamp, a selection, frame 7, denoising on."""
+    """A scene as a user leaves it: EEVEE, own camera, a lamp, a selection, frame 7, denoising on, Freestyle
+    lines on (the capture turns them off: the bpy wheel crashed drawing them), a new scene's blue-noise
+    pattern and a short scrambling distance (the capture film's are its own)."""
     import scenes
 
     scene = blender.context.scene
@@ -265,6 +267,11 @@ def user_scene(blender):
     scene.render.engine = 'BLENDER_EEVEE_NEXT' if blender.app.version < (5, 0, 0) else 'BLENDER_EEVEE'
     scene.cycles.samples = 37
     scene.cycles.use_denoising = True
+    scene.render.use_freestyle = True
+    if not blender.context.view_layer.freestyle_settings.linesets:
+        blender.context.view_layer.freestyle_settings.linesets.new("lines")
+    scene.cycles.sampling_pattern = 'AUTOMATIC'
+    scene.cycles.scrambling_distance = 0.3
     scene.render.resolution_x = 640
     scene.frame_set(7)
     cube.select_set(True)

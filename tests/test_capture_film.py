@@ -84,3 +84,18 @@ def test_a_capture_render_does_not_depend_on_the_renders_before_it(sub_pixel_ren
     sub_pixel_render(32, 9)
     after = sub_pixel_render(4, 5)
     np.testing.assert_array_equal(after, before)
+
+
+def test_the_capture_film_renders_without_freestyle_and_gives_the_scene_back(blender):
+    """Freestyle would draw its strokes over the capture's tiles (the bpy wheel crashed drawing them in the
+    benchmark room), so the capture film turns it off, and restoring the changes turns it back on."""
+    from sh_probes_addon.blender.capture_render import use_capture_film
+    from sh_probes_addon.blender.scene_state import SceneChanges
+
+    scene = blender.context.scene
+    scene.render.use_freestyle = True
+    changes = SceneChanges()
+    use_capture_film(changes, scene)
+    assert scene.render.use_freestyle is False
+    changes.restore()
+    assert scene.render.use_freestyle is True

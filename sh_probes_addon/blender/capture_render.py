@@ -75,6 +75,7 @@ _RENDER_CAPTURE = {
     "use_motion_blur": False,
     "use_multiview": False,
     "use_stamp": False,
+    "use_freestyle": False,  # its strokes would be drawn over the capture (the bpy wheel crashes in them)
     "dither_intensity": 0.0,
     "use_file_extension": True,
     "use_overwrite": True,
