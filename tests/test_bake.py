@@ -47,6 +47,42 @@ def test_furnace_world_gives_pi_l_everywhere(blender):
     np.testing.assert_allclose(irradiance, np.broadcast_to(np.pi * radiance, irradiance.shape), rtol=5e-3)
 
 
+@pytest.mark.parametrize("volume_in_world", [False, True], ids=["plain", "with a world volume"])
+def test_a_world_that_shows_the_camera_a_backdrop_lights_the_probes_as_it_lights_surfaces(blender, volume_in_world):
+    """The world's Light Path 'Is Camera Ray' picks a dark backdrop for the camera and a constant sky L
+    for every other ray, so a surface anywhere receives E = pi L, with the white box bouncing L too; the
+    probes' camera rays stand for a surface's diffuse rays and must see L. The user's world is untouched.
+    With a world volume the geometry pass renders under a plain world and the radiance pass switches
+    back, to the copy."""
+    import scenes
+    from sh_probes_addon.blender import scene_state
+
+    scene = blender.context.scene
+    sky, backdrop = np.array([0.5, 0.25, 1.0]), (0.02, 0.02, 0.02)
+    world = scenes.world(scene, tuple(sky))
+    tree = world.node_tree
+    background = next(node for node in tree.nodes if node.type == 'BACKGROUND')
+    light_path, mix = tree.nodes.new("ShaderNodeLightPath"), tree.nodes.new("ShaderNodeMixRGB")
+    mix.inputs["Color1"].default_value = tuple(sky) + (1.0,)
+    mix.inputs["Color2"].default_value = backdrop + (1.0,)
+    tree.links.new(light_path.outputs["Is Camera Ray"], mix.inputs["Fac"])
+    tree.links.new(mix.outputs["Color"], background.inputs["Color"])
+    if volume_in_world:  # a clear volume shader: it changes no light, only how the bake renders the world
+        scatter = tree.nodes.new("ShaderNodeVolumeScatter")
+        scatter.inputs["Density"].default_value = 0.0
+        tree.links.new(scatter.outputs["Volume"], next(node for node in tree.nodes
+                                                        if node.type == 'OUTPUT_WORLD').inputs["Volume"])
+    scenes.box(scene, "white", (0.0, 0.0, 0.0), 0.25, scenes.material("white", (1.0, 1.0, 1.0)))
+    volume = scenes.volume(scene, (0.1, 0.0, 0.0), (0.8, 0.6, 0.5))
+    before = scene_state.snapshot(scene)
+    result = _bake(scene, volume, resolution=(2, 2, 2), samples=8, capture_resolution=8, gradient_mode="NONE")
+    assert scene_state.snapshot(scene) == before and scene.world == world and len(blender.data.worlds) == 1
+    probes = result.volume.probe_positions().reshape(-1, 3)
+    normals = np.random.default_rng(7).normal(size=(len(probes), 3))
+    irradiance = result.volume.irradiance(probes, normals)
+    np.testing.assert_allclose(irradiance, np.broadcast_to(np.pi * sky, irradiance.shape), rtol=5e-3)
+
+
 def test_a_world_volume_does_not_fog_the_geometry_pass(blender):
     """A probe inside a closed box sees only back faces, so it is invalid; a dense absorbing world volume
     (transmittance exp(-40) across the box) must not hide those faces from the geometry pass, which

@@ -123,6 +123,7 @@ class CaptureRenderer:
             changes.set(self.view_layer, "use_pass_emit", True)
             changes.set(self.view_layer, "use_pass_environment", True)
         self._hide_lamps_and_mirror_diffuse()
+        self._radiance_world = self._world_as_diffuse_rays_see_it()
         # A world volume would fog the geometry pass's rays: then it runs under a plain world, at the
         # cost of synchronising the scene's world again at every radiance pass after it.
         self._survey_world = self._make_survey_world() if _has_volume(self._world()) else None
@@ -169,6 +170,35 @@ class CaptureRenderer:
         """The world this view layer renders with: its override, else the scene's."""
         return getattr(self.view_layer, "world_override", None) or self.scene.world
 
+    def _world_slot(self):
+        """(owner, attribute) of ``_world``: the view layer's override when it has one, else the scene's."""
+        if getattr(self.view_layer, "world_override", None) is not None:
+            return self.view_layer, "world_override"
+        return self.scene, "world"
+
+    def _world_as_diffuse_rays_see_it(self):
+        """A probe's rays are camera rays that stand for a surface's diffuse rays, so a world whose nodes read
+        Light Path's Is Camera Ray (a backdrop for the camera, other light for the scene) renders, in the
+        capture, from a copy that reads 0 there (node groups are left as they are). Returns (owner,
+        attribute, copy), the copy set in ``_world_slot``, or None when the world reads no such output."""
+        world = self._world()
+        tree = world.node_tree if world is not None else None
+        reads = [link for node in (tree.nodes if tree is not None else ()) if node.type == 'LIGHT_PATH'
+                 for link in node.outputs["Is Camera Ray"].links]
+        if not reads:
+            return None
+        copy = self.changes.adopt("worlds", world.copy())
+        nodes, links = copy.node_tree.nodes, copy.node_tree.links
+        zero = nodes.new("ShaderNodeValue")
+        zero.outputs[0].default_value = 0.0
+        for node in list(nodes):
+            if node.type == 'LIGHT_PATH':
+                for link in list(node.outputs["Is Camera Ray"].links):
+                    links.new(zero.outputs[0], link.to_socket)  # replaces the link into that input
+        owner, attribute = self._world_slot()
+        self.changes.set(owner, attribute, copy)
+        return owner, attribute, copy
+
     def _make_survey_world(self):
         world = self.changes.adopt("worlds", bpy.data.worlds.new("sh_probes survey"))
         node_tree(world)
@@ -200,7 +230,12 @@ class CaptureRenderer:
         survey = kind == 'survey'
 
         def use(owner, name, value):
-            changes.set(owner, name, value if survey else changes.original(owner, name))
+            changes.set(owner, name, value if survey else radiance(owner, name))
+
+        def radiance(owner, name):  # the radiance pass's value: the user's, or the world copy in its slot
+            if self._radiance_world is not None and self._radiance_world[:2] == (owner, name):
+                return self._radiance_world[2]
+            return changes.original(owner, name)
 
         if self._survey_world is not None:
             use(scene, "world", self._survey_world)
