@@ -288,7 +288,9 @@ def test_probe_positions_follow_a_rotated_scaled_empty(blender):
 def user_scene(blender):
     """A scene as a user leaves it: EEVEE, own camera, a lamp, a selection, frame 7, denoising on, Freestyle
     lines on (the capture turns them off: the bpy wheel crashed drawing them), a new scene's blue-noise
-    pattern and a short scrambling distance (the capture film's are its own)."""
+    pattern and a short scrambling distance (the capture film's are its own), and a second view layer
+    while the one the bake renders through is off for rendering (the capture's layer renders alone:
+    before, the first failed Blender's EXR writer and the second wrote no passes)."""
     import scenes
 
     scene = blender.context.scene
@@ -308,6 +310,8 @@ def user_scene(blender):
         blender.context.view_layer.freestyle_settings.linesets.new("lines")
     scene.cycles.sampling_pattern = 'AUTOMATIC'
     scene.cycles.scrambling_distance = 0.3
+    scene.view_layers.new("other layer")
+    blender.context.view_layer.use = False
     scene.render.resolution_x = 640
     scene.frame_set(7)
     cube.select_set(True)

@@ -105,7 +105,7 @@ class CaptureRenderer:
         """Settings shared by every render of the step, and the datablocks the capture needs."""
         scene, changes = self.scene, self.changes
         user_camera = scene.camera
-        use_capture_film(changes, scene)
+        use_capture_film(changes, scene, self.view_layer)
         if len(self.view_layer.name.encode("utf-8")) > CAPTURE_LAYER_NAME_BYTES:
             changes.set(self.view_layer, "name", "sh_probes capture")  # 4.5 cuts longer EXR channel names
         if scene.cycles.dicing_camera is None and user_camera is not None:
@@ -387,8 +387,13 @@ def use_capture_samples(changes, cycles, samples):
     changes.set(cycles, "sample_subset_length", int(samples))
 
 
-def use_capture_film(changes, scene):
-    """Cycles with the capture's film and render settings and EXR output, through ``changes``."""
+def use_capture_film(changes, scene, view_layer=None):
+    """Cycles with the capture's film and render settings and EXR output, through ``changes``, rendering
+    ``view_layer`` (``render_view_layer``'s by default) alone: another layer in the render result made
+    Blender's multilayer EXR writer fail, and a layer the user does not render wrote no passes."""
+    view_layer = render_view_layer(scene) if view_layer is None else view_layer
+    for layer in scene.view_layers:
+        changes.set(layer, "use", layer == view_layer)
     changes.set(scene.render, "engine", 'CYCLES')
     for name, value in _RENDER_CAPTURE.items():
         changes.set(scene.render, name, value)
