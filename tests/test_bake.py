@@ -47,19 +47,24 @@ def test_furnace_world_gives_pi_l_everywhere(blender):
     np.testing.assert_allclose(irradiance, np.broadcast_to(np.pi * radiance, irradiance.shape), rtol=5e-3)
 
 
-@pytest.mark.parametrize("volume_in_world", [False, True], ids=["plain", "with a world volume"])
-def test_a_world_that_shows_the_camera_a_backdrop_lights_the_probes_as_it_lights_surfaces(blender, volume_in_world):
+@pytest.mark.parametrize("volume_in_world, override", [(False, False), (True, False), (False, True)],
+                         ids=["plain", "with a world volume", "as the view layer's world override"])
+def test_a_world_that_shows_the_camera_a_backdrop_lights_the_probes_as_it_lights_surfaces(blender, volume_in_world,
+                                                                                          override):
     """The world's Light Path 'Is Camera Ray' picks a dark backdrop for the camera and a constant sky L
     for every other ray, so a surface anywhere receives E = pi L, with the white box bouncing L too; the
     probes' camera rays stand for a surface's diffuse rays and must see L. The user's world is untouched.
     With a world volume the geometry pass renders under a plain world and the radiance pass switches
-    back, to the copy."""
+    back, to the copy. As a view layer's world override it is the override that is copied."""
     import scenes
     from sh_probes_addon.blender import scene_state
 
     scene = blender.context.scene
     sky, backdrop = np.array([0.5, 0.25, 1.0]), (0.02, 0.02, 0.02)
+    scene_world = scenes.world(scene, (5.0, 0.0, 0.0)) if override else None  # what the override hides
     world = scenes.world(scene, tuple(sky))
+    if override:
+        scene.world, blender.context.view_layer.world_override = scene_world, world
     tree = world.node_tree
     background = next(node for node in tree.nodes if node.type == 'BACKGROUND')
     light_path, mix = tree.nodes.new("ShaderNodeLightPath"), tree.nodes.new("ShaderNodeMixRGB")
@@ -76,7 +81,8 @@ def test_a_world_that_shows_the_camera_a_backdrop_lights_the_probes_as_it_lights
     volume = scenes.volume(scene, (0.1, 0.0, 0.0), (0.8, 0.6, 0.5))
     before = scene_state.snapshot(scene)
     result = _bake(scene, volume, resolution=(2, 2, 2), samples=8, capture_resolution=8, gradient_mode="NONE")
-    assert scene_state.snapshot(scene) == before and scene.world == world and len(blender.data.worlds) == 1
+    assert scene_state.snapshot(scene) == before and len(blender.data.worlds) == 1 + override
+    assert (blender.context.view_layer.world_override if override else scene.world) == world
     probes = result.volume.probe_positions().reshape(-1, 3)
     normals = np.random.default_rng(7).normal(size=(len(probes), 3))
     irradiance = result.volume.irradiance(probes, normals)
