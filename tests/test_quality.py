@@ -517,6 +517,22 @@ def test_auto_plan_counts_valid_probes_and_refuses_split_bakes():
 # The bake's hook (bpy) -----------------------------------------------------------------------------------
 
 
+def test_auto_bake_of_a_world_only_scene_projects_the_view_layers_world_override(blender):
+    """The render lights a world-only scene with the view layer's world override, so the projection does."""
+    import scenes
+    from sh_probes_addon.blender.bake import bake_volume
+
+    scene = blender.context.scene
+    hidden = scenes.world(scene, (5.0, 0.0, 0.0))
+    override = scenes.world(scene, (0.2, 0.3, 0.5))
+    scene.world, blender.context.view_layer.world_override = hidden, override
+    settings = BakeSettings(resolution=(1, 1, 1), quality="AUTO", tolerance=0.05)
+    result = bake_volume(scene, scenes.volume(scene), settings)
+    assert result.report["renders"] == 0 and "no geometry" in result.report["auto"]["distant_light"]
+    expected = environment.constant_environment((0.2, 0.3, 0.5), result.volume.lmax)
+    np.testing.assert_allclose(result.volume.coefficients[0, 0, 0], expected, rtol=1e-6, atol=1e-7)
+
+
 def test_auto_bake_of_a_world_only_scene_renders_nothing(blender):
     import scenes
     from sh_probes_addon.blender.bake import bake_volume
