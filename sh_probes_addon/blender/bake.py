@@ -34,7 +34,7 @@ from ..checkpoint import Checkpoint, bake_manifest
 from ..errors import BakeCancelled, BakeError, SHProbesError
 from ..lamps import limit_on_the_fly
 from ..volume import ProbeVolume, local_from_grid
-from . import emissive_meshes, osl_camera
+from . import compat, emissive_meshes, osl_camera
 from . import lamps as blender_lamps
 from .bake_auto import AutoRounds
 from .bake_report import bake_report
@@ -335,9 +335,9 @@ class Bake(AutoRounds, ShadowRays):
 
     def estimate_memory(self):
         settings = self.settings
+        world_pixels = _world_map_pixels(compat.rendered_world(self.scene, self.view_layer))
         return memory.estimate_bake_memory(
-            memory.resident_mb(), _triangle_count(self.depsgraph()), _world_map_pixels(self.scene),
-            int(np.prod(settings.resolution)),
+            memory.resident_mb(), _triangle_count(self.depsgraph()), world_pixels, int(np.prod(settings.resolution)),
             sh.coeff_count(settings.lmax), self.gradients is not None, len(self.lamps), len(self.on_the_fly),
             settings.shadow_rays, self.probes_per_render, self.layout.width * self.layout.height,
             visibility_nodes=int(np.prod(self.stored_refinement)))
@@ -573,10 +573,9 @@ def scene_content_hash(scene, depsgraph):
     return "content:" + digest.hexdigest()
 
 
-def _world_map_pixels(scene):
-    """Pixels of the importance map Cycles builds for the scene's world (``memory.world_map_pixels``);
+def _world_map_pixels(world):
+    """Pixels of the importance map Cycles builds for the rendered ``world`` (``memory.world_map_pixels``);
     a world varies when anything but its Background node feeds its output."""
-    world = scene.world
     if world is None or world.node_tree is None or not hasattr(world, "cycles"):
         return 0
     varies = any(link.to_node.type != 'OUTPUT_WORLD' for link in world.node_tree.links)

@@ -19,7 +19,7 @@ from .. import capture, quality
 from ..errors import BakeError
 from . import osl_camera
 from .capture_io import CAPTURE_LAYER_NAME_BYTES, render_capture, use_exr_output
-from .compat import node_tree, rendered_node_tree
+from .compat import node_tree, rendered_node_tree, rendered_world
 
 __all__ = ["CENTRED_SAMPLES", "CaptureRenderer", "LIGHT_PATH_SETTINGS", "SAMPLING_PATTERN", "SCRAMBLING_DISTANCE",
            "render_view_layer", "use_capture_film", "use_capture_samples"]
@@ -167,8 +167,7 @@ class CaptureRenderer:
             self.changes.set(light.cycles, "max_bounces", bounces)
 
     def _world(self):
-        """The world this view layer renders with: its override, else the scene's."""
-        return getattr(self.view_layer, "world_override", None) or self.scene.world
+        return rendered_world(self.scene, self.view_layer)
 
     def _world_slot(self):
         """(owner, attribute) of ``_world``: the view layer's override when it has one, else the scene's."""
@@ -182,7 +181,7 @@ class CaptureRenderer:
         capture, from a copy that reads 0 there (node groups are left as they are). Returns (owner,
         attribute, copy), the copy set in ``_world_slot``, or None when the world reads no such output."""
         world = self._world()
-        tree = world.node_tree if world is not None else None
+        tree = rendered_node_tree(world) if world is not None else None
         reads = [link for node in (tree.nodes if tree is not None else ()) if node.type == 'LIGHT_PATH'
                  for link in node.outputs["Is Camera Ray"].links]
         if not reads:

@@ -27,3 +27,9 @@ def rendered_node_tree(datablock):
     if bpy.app.version >= always_from:
         return datablock.node_tree
     return datablock.node_tree if datablock.use_nodes else None
+
+
+def rendered_world(scene, view_layer):
+    """The world a render of ``view_layer`` lights with: the layer's world override when it has one, else
+    the scene's world (or None)."""
+    return getattr(view_layer, "world_override", None) or scene.world

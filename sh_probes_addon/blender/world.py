@@ -284,8 +284,8 @@ def distant_world(scene, depsgraph, lmax):
             obj = instance.object
             if obj.type in _SCENE_GEOMETRY_TYPES and blender_lamps.instance_renders(depsgraph, instance, collections):
                 return None, f"the render holds geometry ('{obj.name}'), which occludes and reflects light"
-    try:  # the world the render uses: the view layer's override, else the scene's
-        light = read_world(getattr(depsgraph.view_layer, "world_override", None) or scene.world)
+    try:
+        light = read_world(compat.rendered_world(scene, depsgraph.view_layer))
     except SHProbesError as error:
         return None, f"the world cannot be projected analytically: {error}"
     return light.coefficients(lmax), f"no geometry: only the world ({light.summary}) and lamps light the volume"
