@@ -99,7 +99,7 @@ CONVERGENCE_ORDER_MIN = 1.0  # the resolution error falls at least as 1 / R (an 
 CONVERGENCE_ORDER_MAX = 2.0  # ... and at most as 1 / R^2 (edges and smooth light: benchmarks/capture_resolution.py)
 MIN_SAMPLES_PER_COPY = 4  # a finer capture's floor per pixel (8 hid Cycles' centred first sample: docs/quality.md)
 FIRST_PASS_SAMPLES_PER_COPY = 4  # Auto's first pass renders at most this many; adaptive sampling adds the rest
-# (at 4, a resumed bake's first check probes rendered otherwise on 4.5 and 5.3: docs/quality.md, "Samples")
+# (8 while Cycles' blue-noise pattern made a resumed bake's check probes render otherwise: docs/quality.md, "Samples")
 GRADIENT_GAIN = 0.5  # gradients stay when their Taylor prediction at least halves the neighbour error
 MAX_SAMPLE_FACTOR = 16  # adaptive sampling renders at most this many times the requested samples
 VISIBILITY_SHARE = 1.0  # on-the-fly lamps' interpolated visibility may add an RMS surface error of this x T

@@ -19,7 +19,7 @@ from .. import capture, quality
 from ..errors import BakeError
 from . import osl_camera
 from .capture_io import CAPTURE_LAYER_NAME_BYTES, render_capture, use_exr_output
-from .compat import node_tree, rendered_node_tree, rendered_world
+from .compat import node_tree, rendered_node_tree, rendered_world, world_slot
 
 __all__ = ["CENTRED_SAMPLES", "CaptureRenderer", "LIGHT_PATH_SETTINGS", "SAMPLING_PATTERN", "SCRAMBLING_DISTANCE",
            "render_view_layer", "use_capture_film", "use_capture_samples"]
@@ -169,22 +169,15 @@ class CaptureRenderer:
     def _world(self):
         return rendered_world(self.scene, self.view_layer)
 
-    def _world_slot(self):
-        """(owner, attribute) of ``_world``: the view layer's override when it has one, else the scene's."""
-        if getattr(self.view_layer, "world_override", None) is not None:
-            return self.view_layer, "world_override"
-        return self.scene, "world"
-
     def _world_as_diffuse_rays_see_it(self):
         """A probe's rays are camera rays that stand for a surface's diffuse rays, so a world whose nodes read
         Light Path's Is Camera Ray (a backdrop for the camera, other light for the scene) renders, in the
         capture, from a copy that reads 0 there (node groups are left as they are). Returns (owner,
-        attribute, copy), the copy set in ``_world_slot``, or None when the world reads no such output."""
+        attribute, copy), the copy set in ``compat.world_slot``, or None when the world reads no such output."""
         world = self._world()
         tree = rendered_node_tree(world) if world is not None else None
-        reads = [link for node in (tree.nodes if tree is not None else ()) if node.type == 'LIGHT_PATH'
-                 for link in node.outputs["Is Camera Ray"].links]
-        if not reads:
+        if not any(node.type == 'LIGHT_PATH' and node.outputs["Is Camera Ray"].is_linked
+                   for node in (tree.nodes if tree is not None else ())):
             return None
         copy = self.changes.adopt("worlds", world.copy())
         nodes, links = copy.node_tree.nodes, copy.node_tree.links
@@ -194,7 +187,7 @@ class CaptureRenderer:
             if node.type == 'LIGHT_PATH':
                 for link in list(node.outputs["Is Camera Ray"].links):
                     links.new(zero.outputs[0], link.to_socket)  # replaces the link into that input
-        owner, attribute = self._world_slot()
+        owner, attribute = world_slot(self.scene, self.view_layer)
         self.changes.set(owner, attribute, copy)
         return owner, attribute, copy
 

@@ -29,7 +29,14 @@ def rendered_node_tree(datablock):
     return datablock.node_tree if datablock.use_nodes else None
 
 
+def world_slot(scene, view_layer):
+    """(owner, attribute) of the world a render of ``view_layer`` lights with: the layer's world override
+    when it has one, else the scene's world."""
+    if getattr(view_layer, "world_override", None) is not None:
+        return view_layer, "world_override"
+    return scene, "world"
+
+
 def rendered_world(scene, view_layer):
-    """The world a render of ``view_layer`` lights with: the layer's world override when it has one, else
-    the scene's world (or None)."""
-    return getattr(view_layer, "world_override", None) or scene.world
+    """The world in ``world_slot`` (or None)."""
+    return getattr(*world_slot(scene, view_layer))
