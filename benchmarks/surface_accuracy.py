@@ -8,18 +8,20 @@ Cycles plane truth (``truth.plane_truth``). Per point the relative irradiance er
 (RGB) with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's
 default settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error,
 Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU and wall
-seconds and their ratios to the default's (CPU time counts numpy's BLAS threads waiting too, wall time the
-machine's other jobs), the kept grid and the on-the-fly lamps' visibility refinement Auto chose. The
-truth renders at 8192 spp here (``--truth-samples``; surface_tradeoff.py, which shares the points, keeps
-1024).
+seconds and their ratios to a default bake run just before each (the median of the pairs; CPU time
+counts numpy's BLAS threads waiting too, wall time the machine's other jobs), the kept grid and the
+on-the-fly lamps' visibility refinement Auto chose, and the seconds of Auto's own decisions (the report's
+``timings['auto']``). The truth renders at 8192 spp here (``--truth-samples``; surface_tradeoff.py, which
+shares the points, keeps 1024).
 
 Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
-     [--repeats 5] (the median times of that many bakes per row)
+     [--repeats 5] (the median times of that many bakes per row, each after a default bake)
 """
 
 import argparse
 import dataclasses
 import os
+import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -78,20 +80,26 @@ def measured(volume, points, normals, truth, truth_noise):
     return float(np.median(bake)), float(np.percentile(bake, 90)), float(bake.max())
 
 
-def timed_bake(bench, settings, held, repeats=1):
+def timed_bake(bench, settings, held, repeats=1, beside=None):
     """Bake ``bench`` at ``settings`` ``repeats`` times; returns the last bake's result, its
     ``common.Timing`` (median wall and CPU seconds of the bakes) and (median, p90, max) of the surface
-    error at ``held`` = (points, normals, truth, truth_noise)."""
+    error at ``held`` = (points, normals, truth, truth_noise). With ``beside`` (a ``common.Timing``) each
+    bake follows a bake at the scene's default settings, timed into ``beside``: pairs for ``times``."""
     timing = common.Timing()
     for _ in range(repeats):
+        if beside is not None:
+            beside.run(bake_volume, bpy.context.scene, bench.volume, bench.settings)
         result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
     return result, timing, measured(result.volume, *held)
 
 
-def times(timing, default):
-    """Table cells: CPU seconds, their ratio to ``default``'s, wall seconds, their ratio (two Timings)."""
-    return (f"{timing.cpu:.1f}", f"{timing.cpu / default.cpu:.2f}", f"{timing.wall:.1f}",
-            f"{timing.wall / default.wall:.2f}")
+def times(timing, beside):
+    """Table cells: CPU seconds, their ratio to the default's, wall seconds, their ratio. ``beside`` holds a
+    default bake run just before each of ``timing``'s (``timed_bake``'s ``beside``); a ratio is the median of
+    the pairs' ratios, so that the machine's load moving between rows cancels."""
+    cpu = statistics.median(t / d for t, d in zip(timing.cpus, beside.cpus, strict=True))
+    wall = statistics.median(t / d for t, d in zip(timing.walls, beside.walls, strict=True))
+    return f"{timing.cpu:.1f}", f"{cpu:.2f}", f"{timing.wall:.1f}", f"{wall:.2f}"
 
 
 def parse_variant(text):
@@ -145,22 +153,27 @@ def main(argv=None):
                      "-", "-", "-", "-", *times(default, default), "-", "-"))
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
-            result, timing, errors = timed_bake(bench, settings, held, args.repeats)
+            beside = common.Timing()
+            result, timing, errors = timed_bake(bench, settings, held, args.repeats, beside)
             volume = result.volume
             measured_row(rows, (name, variant, *map(percent, errors),
-                         "-", "-", "-", "-", *times(timing, default),
+                         "-", "-", "-", "-", *times(timing, beside),
                          "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
-            result, timing, (median, p90, worst) = timed_bake(bench, settings, held, args.repeats)
+            beside = common.Timing()
+            result, timing, (median, p90, worst) = timed_bake(bench, settings, held, args.repeats, beside)
             report = result.report["auto"]
             estimate = report["surface"] or {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
-                         f"{estimate['median'] / median:.2f}" if median > 0 else "-", *times(timing, default),
+                         f"{estimate['median'] / median:.2f}" if median > 0 else "-", *times(timing, beside),
                          "x".join(map(str, result.volume.resolution)),
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
+            seconds = result.report["timings"]
+            print(f"{name} auto {tolerance:g}: Auto's own decisions {seconds['auto']:.3f} s of the last bake's "
+                  f"{seconds['total']:.2f} s wall", flush=True)
             if report["surface"]:  # what the estimate's noise removal worked against
                 print(f"{name} auto {tolerance:g}: estimate's raw median {percent(estimate['median_raw'])} %, check "
                       f"probes' noise RMS {percent(estimate['check_noise_rms'])} %", flush=True)

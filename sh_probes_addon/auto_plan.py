@@ -62,9 +62,12 @@ class CheckView(NamedTuple):
     noise: np.ndarray
 
     def irradiance(self, volume):
-        """``volume``'s irradiance (n, M, 3) at the check points and normals."""
-        points = np.repeat(self.checks.points, self.normals.shape[1], axis=0)
-        return volume.irradiance(points, self.normals.reshape(-1, 3)).reshape(self.normals.shape)
+        """``volume``'s irradiance (n, M, 3) at the check points and normals, as ``ProbeVolume.irradiance``
+        reads it: the grid is sampled once per point, not once per normal."""
+        points, normals = self.checks.points, self.normals
+        seen = volume.visibility_at(np.broadcast_to(points[:, None], normals.shape), normals) if volume.lamps \
+            else np.zeros((0,) + normals.shape[:2])
+        return surface_error.check_irradiance(volume.sample(points), volume.lamps, seen, points, normals)
 
     def errors(self, volume):
         """Relative irradiance errors (n, M) of ``volume`` at the check points and normals."""

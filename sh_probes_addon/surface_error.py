@@ -157,8 +157,7 @@ def check_irradiance(coefficients, lamps, visibility, points, normals):
     coefficients = finite_array("coefficients", coefficients)
     normals = finite_array("normals", normals)
     count, per_point = normals.shape[:2]
-    result = np.stack([sh.irradiance(coefficients[i], normals[i]) for i in range(count)]) if count else \
-        np.zeros((0, per_point, 3))
+    result = sh.irradiance(coefficients[:, None], normals)  # each point's SH at its M normals, in one evaluation
     repeated = np.repeat(np.asarray(points, dtype=np.float64), per_point, axis=0)
     for lamp, seen in zip(lamps, np.atleast_3d(np.asarray(visibility, dtype=np.float64))):  # (n, 1 or M) each
         lit = np.asarray(lamp.direct_irradiance(repeated, normals.reshape(-1, 3)), dtype=np.float64)

@@ -99,6 +99,35 @@ def test_check_irradiance_adds_the_shadowed_on_the_fly_lamp_at_the_point_itself(
     np.testing.assert_allclose(result, np.repeat(expected[..., None], 3, axis=-1), rtol=1e-9)
 
 
+def test_check_view_reads_the_volume_as_its_irradiance_does_at_every_normal(rng):
+    """CheckView samples the grid once per check point; what it returns must be ProbeVolume.irradiance at each
+    (point, normal) pair, gradients, an on-the-fly lamp and a finer visibility grid read on the open side
+    included (per normal: two normals at one point read different nodes)."""
+    resolution, refinement = (3, 2, 2), (2, 1, 2)
+    world_from_grid = local_from_grid(resolution, 1.5)
+    count = sh.coeff_count(2)
+    placed = np.eye(4)
+    placed[:3, 3] = (0.3, -2.0, 0.4)
+    lamp = Lamp("POINT", power=50.0, matrix_world=placed, radius=0.1, soft_falloff=False, mode="ON_THE_FLY")
+    coefficients = rng.normal(size=resolution + (count, 3))
+    coefficients[..., 0, :] += 5.0
+    nodes = visibility_grid.fine_resolution(resolution, refinement)
+    volume = ProbeVolume(resolution, world_from_grid, 2, coefficients,
+                         gradients=0.3 * rng.normal(size=resolution + (3, count, 3)), lamps=[lamp],
+                         lamp_visibility=rng.uniform(size=(1,) + nodes), visibility_refinement=refinement)
+    points = rng.uniform(-1.5, 1.5, size=(5, 3))
+    normals = surface_error.random_normals(5 * 7, rng).reshape(5, 7, 3)
+    checks = surface_error.CheckProbes(points, np.zeros((5, count, 3)), np.ones((1, 5)), np.zeros(5))
+    view = auto_plan.CheckView(checks, [lamp], normals, np.ones((5, 7, 3)), np.zeros(5))
+    expected = volume.irradiance(np.repeat(points, 7, axis=0), normals.reshape(-1, 3)).reshape(5, 7, 3)
+    seen = volume.visibility_at(np.repeat(points, 7, axis=0), normals.reshape(-1, 3)).reshape(5, 7)
+    assert np.ptp(seen, axis=1).max() > 0.05  # the normals do read different visibility at one point
+    np.testing.assert_allclose(view.irradiance(volume), expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(view.irradiance(volume.replace(lamps=[], lamp_visibility=None)),
+                               volume.irradiance(np.repeat(points, 7, axis=0), normals.reshape(-1, 3),
+                                                 include_lamps=False).reshape(5, 7, 3), rtol=1e-12, atol=1e-12)
+
+
 def test_estimate_takes_the_check_probes_own_noise_out_in_quadrature(rng):
     errors = rng.uniform(0.0, 0.1, size=(20, 8))
     noise = rng.uniform(0.0, 0.02, size=20)

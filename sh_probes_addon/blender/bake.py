@@ -68,9 +68,10 @@ class BakeResult:
 
 class _Timer:
     def __init__(self):
-        # "visibility": the on-the-fly lamps' shadow rays at the visibility grid's nodes (refinement above 1)
+        # "visibility": the on-the-fly lamps' shadow rays at the visibility grid's nodes (refinement above 1);
+        # "auto": Auto's decisions after a grid's renders (AutoPlan.decide), its shadow rays not included
         self.seconds = {"sync": 0.0, "render": 0.0, "lamps": 0.0, "visibility": 0.0, "projection": 0.0,
-                        "validity": 0.0}
+                        "validity": 0.0, "auto": 0.0}
 
     def add(self, key, since):
         now = time.perf_counter()

@@ -37,7 +37,10 @@ class AutoRounds:
         checks = self.bake_checks(self.rendered_checks)
         self.rendered_checks = None
         volume = self.assemble()
+        lamps_before, started = self.timer.seconds["lamps"], time.perf_counter()
         self.kept = auto.decide(volume, checks, self.timed_visibility_at_nodes)
+        self.timer.add("auto", started)
+        self.timer.seconds["auto"] -= self.timer.seconds["lamps"] - lamps_before  # its shadow rays count as lamps
         surface = auto.report["surface"]
         requested = auto.settings if not self.grid_rounds else self.grid_rounds[0]["settings"]
         self.grid_rounds.append({"settings": auto.settings, "resolution": list(auto.settings.resolution),
