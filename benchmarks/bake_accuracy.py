@@ -157,16 +157,18 @@ def defaults_table(args, truth_samples):
         baked = timing.run(bake_volume, scene, volume, BakeSettings(resolution=grid)).volume
         errors = relative_errors(baked.irradiance(points, normals), truth)
         rows.append((name, "x".join(map(str, grid)), f"{100 * np.median(errors):.2f} %",
-                     f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %", f"{timing.wall:.1f} s",
-                     f"{timing.cpu:.1f} s"))
+                     f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %",
+                     *common.sampling_spread(errors), f"{timing.wall:.1f} s", f"{timing.cpu:.1f} s"))
     defaults = BakeSettings()
     print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, "
           f"capture {defaults.capture_resolution}, "
           f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}, visibility refinement "
           f"{'x'.join(map(str, defaults.visibility_refinement))}), {POINTS} random points per scene "
           f"(seed {args.seed}), truth {truth_samples} samples x 16 pixels.\n")
-    print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "bake wall", "bake CPU"),
-                                rows))
+    print("The 5-95% columns: the median's and the p90's range over bootstrap resamples of the points, what "
+          "their sampling leaves uncertain.\n")
+    print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "median 5-95%",
+                                 "p90 5-95%", "bake wall", "bake CPU"), rows))
 
 
 if __name__ == "__main__":

@@ -1,12 +1,15 @@
-"""Shared helpers for the benchmarks: the repository on sys.path, a fresh scene, timing medians and
-markdown tables. Import it first (``import common`` from a benchmark script; it adds the repository
-root to sys.path so ``sh_probes_addon`` and ``benchmarks.scenes`` import).
+"""Shared helpers for the benchmarks: the repository on sys.path, a fresh scene, timing medians, the
+sampling spread of error statistics and markdown tables. Import it first (``import common`` from a
+benchmark script; it adds the repository root to sys.path so ``sh_probes_addon`` and
+``benchmarks.scenes`` import).
 """
 
 import os
 import statistics
 import sys
 import time
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
@@ -44,6 +47,19 @@ class Timing:
     @property
     def cpu(self):
         return statistics.median(self.cpus)
+
+
+def sampling_spread(errors, draws=4000):
+    """How far the sampling of the points moves the median and the p90 of per-point ``errors``: the 5-95%
+    range of each over ``draws`` bootstrap resamples of the points (a fixed seed), as 'low-high' table cells
+    in percent."""
+    errors = np.asarray(errors, dtype=np.float64)
+    resampled = errors[np.random.default_rng(0).integers(0, len(errors), size=(int(draws), len(errors)))]
+    cells = []
+    for statistic in (np.median(resampled, axis=1), np.percentile(resampled, 90, axis=1)):
+        low, high = np.percentile(statistic, [5, 95])
+        cells.append(f"{100 * low:.2f}-{100 * high:.2f}")
+    return tuple(cells)
 
 
 def markdown_table(headers, rows):

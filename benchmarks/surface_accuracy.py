@@ -3,19 +3,22 @@ held-back points, and its bake time against the default bake (docs/quality.md, "
 
 Per benchmark scene (benchmarks/scenes/): ``POINTS`` held-back points uniform in the volume's box, at
 least ``surface_error.surface_margin`` from every mesh's bounding box (a stricter test than the bake's,
-which measures the distance to the geometry itself), each with one uniform random normal, and their
-Cycles plane truth (``truth.plane_truth``). Per point the relative irradiance error |E - E_true| / |E_true|
-(RGB) with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's
-default settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error,
-Auto's reported estimate (median, p90, max), the ratio of the two medians, the bake's CPU and wall
-seconds and their ratios to a default bake run just before each (the median of the pairs; CPU time
-counts numpy's BLAS threads waiting too, wall time the machine's other jobs), the kept grid and the
-on-the-fly lamps' visibility refinement Auto chose, and the seconds of Auto's own decisions (the report's
-``timings['auto']``). The truth renders at 8192 spp here (``--truth-samples``; surface_tradeoff.py, which
-shares the points, keeps 1024).
+which measures the distance to the geometry itself), each with one uniform random normal, and their Cycles
+plane truth (``truth.plane_truth``). Per point the relative irradiance error |E - E_true| / |E_true| (RGB)
+with the truth's own noise taken out in quadrature, sqrt(max(0, e^2 - n^2)). Then, for the scene's default
+settings (FIXED) and for ``--quality auto`` at each tolerance: median, p90 and max of that error, the
+5-95% range of the median and of the p90 over bootstrap resamples of the points (what the points' own
+sampling leaves uncertain; ``--points`` draws more), Auto's reported estimate (median, p90, max), the
+ratio of the two medians, the bake's CPU and wall seconds and their ratios to a default bake run just
+before each (the median of the pairs; CPU time counts numpy's BLAS threads waiting too, wall time the
+machine's other jobs), the kept grid and the on-the-fly lamps' visibility refinement Auto chose, and the
+seconds of Auto's own decisions (the report's ``timings['auto']``); with ``--exact-visibility`` each bake's tail
+(the share of points over MAX_AIM, the p99, the max) as interpolated and with the on-the-fly lamps'
+visibility cast at the points. The truth renders at 8192 spp here
+(``--truth-samples``; surface_tradeoff.py, which shares the points, keeps 1024).
 
 Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
-     [--repeats 5] (the median times of that many bakes per row, each after a default bake)
+     [--repeats 5] (the median times of that many bakes per row, each after a default bake) [--points 480]
 """
 
 import argparse
@@ -37,17 +40,18 @@ from sh_probes_truth.plane import plane_truth  # noqa: E402
 from sh_probes_addon.volume import local_from_grid  # noqa: E402
 
 POINTS = 120
+MAX_AIM = 0.12  # issue 16's target for the max at T = 0.01: the tail lines count the points above it
 
 
-def held_back(bench, rng, truth_samples, cache=None):
-    """Held-back points (POINTS, 3), normals, their truth (POINTS, 3), its relative noise (POINTS,) and the
-    margin; the truth is read from ``cache`` (an .npz path) when it holds these points, and written there."""
+def held_back(bench, rng, truth_samples, cache=None, count=POINTS):
+    """``count`` held-back points (count, 3), normals, their truth (count, 3), its relative noise (count,) and
+    the margin; the truth is read from ``cache`` (an .npz path) when it holds these points, and written there."""
     volume = bench.volume
     world_from_grid = np.asarray(volume.matrix_world, dtype=np.float64) @ local_from_grid(
         bench.settings.resolution, volume.empty_display_size)
     margin = surface_error.surface_margin(world_from_grid, bench.settings.resolution)
-    points = scenes.free_points(bpy.context.scene, volume, POINTS, rng, margin=margin)
-    normals = surface_error.random_normals(POINTS, rng)
+    points = scenes.free_points(bpy.context.scene, volume, count, rng, margin=margin)
+    normals = surface_error.random_normals(count, rng)
     if cache and os.path.exists(cache) and np.array_equal(np.load(cache)["points"], points):
         truth, error = np.load(cache)["truth"], np.load(cache)["error"]
     else:
@@ -63,20 +67,50 @@ def add_truth_arguments(parser):
     parser.add_argument("--truth-samples", type=int, default=1024)
     parser.add_argument("--truth-cache", help="a folder to keep each scene's truth in between runs")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--points", type=int, default=POINTS,
+                        help=f"held-back points per scene (default {POINTS}; another count draws another set)")
 
 
 def scene_with_truth(name, args):
     """Build scene ``name``; returns its BenchScene, (points, normals, truth, truth_noise) and the margin."""
     bench = scenes.build(name, common.fresh_scene())
-    cache = args.truth_cache and os.path.join(args.truth_cache, f"{name}_{args.seed}_{args.truth_samples}.npz")
+    count = getattr(args, "points", POINTS)
+    cache = args.truth_cache and os.path.join(
+        args.truth_cache, f"{name}_{args.seed}_{args.truth_samples}{'' if count == POINTS else f'_{count}'}.npz")
     points, normals, truth, truth_noise, margin = held_back(bench, np.random.default_rng(args.seed),
-                                                            args.truth_samples, cache)
+                                                            args.truth_samples, cache, count)
     return bench, (points, normals, truth, truth_noise), margin
 
 
-def measured(volume, points, normals, truth, truth_noise):
+def point_errors(volume, points, normals, truth, truth_noise):
+    """The relative irradiance error at each held-back point, the truth's noise taken out in quadrature."""
     errors = surface_error.surface_errors(volume.irradiance(points, normals), truth)
-    bake = surface_error.removed_in_quadrature(errors, truth_noise)
+    return surface_error.removed_in_quadrature(errors, truth_noise)
+
+
+def tail_line(label, volume, held):
+    """``--exact-visibility``'s line for one bake: the share of points above MAX_AIM, the p99 and the max, as
+    interpolated and with every on-the-fly lamp's visibility cast at the points instead
+    (``accuracy_decomposition.exact_visibility_errors``), and how many of the ten worst points that brings
+    under MAX_AIM (shadow edges sharper than the visibility grid)."""
+    from benchmarks.accuracy_decomposition import exact_visibility_errors
+
+    points, normals, truth, truth_noise = held
+    interpolated = point_errors(volume, *held)
+    cast = surface_error.removed_in_quadrature(
+        exact_visibility_errors(bpy.context.scene, volume, points, normals, truth)[0], truth_noise)
+    worst = np.argsort(-interpolated)[:10]
+
+    def tail(errors):
+        return (f"{100 * np.mean(errors > MAX_AIM):.1f} % over {100 * MAX_AIM:g} %, p99 "
+                f"{percent(np.percentile(errors, 99))}, max {percent(errors.max())}")
+
+    return (f"{label}: {tail(interpolated)}; visibility cast at the points: {tail(cast)}; "
+            f"{int(np.sum(cast[worst] <= MAX_AIM))} of the 10 worst points fall under {100 * MAX_AIM:g} %")
+
+
+def measured(volume, points, normals, truth, truth_noise):
+    bake = point_errors(volume, points, normals, truth, truth_noise)
     return float(np.median(bake)), float(np.percentile(bake, 90)), float(bake.max())
 
 
@@ -139,24 +173,32 @@ def main(argv=None):
     parser.set_defaults(truth_samples=8192)
     parser.add_argument("--repeats", type=int, default=1,
                         help="bake each row this many times and give the median times (the bakes are the same)")
+    parser.add_argument("--exact-visibility", action="store_true",
+                        help="also print each bake's tail (share over 12 %%, p99, max) with the on-the-fly lamps' "
+                             "visibility cast at the points")
     parser.add_argument("--variants", nargs="*", default=[],
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")
     args = parser.parse_args(argv)
 
-    headers = ("scene", "bake", "median", "p90", "max", "Auto est. median", "est. p90", "est. max",
+    headers = ("scene", "bake", "median", "p90", "max", "median 5-95%", "p90 5-95%", "Auto est. median", "est. p90",
+               "est. max",
                "est. / measured median", "CPU s", "x default", "wall s", "x default (wall)", "grid", "visibility")
     rows = []
     for name in args.scenes:
         bench, held, margin = scene_with_truth(name, args)
-        _, default, errors = timed_bake(bench, bench.settings, held, args.repeats)
-        measured_row(rows, (name, "default", *map(percent, errors),
+        result, default, errors = timed_bake(bench, bench.settings, held, args.repeats)
+        spread = common.sampling_spread(point_errors(result.volume, *held))
+        measured_row(rows, (name, "default", *map(percent, errors), *spread,
                      "-", "-", "-", "-", *times(default, default), "-", "-"))
+        if args.exact_visibility:
+            print(tail_line(f"{name} default", result.volume, held), flush=True)
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
             beside = common.Timing()
             result, timing, errors = timed_bake(bench, settings, held, args.repeats, beside)
             volume = result.volume
-            measured_row(rows, (name, variant, *map(percent, errors),
+            spread = common.sampling_spread(point_errors(volume, *held))
+            measured_row(rows, (name, variant, *map(percent, errors), *spread,
                          "-", "-", "-", "-", *times(timing, beside),
                          "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
@@ -166,11 +208,14 @@ def main(argv=None):
             report = result.report["auto"]
             estimate = report["surface"] or {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
             measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
+                         *common.sampling_spread(point_errors(result.volume, *held)),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
                          f"{estimate['median'] / median:.2f}" if median > 0 else "-", *times(timing, beside),
                          "x".join(map(str, result.volume.resolution)),
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
+            if args.exact_visibility:
+                print(tail_line(f"{name} auto {tolerance:g}", result.volume, held), flush=True)
             seconds = result.report["timings"]
             print(f"{name} auto {tolerance:g}: Auto's own decisions {seconds['auto']:.3f} s of the last bake's "
                   f"{seconds['total']:.2f} s wall", flush=True)
@@ -180,8 +225,8 @@ def main(argv=None):
             for lamp in report.get("lamps", []):  # the lamp storage and what decided it
                 print(f"{name} auto {tolerance:g}: lamp {lamp['name']!r} {lamp['mode']}, RMS change baked "
                       f"{percent(lamp['surface_change_rms'])} % (slack {percent(lamp['slack'])} %)", flush=True)
-        print(f"{name}: {POINTS} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x 16 px, "
-              f"its relative noise median {percent(np.median(held[3]))} %", flush=True)
+        print(f"{name}: {len(held[0])} points >= {margin:.3f} m from mesh boxes; truth {args.truth_samples} spp x "
+              f"16 px, its relative noise median {percent(np.median(held[3]))} %", flush=True)
 
     print(f"\nBlender {bpy.app.version_string}; errors in %, truth noise taken out per point; CPU and wall seconds"
           f"{f', the medians of {args.repeats} bakes' if args.repeats > 1 else ''}.\n")

@@ -6,7 +6,8 @@ Bakes ``--quality auto`` once, keeping its check probes and the volume it kept, 
 of a finer partition of the box, which nests Auto's), and measures the held-back points of
 ``surface_accuracy.py`` (same points, truth and formula). Prints:
 
-- the check probes' cost: the wall and CPU seconds of Auto's ``bake_checks`` calls against the bake's;
+- the check probes' cost: the wall and CPU seconds of Auto's ``render_checks`` and ``bake_checks`` calls
+  against the bake's;
 - (a) sampling: how often the estimate from ``n`` check points drawn from the pool lands within 1.5x of
   the held-back median (and of the pool's own median), for uniform random points and for one point per
   stratum of ``surface_error.check_strata`` (Auto's sampling), and with fewer normals per point; for the
@@ -51,38 +52,46 @@ HEIGHT_BANDS = (0.0, 0.4, 0.8, 1.6, 3.0)  # metres above the ground (z = 0 in ev
 
 def auto_bake_with_checks(bench, tolerance, pool, extra):
     """Bake ``bench`` with Auto at ``tolerance``; returns the bake's result, its (wall, CPU) seconds and
-    those of its ``bake_checks`` calls, the CheckView Auto judged the kept volume by, a CheckView of a pool
-    of ``pool`` further check probes captured by the same bake (seed 1000) and ``extra`` CheckViews of
-    further sets of surface_error.check_count (seeds 1001 + k)."""
+    those of its ``render_checks`` and ``bake_checks`` calls, the CheckView Auto judged the kept volume by,
+    a CheckView of a pool of ``pool`` further check probes captured by the same bake (seed 1000) and
+    ``extra`` CheckViews of further sets of surface_error.check_count (seeds 1001 + k)."""
     recorded = {"checks": [0.0, 0.0]}
-    capture_checks, check_surfaces = bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces
+    render_checks, capture_checks = bake_module.Bake.render_checks, bake_module.Bake.bake_checks
+    check_surfaces = auto_plan.AutoPlan.check_surfaces
 
-    def recording_checks(bake):
-        recorded["bake"] = bake
-        wall, cpu = time.perf_counter(), time.process_time()
-        try:
-            return capture_checks(bake)
-        finally:
-            recorded["checks"][0] += time.perf_counter() - wall
-            recorded["checks"][1] += time.process_time() - cpu
+    def timed(method):  # the check probes' renders (in a render batch's step) and their projection
+        def recording(bake, *args, **kwargs):
+            recorded["bake"] = bake
+            if recorded.get("inside"):  # bake_checks rendering them itself: timed once, by the outer call
+                return method(bake, *args, **kwargs)
+            recorded["inside"], wall, cpu = True, time.perf_counter(), time.process_time()
+            try:
+                return method(bake, *args, **kwargs)
+            finally:
+                recorded["inside"] = False
+                recorded["checks"][0] += time.perf_counter() - wall
+                recorded["checks"][1] += time.process_time() - cpu
+        return recording
 
     def recording_surfaces(plan, volume, view, baked=None):
         recorded.update(plan=plan, volume=volume, view=view)
         return check_surfaces(plan, volume, view, baked)
 
-    bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces = recording_checks, recording_surfaces
+    bake_module.Bake.render_checks, bake_module.Bake.bake_checks = timed(render_checks), timed(capture_checks)
+    auto_plan.AutoPlan.check_surfaces = recording_surfaces
     try:
         settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
         wall, cpu = time.perf_counter(), time.process_time()
         result = bake_module.bake_volume(bpy.context.scene, bench.volume, settings)
         seconds = (time.perf_counter() - wall, time.process_time() - cpu)
     finally:
-        bake_module.Bake.bake_checks, auto_plan.AutoPlan.check_surfaces = capture_checks, check_surfaces
+        bake_module.Bake.render_checks, bake_module.Bake.bake_checks = render_checks, capture_checks
+        auto_plan.AutoPlan.check_surfaces = check_surfaces
     bake, view = recorded["bake"], recorded["view"]
     kept_settings, views = bake.settings, []
     for number, count in enumerate([pool] + [None] * extra):
         bake.settings = dataclasses.replace(kept_settings, seed=1000 + number)
-        checks = capture_checks(bake, count)
+        checks = capture_checks(bake, probes=count)
         # Auto's own view of them, for the working volume's on-the-fly lamps (their rows in ``checks``).
         views.append(recorded["plan"].check_view(types.SimpleNamespace(lamps=view.lamps), checks))
     bake.settings = kept_settings
