@@ -9,8 +9,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import sh, surface_error, validity, visibility_grid
+from . import sh, surface_error, validity
 from .auto_sentences import auto_sentences
+from .auto_visibility import VisibilityNodes
 from .capture import COPIES, noise_estimate, project
 from .errors import BakeError
 from .lamps import add_shadowed_lamps
@@ -31,7 +32,6 @@ from .quality import (
     gradient_decision,
     irradiance_noise_gain,
     neighbour_errors,
-    refinement_candidates,
     resolution_errors,
     resolution_for,
     resolution_step_up,
@@ -107,7 +107,7 @@ class AutoPlan:
         self.resolution_error = np.zeros(int(np.prod(settings.resolution)))  # per probe, at its final capture
         self.captures = []  # per render batch: what choose_capture decided, with its numbers
         self.report = {"tolerance": settings.tolerance, "modelled": [], "skipped": []}
-        self._node_blocks, self._view_lamps = {}, []  # decide's shadow rays at visibility nodes, the lamps they serve
+        self._nodes = VisibilityNodes([])  # decide's shadow rays at visibility-grid nodes
 
     def _set_budget(self, truncation, noise, resolution):
         self.truncation_target, self.noise_target, self.resolution_target = truncation, noise, resolution
@@ -233,8 +233,7 @@ class AutoPlan:
         report, settings = self.report, self.settings
         metadata = volume.metadata
         view = self.check_view(volume, checks)
-        self._node_blocks = {}  # shadow rays cast at visibility-grid nodes, kept for every choice below
-        self._view_lamps = [] if view is None else view.lamps
+        self._nodes = VisibilityNodes([] if view is None else view.lamps)  # kept for every choice below
         baked = None
         if view is not None and volume.lamps and settings.lamp_mode == "AUTO":
             at_probes = volume.visibility_at(volume.probe_positions().reshape(-1, 3))  # a baked lamp's shadowing
@@ -457,84 +456,17 @@ class AutoPlan:
         return volume, baked
 
     def choose_visibility(self, volume, view, rows, node_visibility):
-        """``volume`` with the on-the-fly lamps' visibility grid at the cheapest refinement of
-        ``quality.refinement_candidates`` (one k for every axis) whose interpolated visibility adds an
-        RMS surface error of at most VISIBILITY_SHARE x T at the check probes of ``view``, against the
-        check probes' own shadow rays (``surface_error.visibility_errors``); else the candidate with the
-        least. ``rows`` are ``volume.lamps`` as rows of ``view.lamps`` (the rows ``node_visibility``
-        returns). A trial casts shadow rays at the blocks around the check points only, and so does the
-        volume returned: its other nodes read 1 until ``visibility_everywhere`` casts them, for the grid
-        the bake keeps only. Rays cast once in a ``decide`` are not cast again. No renders. Fills the
-        report's ``visibility``."""
-        checks, lamps = view.checks, volume.lamps
-        total, resolution = int(np.prod(volume.resolution)), volume.resolution
-        rows = np.asarray(rows, dtype=np.int64)
-        exact = checks.visibility[rows]
-        grid = volume.grid_coordinates(checks.points)
-        own = volume.visibility_refinement
-        if own not in self._node_blocks:  # the volume's own grid: the probes' own rays under Auto's working settings
-            field, cast = self._node_field(own, total)
-            field[rows] = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1)
-            cast[rows] = True
-
-        trials = []
-        target = VISIBILITY_SHARE * self.settings.tolerance
-        candidates, budget_capped = refinement_candidates(resolution)
-        normals = view.normals
-        points = np.broadcast_to(checks.points[:, None, :], normals.shape)
-        read = {}  # per refinement, the nodes the check points read
-        for refinement in candidates:
-            read[refinement] = visibility_grid.read_nodes(grid, resolution, refinement)
-            seen = self._with_nodes(volume, rows, refinement, *read[refinement], node_visibility).visibility_at(
-                points, normals)  # as irradiance reads it
-            errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
-            trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
-                           "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
-                           "nodes_per_lamp": total * int(np.prod(refinement))})
-            if trials[-1]["rms"] <= target:
-                break
-        met = trials[-1]["rms"] <= target
-        chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
-        refinement = tuple(chosen["refinement"])
-        kept = self._with_nodes(volume, rows, refinement, *read[refinement], node_visibility)
-        self.report["visibility"] = {
-            "lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement), "met": met,
-            "budget_capped": budget_capped,
-            "trials": trials}
-        return kept.replace(settings=dict(kept.settings, visibility_refinement=list(refinement)))
-
-    def _with_nodes(self, volume, rows, refinement, probes, nodes, node_visibility):
-        """``volume`` (its lamps the rows ``rows`` of the check view's) at visibility ``refinement``, with
-        the nodes ``nodes`` of probes ``probes``' blocks cast by ``node_visibility`` unless a ``decide``
-        cast them before (``_node_blocks``); nodes never cast read 1."""
-        count = int(np.prod(refinement))
-        field, cast = self._node_field(refinement, int(np.prod(volume.resolution)))
-        needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
-        if np.any(needed):
-            probes, nodes = probes[needed], nodes[needed]
-            field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
-            cast[rows[:, None], probes, nodes] = True
-        fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(rows),) + volume.resolution + (count,)),
-                                                refinement)
-        return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
-
-    def _node_field(self, refinement, probes):
-        """``_node_blocks``' entry for ``refinement`` on a grid of ``probes`` probes, made on first use: (field
-        (view lamps, probes, K) visibility, cast (same shape) bool); nodes not cast yet read 1."""
-        shape = (len(self._view_lamps), probes, int(np.prod(refinement)))
-        return self._node_blocks.setdefault(refinement, (np.ones(shape), np.zeros(shape, bool)))
+        """``volume`` at the visibility refinement ``VisibilityNodes.choose`` picks for the target
+        VISIBILITY_SHARE x T; ``rows`` are ``volume.lamps`` as rows of ``view.lamps``. Fills the report's
+        ``visibility``."""
+        kept, self.report["visibility"] = self._nodes.choose(volume, view, rows, node_visibility,
+                                                             VISIBILITY_SHARE * self.settings.tolerance)
+        return kept
 
     def visibility_everywhere(self, volume, node_visibility):
         """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility cast at every node of
-        its refinement (``decide`` casts the nodes its check points read only, so a grid Auto refines
-        again costs no more shadow rays than those); ``node_visibility`` as in ``decide``."""
-        refinement = tuple(volume.visibility_refinement)
-        if not volume.lamps or refinement not in self._node_blocks:
-            return volume  # no refinement chosen: the probes' own rays, cast at every probe
-        rows = np.array([next(row for row, lamp in enumerate(self._view_lamps) if lamp is kept_lamp)
-                         for kept_lamp in volume.lamps], dtype=np.int64)
-        every = visibility_grid.block_nodes(np.arange(int(np.prod(volume.resolution))), refinement)
-        return self._with_nodes(volume, rows, refinement, *every, node_visibility)
+        its refinement (``VisibilityNodes.everywhere``); ``node_visibility`` as in ``decide``."""
+        return self._nodes.everywhere(volume, node_visibility)
 
     def check_surfaces(self, volume, view, baked=None):
         """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of

@@ -1,0 +1,99 @@
+"""Auto's visibility refinement for the on-the-fly lamps, bpy-free (docs/quality.md, "Shadow-visibility
+refinement"): ``VisibilityNodes`` tries refinements at the check probes against their own shadow rays, and
+keeps every node's shadow rays it cast, so that one ``AutoPlan.decide`` casts no node twice.
+"""
+
+import numpy as np
+
+from . import surface_error, visibility_grid
+from .quality import refinement_candidates
+
+__all__ = ["VisibilityNodes"]
+
+
+class VisibilityNodes:
+    """The shadow rays one ``AutoPlan.decide`` cast at visibility-grid nodes for the check view's ``lamps``:
+    per refinement, (field (lamps, probes, K) visibility, cast (same shape) bool); nodes not cast read 1.
+
+    ``node_visibility(probes, nodes, refinement, rows)`` (``Bake.visibility_at_nodes``) casts the rays:
+    the visibility (rows, m) of the lamps ``rows`` (rows of ``lamps``) at nodes ``nodes`` of the blocks of
+    probes ``probes``.
+    """
+
+    def __init__(self, lamps):
+        self.lamps = list(lamps)
+        self._blocks = {}
+
+    def choose(self, volume, view, rows, node_visibility, target):
+        """(``volume`` with its on-the-fly lamps' visibility grid at the cheapest refinement of
+        ``quality.refinement_candidates`` (one k for every axis) whose interpolated visibility adds an RMS
+        surface error of at most ``target`` at the check probes of ``view``, against the check probes' own
+        shadow rays (``surface_error.visibility_errors``), else the candidate with the least; the report's
+        ``visibility`` section). ``rows`` are ``volume.lamps`` as rows of ``lamps``. A trial casts shadow
+        rays at the blocks around the check points only, and so does the volume returned: its other nodes
+        read 1 until ``everywhere`` casts them, for the grid the bake keeps only. No renders."""
+        checks, lamps = view.checks, volume.lamps
+        total, resolution = int(np.prod(volume.resolution)), volume.resolution
+        rows = np.asarray(rows, dtype=np.int64)
+        exact = checks.visibility[rows]
+        grid = volume.grid_coordinates(checks.points)
+        own = volume.visibility_refinement
+        if own not in self._blocks:  # the volume's own grid: the probes' own rays under Auto's working settings
+            field, cast = self._field(own, total)
+            field[rows] = visibility_grid.blocks_from_fine(volume.lamp_visibility, own).reshape(len(lamps), total, -1)
+            cast[rows] = True
+
+        trials = []
+        candidates, budget_capped = refinement_candidates(resolution)
+        normals = view.normals
+        points = np.broadcast_to(checks.points[:, None, :], normals.shape)
+        read = {}  # per refinement, the nodes the check points read
+        for refinement in candidates:
+            read[refinement] = visibility_grid.read_nodes(grid, resolution, refinement)
+            seen = self.with_nodes(volume, rows, refinement, *read[refinement], node_visibility).visibility_at(
+                points, normals)  # as irradiance reads it
+            errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
+            trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
+                           "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
+                           "nodes_per_lamp": total * int(np.prod(refinement))})
+            if trials[-1]["rms"] <= target:
+                break
+        met = trials[-1]["rms"] <= target
+        chosen = trials[-1] if met else min(trials, key=lambda trial: trial["rms"])
+        refinement = tuple(chosen["refinement"])
+        kept = self.with_nodes(volume, rows, refinement, *read[refinement], node_visibility)
+        section = {"lamps": [lamp.name for lamp in lamps], "target_rms": target, "chosen": list(refinement),
+                   "met": met, "budget_capped": budget_capped, "trials": trials}
+        return kept.replace(settings=dict(kept.settings, visibility_refinement=list(refinement))), section
+
+    def with_nodes(self, volume, rows, refinement, probes, nodes, node_visibility):
+        """``volume`` (its lamps the rows ``rows`` of ``lamps``) at visibility ``refinement``, with the nodes
+        ``nodes`` of probes ``probes``' blocks cast by ``node_visibility`` unless cast before; nodes never
+        cast read 1."""
+        count = int(np.prod(refinement))
+        field, cast = self._field(refinement, int(np.prod(volume.resolution)))
+        needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
+        if np.any(needed):
+            probes, nodes = probes[needed], nodes[needed]
+            field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
+            cast[rows[:, None], probes, nodes] = True
+        fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(rows),) + volume.resolution + (count,)),
+                                                refinement)
+        return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
+
+    def _field(self, refinement, probes):
+        """The entry for ``refinement`` on a grid of ``probes`` probes, made on first use."""
+        shape = (len(self.lamps), probes, int(np.prod(refinement)))
+        return self._blocks.setdefault(refinement, (np.ones(shape), np.zeros(shape, bool)))
+
+    def everywhere(self, volume, node_visibility):
+        """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility cast at every node of
+        its refinement (``choose`` casts the nodes its check points read only, so a grid Auto refines again
+        costs no more shadow rays than those)."""
+        refinement = tuple(volume.visibility_refinement)
+        if not volume.lamps or refinement not in self._blocks:
+            return volume  # no refinement chosen: the probes' own rays, cast at every probe
+        rows = np.array([next(row for row, lamp in enumerate(self.lamps) if lamp is kept_lamp)
+                         for kept_lamp in volume.lamps], dtype=np.int64)
+        every = visibility_grid.block_nodes(np.arange(int(np.prod(volume.resolution))), refinement)
+        return self.with_nodes(volume, rows, refinement, *every, node_visibility)
