@@ -14,6 +14,7 @@ BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 if BENCHMARKS not in sys.path:
     sys.path.append(BENCHMARKS)  # last, so the tests' own `scenes` module still wins for other test files
 
+import common  # noqa: E402
 import tradeoff  # noqa: E402
 
 # --- Pure helpers ------------------------------------------------------------------------------------
@@ -45,6 +46,21 @@ def test_relative_errors_floor_and_summary():
     median, p90, worst = tradeoff.error_summary([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
     assert (median, worst) == (5.0, 10.0)
     assert p90 == pytest.approx(9.0)
+
+
+def test_sampling_spread_brackets_the_statistics_and_narrows_with_more_points(rng):
+    """The bootstrap 5-95% range of the median and the p90 of uniform errors in [0, 1): it holds the true
+    median 0.5 and p90 0.9, and at 16x the points it is about 4x narrower (the range falls as 1/sqrt(N))."""
+    def ranges(count):
+        cells = common.sampling_spread(rng.uniform(0.0, 1.0, size=count))
+        return [tuple(float(value) / 100.0 for value in cell.split("-")) for cell in cells]
+
+    few, many = ranges(100), ranges(1600)
+    for (low, high), truth in zip(many, (0.5, 0.9)):
+        assert low < truth < high
+    for (low_few, high_few), (low_many, high_many) in zip(few, many):
+        assert 2.5 < (high_few - low_few) / (high_many - low_many) < 6.5
+    assert common.sampling_spread(np.full(50, 0.02)) == ("2.00-2.00", "2.00-2.00")
 
 
 def test_sweep_varies_one_knob_at_a_time():
