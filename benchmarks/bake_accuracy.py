@@ -13,7 +13,8 @@ known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdo
 and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default
 BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO, emissive meshes as area
 lamps, visibility refinement 4) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this
-table alone). The truths are cached in ``--cache`` (shared with accuracy_decomposition.py).
+table alone; ``--points N`` scores it at N points instead of 40). The truths are cached in ``--cache``
+(shared with accuracy_decomposition.py).
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
 """
@@ -93,6 +94,9 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--skip-defaults", action="store_true", help="leave out the default-settings table")
     parser.add_argument("--defaults-only", action="store_true", help="only the default-settings table")
+    parser.add_argument("--points", type=int, default=POINTS,
+                        help=f"random points per scene of the default-settings table (default {POINTS}; 200 shares "
+                             "accuracy_decomposition.py --count 200's points and truth)")
     parser.add_argument("--cache", default="out/truth_cache",
                         help="folder of cached truths, shared with accuracy_decomposition.py ('' for none)")
     args = parser.parse_args(argv)
@@ -150,9 +154,10 @@ def defaults_table(args, truth_samples):
             volume = demo_scene.build_room(scene, resolution=grid).volume
         else:
             volume = scenes.build(name, scene).volume
-        points, normals = query_points(scene, volume, np.random.default_rng(args.seed))
+        points, normals = query_points(scene, volume, np.random.default_rng(args.seed), args.points)
+        tag = name if args.points == POINTS else f"{name}_{args.points}_points"  # accuracy_decomposition's too
         truth = cached_truth(scene, points, normals, truth_samples,
-                             truth_cache_path(args.cache, name, args.seed, truth_samples))[0]
+                             truth_cache_path(args.cache, tag, args.seed, truth_samples))[0]
         timing = common.Timing()
         baked = timing.run(bake_volume, scene, volume, BakeSettings(resolution=grid)).volume
         errors = relative_errors(baked.irradiance(points, normals), truth)
@@ -163,7 +168,7 @@ def defaults_table(args, truth_samples):
     print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, "
           f"capture {defaults.capture_resolution}, "
           f"{defaults.gradient_mode.lower()} gradients, lamps {defaults.lamp_mode}, visibility refinement "
-          f"{'x'.join(map(str, defaults.visibility_refinement))}), {POINTS} random points per scene "
+          f"{'x'.join(map(str, defaults.visibility_refinement))}), {args.points} random points per scene "
           f"(seed {args.seed}), truth {truth_samples} samples x 16 pixels.\n")
     print("The 5-95% columns: the median's and the p90's range over bootstrap resamples of the points, what "
           "their sampling leaves uncertain.\n")
