@@ -88,15 +88,15 @@ def point_errors(volume, points, normals, truth, truth_noise):
     return surface_error.removed_in_quadrature(errors, truth_noise)
 
 
-def tail_line(label, volume, held):
+def tail_line(label, volume, held, interpolated):
     """``--exact-visibility``'s line for one bake: the share of points above MAX_AIM, the p99 and the max, as
-    interpolated and with every on-the-fly lamp's visibility cast at the points instead
+    interpolated (``interpolated``, the bake's ``point_errors``) and with every on-the-fly lamp's visibility
+    cast at the points instead
     (``accuracy_decomposition.exact_visibility_errors``), and how many of the ten worst points that brings
     under MAX_AIM (shadow edges sharper than the visibility grid)."""
     from benchmarks.accuracy_decomposition import exact_visibility_errors
 
     points, normals, truth, truth_noise = held
-    interpolated = point_errors(volume, *held)
     cast = surface_error.removed_in_quadrature(
         exact_visibility_errors(bpy.context.scene, volume, points, normals, truth)[0], truth_noise)
     worst = np.argsort(-interpolated)[:10]
@@ -109,22 +109,28 @@ def tail_line(label, volume, held):
             f"{int(np.sum(cast[worst] <= MAX_AIM))} of the 10 worst points fall under {100 * MAX_AIM:g} %")
 
 
-def measured(volume, points, normals, truth, truth_noise):
-    bake = point_errors(volume, points, normals, truth, truth_noise)
-    return float(np.median(bake)), float(np.percentile(bake, 90)), float(bake.max())
+def summary(errors):
+    """(median, p90, max) of per-point ``errors``."""
+    return float(np.median(errors)), float(np.percentile(errors, 90)), float(np.max(errors))
+
+
+def error_cells(errors):
+    """Table cells of per-point ``errors``: median, p90 and max in %, then the median's and the p90's 5-95%
+    ranges (``common.sampling_spread``)."""
+    return (*map(percent, summary(errors)), *common.sampling_spread(errors))
 
 
 def timed_bake(bench, settings, held, repeats=1, beside=None):
     """Bake ``bench`` at ``settings`` ``repeats`` times; returns the last bake's result, its
-    ``common.Timing`` (median wall and CPU seconds of the bakes) and (median, p90, max) of the surface
-    error at ``held`` = (points, normals, truth, truth_noise). With ``beside`` (a ``common.Timing``) each
+    ``common.Timing`` (median wall and CPU seconds of the bakes) and its ``point_errors`` at ``held`` =
+    (points, normals, truth, truth_noise). With ``beside`` (a ``common.Timing``) each
     bake follows a bake at the scene's default settings, timed into ``beside``: pairs for ``times``."""
     timing = common.Timing()
     for _ in range(repeats):
         if beside is not None:
             beside.run(bake_volume, bpy.context.scene, bench.volume, bench.settings)
         result = timing.run(bake_volume, bpy.context.scene, bench.volume, settings)
-    return result, timing, measured(result.volume, *held)
+    return result, timing, point_errors(result.volume, *held)
 
 
 def times(timing, beside):
@@ -180,42 +186,40 @@ def main(argv=None):
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")
     args = parser.parse_args(argv)
 
-    headers = ("scene", "bake", "median", "p90", "max", "median 5-95%", "p90 5-95%", "Auto est. median", "est. p90",
-               "est. max",
-               "est. / measured median", "CPU s", "x default", "wall s", "x default (wall)", "grid", "visibility")
+    headers = ("scene", "bake", "median", "p90", "max", "median 5-95%", "p90 5-95%", "Auto est. median",
+               "est. p90", "est. max", "est. / measured median", "CPU s", "x default", "wall s", "x default (wall)",
+               "grid", "visibility")
     rows = []
     for name in args.scenes:
         bench, held, margin = scene_with_truth(name, args)
         result, default, errors = timed_bake(bench, bench.settings, held, args.repeats)
-        spread = common.sampling_spread(point_errors(result.volume, *held))
-        measured_row(rows, (name, "default", *map(percent, errors), *spread,
+        measured_row(rows, (name, "default", *error_cells(errors),
                      "-", "-", "-", "-", *times(default, default), "-", "-"))
         if args.exact_visibility:
-            print(tail_line(f"{name} default", result.volume, held), flush=True)
+            print(tail_line(f"{name} default", result.volume, held, errors), flush=True)
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
             beside = common.Timing()
             result, timing, errors = timed_bake(bench, settings, held, args.repeats, beside)
             volume = result.volume
-            spread = common.sampling_spread(point_errors(volume, *held))
-            measured_row(rows, (name, variant, *map(percent, errors), *spread,
+            measured_row(rows, (name, variant, *error_cells(errors),
                          "-", "-", "-", "-", *times(timing, beside),
                          "x".join(map(str, volume.resolution)), "x".join(map(str, volume.visibility_refinement))))
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
             beside = common.Timing()
-            result, timing, (median, p90, worst) = timed_bake(bench, settings, held, args.repeats, beside)
+            result, timing, errors = timed_bake(bench, settings, held, args.repeats, beside)
+            median = summary(errors)[0]
             report = result.report["auto"]
             estimate = report["surface"] or {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
-            measured_row(rows, (name, f"auto {tolerance:g}", percent(median), percent(p90), percent(worst),
-                         *common.sampling_spread(point_errors(result.volume, *held)),
+            measured_row(rows, (name, f"auto {tolerance:g}", *error_cells(errors),
                          percent(estimate["median"]), percent(estimate["p90"]), percent(estimate["max"]),
                          f"{estimate['median'] / median:.2f}" if median > 0 else "-", *times(timing, beside),
                          "x".join(map(str, result.volume.resolution)),
                          f"{'x'.join(map(str, result.volume.visibility_refinement))} "
                          f"({len(result.volume.lamps)} on the fly)"))
             if args.exact_visibility:
-                print(tail_line(f"{name} auto {tolerance:g}", result.volume, held), flush=True)
+                print(tail_line(f"{name} auto {tolerance:g}", result.volume, held, errors), flush=True)
             seconds = result.report["timings"]
             print(f"{name} auto {tolerance:g}: Auto's own decisions {seconds['auto']:.3f} s of the last bake's "
                   f"{seconds['total']:.2f} s wall", flush=True)

@@ -29,7 +29,8 @@ import common  # noqa: E402  (puts the repository on sys.path)
 import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
-from benchmarks.surface_accuracy import add_truth_arguments, measured_row, percent, scene_with_truth, timed_bake  # noqa: E402
+from benchmarks.surface_accuracy import (  # noqa: E402
+    add_truth_arguments, measured_row, percent, scene_with_truth, summary, timed_bake)
 from benchmarks.tradeoff import log_axes, pareto_front, save_figure  # noqa: E402
 
 CSV_FIELDS = ("scene", "bake", "settings", "median", "p90", "max", "cpu_s", "is_default")
@@ -126,7 +127,7 @@ def main(argv=None):
         for tolerance in args.tolerances:
             settings = dataclasses.replace(bench.settings, quality="AUTO", tolerance=tolerance)
             result, timing, errors = timed_bake(bench, settings, held)
-            cpu = timing.cpu
+            errors, cpu = summary(errors), timing.cpu
             autos[tolerance] = (auto_choice(result), errors, cpu)
             measured_row(bake_rows, (name, f"auto {tolerance:g}", autos[tolerance][0], *map(percent, errors),
                                      f"{cpu:.1f}"))
@@ -145,7 +146,7 @@ def main(argv=None):
         for settings in [] if name in earlier_fixed else sweep(bench.settings, args.grid_scales, args.refinements,
                                                                 args.orders, args.samples):
             _, timing, errors = timed_bake(bench, settings, held)
-            cpu = timing.cpu
+            errors, cpu = summary(errors), timing.cpu
             picked.append((describe(settings.resolution, settings.lmax, settings.samples, settings.capture_resolution,
                                    settings.visibility_refinement), errors, cpu))
             measured_row(bake_rows, (name, "FIXED", picked[-1][0], *map(percent, errors), f"{cpu:.1f}"))
