@@ -12,7 +12,9 @@ sampling leaves uncertain; ``--points`` draws more), Auto's reported estimate (m
 ratio of the two medians, the bake's CPU and wall seconds and their ratios to a default bake run just
 before each (the median of the pairs; CPU time counts numpy's BLAS threads waiting too, wall time the
 machine's other jobs), the kept grid and the on-the-fly lamps' visibility refinement Auto chose, and the
-seconds of Auto's own decisions (the report's ``timings['auto']``); with ``--exact-visibility`` each bake's tail
+seconds of Auto's own decisions (the report's ``timings['auto']``) and of the shadow rays (``timings['lamps']``),
+the visibility grid's levels at shadow edges (the report's ``visibility.edges``: RMS of the visibility's
+part at Auto's points, nodes cast); with ``--exact-visibility`` each bake's tail
 (the share of points over MAX_AIM, the p99, the max) as interpolated and with the on-the-fly lamps'
 visibility cast at the points. The truth renders at 8192 spp here
 (``--truth-samples``; surface_tradeoff.py, which shares the points, keeps 1024).
@@ -221,8 +223,16 @@ def main(argv=None):
             if args.exact_visibility:
                 print(tail_line(f"{name} auto {tolerance:g}", result.volume, held, errors), flush=True)
             seconds = result.report["timings"]
+            rays = result.report["visibility"]["shadow_rays"]
             print(f"{name} auto {tolerance:g}: Auto's own decisions {seconds['auto']:.3f} s of the last bake's "
-                  f"{seconds['total']:.2f} s wall", flush=True)
+                  f"{seconds['total']:.2f} s wall, its shadow rays {seconds['lamps']:.2f} s ("
+                  + ", ".join(f"{key} {count:,}" for key, count in rays.items()) + ")", flush=True)
+            edges = (report.get("visibility") or {}).get("edges")
+            if edges:  # the visibility grid sharpened at shadow edges, level by level
+                levels = ", ".join(f"{'x'.join(map(str, level['refinement']))}: RMS {percent(level['rms'])} %, "
+                                   f"{level['nodes_cast']} nodes cast" for level in edges["levels"])
+                print(f"{name} auto {tolerance:g}: shadow edges at {edges['points']} points: {levels}; kept "
+                      f"{'x'.join(map(str, edges['chosen']))} ({edges['stopped']})", flush=True)
             if report["surface"]:  # what the estimate's noise removal worked against
                 print(f"{name} auto {tolerance:g}: estimate's raw median {percent(estimate['median_raw'])} %, check "
                       f"probes' noise RMS {percent(estimate['check_noise_rms'])} %", flush=True)

@@ -9,9 +9,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import sh, surface_error, validity
+from . import sh, surface_error, validity, visibility_grid
 from .auto_sentences import auto_sentences
-from .auto_visibility import VisibilityNodes
+from .auto_visibility import EDGE_NORMALS, EDGE_POINTS, VisibilityNodes
 from .capture import COPIES, noise_estimate, project
 from .errors import BakeError
 from .lamps import add_shadowed_lamps
@@ -467,6 +467,30 @@ class AutoPlan:
         """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility cast at every node of
         its refinement (``VisibilityNodes.everywhere``); ``node_visibility`` as in ``decide``."""
         return self._nodes.everywhere(volume, node_visibility)
+
+    def sharpen_visibility(self, volume, node_visibility, point_visibility):
+        """``volume``, cast everywhere, with its visibility grid refined at its shadow edges while they add
+        more than VISIBILITY_SHARE x T (RMS) at EDGE_POINTS points of the box (``VisibilityNodes.sharpen``);
+        ``point_visibility(points, rows, margin)`` (``Bake.visibility_at_points``) says which points lie
+        ``margin`` clear of geometry and casts the lamps ``rows``' shadow rays at those. Fills the
+        ``visibility`` section's ``edges`` (None where no shadow edge crosses a node cell: no ray is cast)."""
+        if not volume.lamps or "visibility" not in self.report:
+            return volume
+        section = self.report["visibility"]
+        section["edges"] = None
+        if not np.any(visibility_grid.edge_cells(volume.lamp_visibility)):
+            return volume
+        rng = np.random.default_rng([self.settings.seed, 1])  # apart from the check probes' normals
+        points = surface_error.check_positions(volume.world_from_grid, volume.resolution, EDGE_POINTS, rng)[0]
+        clear, exact = point_visibility(points, self._nodes.rows(volume),
+                                        surface_error.surface_margin(volume.world_from_grid, volume.resolution))
+        points = points[clear]
+        if not len(points):
+            return volume
+        normals = surface_error.random_normals(len(points) * EDGE_NORMALS, rng).reshape(len(points), -1, 3)
+        volume, section["edges"] = self._nodes.sharpen(volume, node_visibility, points, normals, exact,
+                                                       VISIBILITY_SHARE * self.settings.tolerance)
+        return volume
 
     def check_surfaces(self, volume, view, baked=None):
         """The report's ``surface`` section: ``volume``'s surface error estimated at the check probes of

@@ -146,12 +146,33 @@ def _visibility_sentences(section, tolerance, modelled, skipped):
                     f"{chosen['nodes_per_lamp']} nodes per lamp, shadow rays only")
     if section["met"]:
         modelled.append(f"{sentence}, within {VISIBILITY_SHARE:g} x the tolerance ({section['target_rms']:.3g})")
+    else:
+        modelled.append(sentence)
+        cap = (f"{VISIBILITY_NODES_MAX} nodes per lamp" if section["budget_capped"]
+               else f"{visibility_grid.MAX_REFINEMENT} per probe cell and axis")
+        skipped.append(f"the visibility target {section['target_rms']:.3g} (RMS, {VISIBILITY_SHARE:g} x the "
+                       f"tolerance {tolerance:g}): the finest refinement tried, capped at {cap}, leaves "
+                       f"{chosen['rms']:.3g}")
+    _edge_sentences(section.get("edges"), modelled, skipped)
+
+
+def _edge_sentences(edges, modelled, skipped):
+    if edges is None:
         return
-    modelled.append(sentence)
-    cap = (f"{VISIBILITY_NODES_MAX} nodes per lamp" if section["budget_capped"]
-           else f"{visibility_grid.MAX_REFINEMENT} per probe cell and axis")
-    skipped.append(f"the visibility target {section['target_rms']:.3g} (RMS, {VISIBILITY_SHARE:g} x the tolerance "
-                   f"{tolerance:g}): the finest refinement tried, capped at {cap}, leaves {chosen['rms']:.3g}")
+    first, kept = edges["levels"][0], next(level for level in reversed(edges["levels"])
+                                           if level["refinement"] == edges["chosen"])
+    at = (f"at {edges['points']} points of the box against their own shadow rays (RMS {first['rms']:.3g}, "
+          f"max {first['max']:.3g}, at refinement {'x'.join(map(str, first['refinement']))}")
+    if kept is first:
+        if edges["stopped"] == "met":
+            modelled.append(f"shadow edges: {at}), within the target {edges['target_rms']:.3g}")
+            return
+        skipped.append(f"a finer shadow-visibility grid at shadow edges: {at}), none was cast ({edges['stopped']})")
+        return
+    cast = sum(level["nodes_cast"] for level in edges["levels"])
+    modelled.append(f"shadow edges: the visibility grid refined {'x'.join(map(str, kept['refinement']))} per probe "
+                    f"cell, {cast} nodes cast in the node cells an edge crosses, the rest interpolated; {at}) the "
+                    f"RMS is {kept['rms']:.3g} (max {kept['max']:.3g}), target {edges['target_rms']:.3g}")
 
 
 def _surface_sentences(estimate, tolerance, modelled, skipped):

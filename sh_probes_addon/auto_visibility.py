@@ -1,14 +1,20 @@
 """Auto's visibility refinement for the on-the-fly lamps, bpy-free (docs/quality.md, "Shadow-visibility
-refinement"): ``VisibilityNodes`` tries refinements at the check probes against their own shadow rays, and
-keeps every node's shadow rays it cast, so that one ``AutoPlan.decide`` casts no node twice.
+refinement" and "Shadow edges"): ``VisibilityNodes`` tries refinements at the check probes against their own
+shadow rays, and keeps every node's shadow rays it cast, so that one ``AutoPlan.decide`` casts no node twice;
+once the grid is cast everywhere, ``sharpen`` refines it again at the nodes by shadow edges alone, judged at
+many points' shadow rays.
 """
 
 import numpy as np
 
 from . import surface_error, visibility_grid
-from .quality import refinement_candidates
+from .preview_atlas import MAX_ATLAS_SIDE, AtlasLayout
+from .quality import VISIBILITY_NODES_MAX, refinement_candidates
 
-__all__ = ["VisibilityNodes"]
+__all__ = ["EDGE_POINTS", "EDGE_NORMALS", "VisibilityNodes"]
+
+EDGE_POINTS = 1024  # points drawn in the box to judge the shadow edges: shadow rays only, no render
+EDGE_NORMALS = 4  # random normals per such point
 
 
 class VisibilityNodes:
@@ -81,6 +87,66 @@ class VisibilityNodes:
                                                 refinement)
         return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
 
+    def rows(self, volume):
+        """``volume.lamps`` as rows of ``lamps`` (int64)."""
+        return np.array([next(row for row, lamp in enumerate(self.lamps) if lamp is kept_lamp)
+                         for kept_lamp in volume.lamps], dtype=np.int64)
+
+    def sharpen(self, volume, node_visibility, points, normals, exact, target):
+        """``volume`` (cast everywhere) with its visibility grid refined twice over, and again, while the
+        visibility part of the surface error (``surface_error.visibility_errors``, against the volume's own
+        irradiance with ``exact`` visibility) at ``points`` (n, 3) facing ``normals`` (n, M, 3) has an RMS
+        above ``target``; ``exact`` (len(volume.lamps), n) is the points' own shadow rays. A finer grid casts
+        the nodes in the coarser one's node cells that a shadow edge crosses (``visibility_grid.edge_cells``),
+        at most VISIBILITY_NODES_MAX per lamp, and reads every other node from the coarser grid, which is
+        exact where the visibility is uniform or a straight ramp. The level
+        with the least RMS is kept: a finer grid is read on the surface's open side, up to a node spacing
+        away, so a level may read worse than a coarser one. Returns (volume, the report's ``edges``)."""
+        rows, resolution = self.rows(volume), volume.resolution
+        levels = [dict(self._point_errors(volume, points, normals, exact), nodes_cast=0,
+                       refinement=list(volume.visibility_refinement))]
+        best, stopped = (levels[0]["rms"], volume), "met"
+        while levels[-1]["rms"] > target:
+            coarse = tuple(volume.visibility_refinement)
+            finer = tuple(2 * k for k in coarse)
+            if max(finer) > visibility_grid.MAX_REFINEMENT or not self._fits_atlas(resolution, finer, len(rows)):
+                stopped = "finest"
+                break
+            probes, nodes = visibility_grid.nodes_in_cells(visibility_grid.edge_cells(volume.lamp_visibility),
+                                                           resolution, coarse, finer)
+            if not len(probes) or len(probes) > VISIBILITY_NODES_MAX:
+                stopped = "budget" if len(probes) else "no edge"
+                break
+            blocks = visibility_grid.blocks_from_fine(
+                visibility_grid.refined_field(volume.lamp_visibility, resolution, coarse, finer), finer)
+            flat = blocks.reshape(len(rows), int(np.prod(resolution)), -1)
+            flat[:, probes, nodes] = np.asarray(node_visibility(probes, nodes, finer, rows))
+            volume = volume.replace(lamp_visibility=visibility_grid.fine_from_blocks(flat.reshape(blocks.shape), finer),
+                                    visibility_refinement=finer)
+            levels.append(dict(self._point_errors(volume, points, normals, exact), nodes_cast=len(probes),
+                               refinement=list(finer)))
+            best = min(best, (levels[-1]["rms"], volume), key=lambda entry: entry[0])
+        volume = best[1]
+        refinement = list(volume.visibility_refinement)
+        section = {"points": len(points), "normals_per_point": normals.shape[1], "target_rms": target,
+                   "levels": levels, "chosen": refinement, "stopped": stopped}
+        return volume.replace(settings=dict(volume.settings, visibility_refinement=refinement)), section
+
+    @staticmethod
+    def _fits_atlas(resolution, refinement, lamps):
+        """Whether the preview's visibility atlas of ``lamps`` lamps on that grid fits a GPU texture."""
+        layout = AtlasLayout(visibility_grid.fine_resolution(resolution, refinement), 0, False, lamps)
+        return max(layout.width, layout.height) <= MAX_ATLAS_SIDE
+
+    @staticmethod
+    def _point_errors(volume, points, normals, exact):
+        """RMS, p90 and max of the visibility part of ``volume``'s surface error at ``points`` (``sharpen``)."""
+        reference = surface_error.check_irradiance(volume.sample(points), volume.lamps, exact, points, normals)
+        seen = volume.visibility_at(np.broadcast_to(points[:, None], normals.shape), normals)
+        errors = surface_error.visibility_errors(volume.lamps, seen, exact, points, normals, reference)
+        return {"rms": float(np.sqrt(np.mean(errors**2))), "p90": float(np.percentile(errors, 90)),
+                "max": float(errors.max())}
+
     def _field(self, refinement, probes):
         """The entry for ``refinement`` on a grid of ``probes`` probes, made on first use."""
         shape = (len(self.lamps), probes, int(np.prod(refinement)))
@@ -93,7 +159,6 @@ class VisibilityNodes:
         refinement = tuple(volume.visibility_refinement)
         if not volume.lamps or refinement not in self._blocks:
             return volume  # no refinement chosen: the probes' own rays, cast at every probe
-        rows = np.array([next(row for row, lamp in enumerate(self.lamps) if lamp is kept_lamp)
-                         for kept_lamp in volume.lamps], dtype=np.int64)
+        rows = self.rows(volume)
         every = visibility_grid.block_nodes(np.arange(int(np.prod(volume.resolution))), refinement)
         return self.with_nodes(volume, rows, refinement, *every, node_visibility)

@@ -19,6 +19,9 @@ its trilinear cell, lit ones in front and shadowed ones behind, and would read t
 is read on the surface's open side (``open_side_coordinates``): a face along a grid plane reads the node
 layer in front of it alone. The probes' own grid (refinement 1) is read at the point itself, as before the
 finer grid existed (``reads_open_side``).
+
+A grid of twice the refinement can be cast at shadow edges only (``edge_cells``, ``nodes_in_cells``) and
+filled elsewhere from the coarser grid (``refined_field``): Auto's edge grid (docs/quality.md, "Shadow edges").
 """
 
 import math
@@ -30,6 +33,7 @@ from .validity import relocation_offsets
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
            "block_offsets", "block_nodes", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
            "reads_open_side", "open_side_coordinates", "read_nodes",
+           "EDGE_BEND", "bent_nodes", "edge_cells", "nodes_in_cells", "refined_field",
            "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
@@ -158,9 +162,82 @@ def read_nodes(grid, resolution, refinement):
     k = np.asarray(refinement)
     lattice = fine_resolution(resolution, k)
     corners = lattice_corners(fine_from_grid(grid, refinement), lattice)
-    indices = np.unique(np.concatenate([index for index, _ in corners]), axis=0)
-    return (np.ravel_multi_index((indices // k).T, resolution),
+    return _node_pairs(np.unique(np.concatenate([index for index, _ in corners]), axis=0), resolution, refinement)
+
+
+def _node_pairs(indices, resolution, refinement):
+    """Lattice indices (m, 3) of the grid of ``refinement`` as (probes (m,), nodes (m,)) pairs."""
+    k = np.asarray(checked_refinement(refinement))
+    return (np.ravel_multi_index((indices // k).T, tuple(int(n) for n in resolution)),
             np.ravel_multi_index((indices % k).T, tuple(int(n) for n in k)))
+
+
+EDGE_BEND = 0.25  # a second difference of visibility above this marks a shadow edge: well above 16 rays' noise
+
+
+def bent_nodes(field, bend=EDGE_BEND):
+    """The nodes (mx, my, mz) bool of a visibility grid ``field`` (F, mx, my, mz) where some lamp's
+    visibility bends by more than ``bend`` along an axis (|v[i-1] - 2 v[i] + v[i+1]|): a shadow edge the
+    trilinear interpolation blurs. Both nodes on either side of a step bend (by at least the step, whatever
+    lies beyond them), so every node cell a sharp edge crosses has a bent corner. A straight ramp (a
+    penumbra wider than a node cell) does not bend, so a finer grid would not change its interpolation."""
+    field = np.asarray(field, dtype=np.float64)
+    bent = np.zeros(field.shape[1:], dtype=bool)
+    for axis in range(3):
+        if field.shape[1 + axis] >= 3:
+            inner = [slice(None)] * 3
+            inner[axis] = slice(1, -1)
+            bent[tuple(inner)] |= np.any(np.abs(np.diff(field, n=2, axis=1 + axis)) > bend, axis=0)
+    return bent
+
+
+def _lattice_indices(resolution, refinement):
+    """Every node of the grid of ``refinement`` as lattice indices (m, 3), in C order."""
+    return np.moveaxis(np.indices(fine_resolution(resolution, refinement)), 0, -1).reshape(-1, 3)
+
+
+def _coarse_coordinates(resolution, refinement, finer):
+    """The lattice coordinates (m, 3) on the grid of ``refinement`` of every node of the grid of ``finer``."""
+    return fine_from_grid(grid_from_fine(_lattice_indices(resolution, finer), finer), refinement)
+
+
+def edge_cells(field, bend=EDGE_BEND):
+    """The node cells (max(mx - 1, 1), ...) bool of a visibility grid ``field`` (F, mx, my, mz) that a
+    shadow edge crosses: some lamp's corners there differ by more than ``bend`` and one of them bends
+    (``bent_nodes``). A cell of a straight ramp does not count, nor one beside the edge, whose corners
+    agree: interpolating the coarser grid is exact there."""
+    field = np.asarray(field, dtype=np.float64)
+    bent = bent_nodes(field, bend)
+    shape = field.shape[1:]
+    cells = tuple(max(m - 1, 1) for m in shape)
+    high = np.full((len(field),) + cells, -np.inf)
+    low = np.full((len(field),) + cells, np.inf)
+    crossed_bend = np.zeros(cells, dtype=bool)
+    for corner in np.ndindex(2, 2, 2):
+        index = np.ix_(*(np.minimum(np.arange(c) + a, m - 1) for c, a, m in zip(cells, corner, shape)))
+        values = field[(slice(None),) + index]
+        high, low = np.maximum(high, values), np.minimum(low, values)
+        crossed_bend |= bent[index]
+    return crossed_bend & np.any(high - low > bend, axis=0)
+
+
+def nodes_in_cells(cells, resolution, refinement, finer):
+    """The nodes of the grid of refinement ``finer`` that lie in the node cells ``cells`` (``edge_cells``) of
+    the grid of ``refinement`` (a node beyond the outer nodes in the outer cell, as it is read), as
+    (probes, nodes) pairs as in ``read_nodes``."""
+    coordinates = _coarse_coordinates(resolution, refinement, finer)
+    low, _ = next(lattice_corners(coordinates, fine_resolution(resolution, refinement)))
+    inside = np.asarray(cells)[tuple(low.T)]  # the low corner is the cell, clamped as the read is
+    return _node_pairs(_lattice_indices(resolution, finer)[inside], resolution, finer)
+
+
+def refined_field(field, resolution, refinement, finer):
+    """A visibility grid ``field`` (F, ...) of ``refinement`` as the grid of ``finer`` (F, ...), each finer
+    node read by trilinear interpolation of ``field``: the same visibility wherever ``field`` is uniform
+    around it."""
+    field = np.asarray(field, dtype=np.float64)
+    values = interpolate(field, _coarse_coordinates(resolution, refinement, finer))
+    return values.reshape((len(field),) + fine_resolution(resolution, finer))
 
 
 def _spherical_fibonacci(count):

@@ -369,6 +369,70 @@ def test_auto_visibility_trials_cast_only_the_nodes_the_check_points_read(rng):
     assert everywhere.metadata == kept.metadata and everywhere.settings == kept.settings
 
 
+def checks_away_from(checks, x, distance):
+    """The check probes of ``checks`` farther than ``distance`` from the plane at ``x``."""
+    away = np.abs(checks.points[:, 0] - x) > distance
+    return surface_error.CheckProbes(checks.points[away], checks.coefficients[away], checks.visibility[:, away],
+                                     checks.noise[away])
+
+
+def points_visibility(visibility_of, cast):
+    """A ``Bake.visibility_at_points`` stand-in: every point clear, the sun's visibility there, the points
+    recorded in ``cast``."""
+    def visibility_at_points(points, rows, margin):
+        assert margin > 0.0
+        cast.append(len(points))
+        return np.ones(len(points), dtype=bool), np.repeat(visibility_of(points)[None], len(rows), axis=0)
+    return visibility_at_points
+
+
+def test_auto_sharpens_the_visibility_at_a_shadow_edge_its_check_points_miss(rng):
+    """The sun's shadow edge at x = 0.03 lies between probes, and every check point is at least 0.4 m from
+    it, where the probes' own visibility interpolates exactly: Auto keeps refinement 1 there. The points
+    drawn through the box see the edge, so the grid is refined twice over in the node cells it crosses, up
+    to refinement 8, each level casting the 2 of its 4k nodes along x inside that cell; the level with the
+    least RMS is kept (here 8: refinements 2 and 4 read worse than 1, their open-side read
+    reaching across the edge from up to a node spacing away), and every node of it holds the step exactly:
+    the nodes cast, and the others, interpolated where the coarser grid is uniform."""
+    def step(points):
+        return (np.asarray(points)[:, 0] < 0.03).astype(np.float64)
+
+    plan, volume, checks, node_visibility, asked = sun_over_sky(step, rng, 0.01, checks=128)
+    kept = plan.decide(volume, checks_away_from(checks, 0.03, 0.4), node_visibility)
+    kept = plan.visibility_everywhere(kept, node_visibility)
+    assert plan.report["visibility"]["chosen"] == [1, 1, 1]
+    cast = []
+    sharpened = plan.sharpen_visibility(kept, node_visibility, points_visibility(step, cast))
+    edges = plan.report["visibility"]["edges"]
+    assert cast == [auto_plan.EDGE_POINTS] and edges["points"] == auto_plan.EDGE_POINTS
+    levels = edges["levels"]
+    assert [level["refinement"] for level in levels] == [[k] * 3 for k in (1, 2, 4, 8)]
+    rms = [level["rms"] for level in levels]
+    assert rms[0] > edges["target_rms"] == 0.01 and rms[3] < 0.5 * min(rms[:3])
+    assert edges["chosen"] == [8, 8, 8] == sharpened.settings["visibility_refinement"]
+    assert sharpened.visibility_refinement == (8, 8, 8) and edges["stopped"] == "finest"
+    for level in levels[1:]:  # the 2 of the 4k nodes along x inside the cell the edge crosses, of 16 k^3
+        k = level["refinement"][0]
+        assert level["nodes_cast"] == sum(chosen == (k,) * 3 for chosen, _, _ in asked) == 8 * k**2
+    np.testing.assert_array_equal(sharpened.lamp_visibility[0], step(
+        sharpened.visibility_positions().reshape(-1, 3)).reshape(sharpened.visibility_resolution))
+    assert any(line.startswith("shadow edges: the visibility grid refined 8x8x8")
+               for line in auto_plan.auto_sentences(plan.report, plan.settings)[0])
+
+
+def test_auto_casts_no_edge_ray_where_the_visibility_does_not_bend(rng):
+    """A penumbra that ramps linearly across the box does not bend on the probe grid: nothing a finer grid
+    would change, so no point is drawn and no node cast."""
+    def ramp(points):
+        return np.clip(0.5 - 0.4 * np.asarray(points)[:, 0], 0.0, 1.0)
+
+    plan, volume, checks, node_visibility, asked = sun_over_sky(ramp, rng, 0.01)
+    kept = plan.visibility_everywhere(plan.decide(volume, checks, node_visibility), node_visibility)
+    cast, before = [], len(asked)
+    assert plan.sharpen_visibility(kept, node_visibility, points_visibility(ramp, cast)) is kept
+    assert cast == [] and len(asked) == before and plan.report["visibility"]["edges"] is None
+
+
 def field_volume(field, slope, rng, tolerance=0.01, resolution=(4, 2, 2)):
     """An AutoPlan, its working volume and check probes for a box [-1, 1]^3 under isotropic radiance
     ``field(x)`` (x the world x) with gradients ``slope(x)`` at the probes; the check points lie between

@@ -149,3 +149,60 @@ def test_read_nodes_are_every_node_an_interpolation_on_any_open_side_reads(rng, 
     assert len(probes) <= 8 * len(grid) < field.size
     if refinement == (1, 1, 1):
         assert np.all(nodes == 0)
+
+
+def test_bent_nodes_mark_both_sides_of_a_step_but_not_a_ramp():
+    """A step of visibility between nodes 3 and 4 along x bends at both (second difference 1), and only
+    there; a straight ramp, however steep, and a constant bend nowhere."""
+    x = np.arange(8, dtype=np.float64)[:, None, None] * np.ones((8, 3, 3))
+    step = (x < 3.5).astype(np.float64)
+    marked = visibility_grid.bent_nodes(step[None])
+    np.testing.assert_array_equal(np.flatnonzero(marked.any(axis=(1, 2))), [3, 4])
+    assert marked[3:5].all()
+    ramp = np.clip(x / 7.0, 0.0, 1.0)  # from 0 to 1 over the whole lattice
+    assert not visibility_grid.bent_nodes(np.stack([ramp, np.ones_like(ramp)])).any()
+    # A lamp's bend marks the nodes whatever the other lamps do.
+    np.testing.assert_array_equal(visibility_grid.bent_nodes(np.stack([ramp, step])), marked)
+
+
+def test_edge_cells_are_the_cells_a_step_crosses_not_a_ramps():
+    x = np.arange(8, dtype=np.float64)[:, None, None] * np.ones((8, 3, 1))
+    step, ramp = (x < 3.5).astype(np.float64), x / 7.0
+    cells = visibility_grid.edge_cells(np.stack([ramp, step]))
+    assert cells.shape == (7, 2, 1)  # one cell along an axis of one node
+    np.testing.assert_array_equal(np.flatnonzero(cells.any(axis=(1, 2))), [3])
+    assert cells[3].all() and not visibility_grid.edge_cells(ramp[None]).any()
+    # A penumbra two cells wide (1, 0.5, 0 at nodes 2, 3, 4) bends at its ends, not at its middle: both
+    # its cells count.
+    soft = np.clip(0.5 * (3.0 - x) + 0.5, 0.0, 1.0)
+    np.testing.assert_array_equal(np.flatnonzero(visibility_grid.edge_cells(soft[None]).any(axis=(1, 2))), [2, 3])
+
+
+def test_nodes_in_cells_are_the_finer_nodes_inside_the_coarse_cells():
+    """The finer nodes of an edge cell of refinement 2 at refinement 4 are those whose coordinates on the
+    coarse lattice lie inside it: 2 per axis; a cell at the lattice's start also holds the finer nodes
+    beyond the outer coarse node, which read as clamped to it."""
+    resolution, coarse, finer = (4, 3, 3), (2, 2, 2), (4, 4, 4)
+    cells = np.zeros(tuple(m - 1 for m in visibility_grid.fine_resolution(resolution, coarse)), dtype=bool)
+    cells[3, 2, 3] = True
+    probes, nodes = visibility_grid.nodes_in_cells(cells, resolution, coarse, finer)
+    grid = np.stack(np.unravel_index(probes, resolution), axis=-1) + visibility_grid.block_offsets(finer)[nodes]
+    on_coarse = visibility_grid.fine_from_grid(grid, coarse)
+    assert len(probes) == 2**3 and np.all((on_coarse > [3, 2, 3]) & (on_coarse < [4, 3, 4]))
+    cells[:] = False
+    cells[0, 0, 0] = True
+    probes, nodes = visibility_grid.nodes_in_cells(cells, resolution, coarse, finer)
+    assert len(probes) == 3**3  # -0.25, 0.25 and 0.75 along each axis
+
+
+def test_refined_field_keeps_a_uniform_field_and_a_linear_one_inside_the_outer_nodes():
+    resolution, coarse, finer = (3, 2, 4), (2, 2, 2), (4, 4, 4)
+    shape = visibility_grid.fine_resolution(resolution, coarse)
+    linear = np.moveaxis(np.indices(shape, dtype=np.float64), 0, -1) @ [0.1, -0.05, 0.02] + 0.3
+    refined = visibility_grid.refined_field(np.stack([np.full(shape, 0.25), linear]), resolution, coarse, finer)
+    assert refined.shape == (2,) + visibility_grid.fine_resolution(resolution, finer)
+    np.testing.assert_allclose(refined[0], 0.25, atol=1e-15)
+    fine = np.moveaxis(np.indices(refined.shape[1:], dtype=np.float64), 0, -1)
+    on_coarse = visibility_grid.fine_from_grid(visibility_grid.grid_from_fine(fine, finer), coarse)
+    inside = np.all((on_coarse >= 0.0) & (on_coarse <= np.array(shape) - 1.0), axis=-1)
+    np.testing.assert_allclose(refined[1][inside], (on_coarse @ [0.1, -0.05, 0.02] + 0.3)[inside], atol=1e-12)

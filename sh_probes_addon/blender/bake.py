@@ -110,7 +110,7 @@ class Bake(AutoRounds, ShadowRays):
         self.rendered_rays = 0
         self.non_finite_pixels = 0
         # From probes (and check probes), from visibility nodes, and the nodes' inside-geometry survey
-        self.shadow_rays_cast = {"probes": 0, "nodes": 0, "node_survey": 0}
+        self.shadow_rays_cast = {"probes": 0, "nodes": 0, "node_survey": 0, "points": 0, "point_survey": 0}
         self.warnings = []
         self.emissive_meshes = []  # meshes standing as area lamps, hidden from the capture's camera rays
         self._batch_directory = None

@@ -7,10 +7,12 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
   measures the error at surfaces once a grid is done, rendered in the step of its last render batch;
 - ``refine_grid``: the volume Auto keeps (its on-the-fly lamps' visibility refinement chosen from shadow
   rays at the visibility grid's nodes, ``timed_visibility_at_nodes``, cast at every node for the last grid
-  only) and, while the surface error misses the tolerance, a finer grid laid out for the next steps.
+  only, then sharpened at its shadow edges) and, while the surface error misses the tolerance, a finer
+  grid laid out for the next steps.
 
 They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
-``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``visibility_at_nodes``).
+``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``visibility_at_nodes``,
+``visibility_at_points``).
 """
 
 import dataclasses
@@ -58,6 +60,9 @@ class AutoRounds:
                 grid_refinement.GRID_PROBES_FACTOR * int(np.prod(requested.resolution)))
         if refined is None:
             self.kept = auto.visibility_everywhere(self.kept, self.timed_visibility_at_nodes)
+            started = time.perf_counter()
+            self.kept = auto.sharpen_visibility(self.kept, self.visibility_at_nodes, self.visibility_at_points)
+            self.timer.add("lamps", started)
             auto.report_grid([{key: value for key, value in entry.items() if key != "settings"}
                               for entry in self.grid_rounds], requested.resolution)
             self.kept = self.kept.replace(metadata=dict(self.kept.metadata, auto=auto.report))

@@ -5,7 +5,7 @@ than the probes' (``visibility_grid``). A node inside geometry is moved out firs
 
 import numpy as np
 
-from .. import capture, visibility_grid
+from .. import capture, validity, visibility_grid
 from . import lamps as blender_lamps
 
 __all__ = ["ShadowRays"]
@@ -45,7 +45,9 @@ class ShadowRays:
         reads the same whatever else is cast with it. A node stands at its grid position (a relocated probe
         moves its capture, not the field's nodes) unless it is inside geometry, where it would read 0 and
         darken the lit surface next to it: then it moves out past the nearest enclosing surface
-        (``visibility_grid.node_relocations``)."""
+        (``visibility_grid.node_relocations``) and its rays are cast again from there. A lamp every shadow
+        ray of which reaches it from the grid position sees no enclosing surface, so only the nodes some
+        lamp does not see fully are surveyed, and only those lamps read the moved node."""
         lamps = self.on_the_fly if rows is None else [self.on_the_fly[row] for row in rows]
         probes, nodes = np.asarray(probes, dtype=np.int64), np.asarray(nodes, dtype=np.int64)
         if not lamps:
@@ -53,10 +55,31 @@ class ShadowRays:
         offsets = visibility_grid.block_offsets(refinement)
         grid = capture.grid_indices(self.settings.resolution, probes) + offsets[nodes]
         positions = capture.grid_positions(self.world_from_grid, grid)
-        positions = positions + self._node_moves(positions, refinement)
         # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
         node_ids = 2 * int(np.prod(self.settings.resolution)) + probes * len(offsets) + nodes
-        return self._cast(lamps, positions, node_ids, "nodes")
+        visibility = self._cast(lamps, positions, node_ids, "nodes")
+        dark = visibility < 1.0
+        surveyed = np.flatnonzero(dark.any(axis=0))
+        moves = self._node_moves(positions[surveyed], refinement)
+        moving = np.any(moves != 0.0, axis=1)
+        moved = surveyed[moving]
+        if len(moved):
+            again = self._cast(lamps, positions[moved] + moves[moving], node_ids[moved], "nodes")
+            visibility[:, moved] = np.where(dark[:, moved], again, visibility[:, moved])
+        return visibility
+
+    def visibility_at_points(self, points, rows, margin):
+        """(clear (n,) bool, visibility (len(rows), clear.sum())): which ``points`` (n, 3) lie outside solids
+        and at least ``margin`` from geometry by their survey along ``visibility_grid.SURVEY_DIRECTIONS``,
+        and the on-the-fly lamps ``rows``' visibility at those from shadow rays hashed apart from every
+        probe's, check probe's and node's (Auto's shadow-edge points, ``AutoPlan.sharpen_visibility``)."""
+        points = np.asarray(points, dtype=np.float64)
+        distances, backfacing = self._survey(points, "point_survey")
+        clear = (distances.min(axis=1) >= margin) & ~validity.invalid_mask(
+            backfacing.mean(axis=1), self.settings.validity_threshold)
+        total = int(np.prod(self.settings.resolution))
+        ids = (2 + visibility_grid.MAX_REFINEMENT**3) * total + np.flatnonzero(clear)
+        return clear, self._cast([self.on_the_fly[row] for row in rows], points[clear], ids, "points")
 
     def shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
@@ -74,18 +97,25 @@ class ShadowRays:
     def _node_moves(self, positions, refinement):
         """World moves (n, 3) that take nodes at ``positions`` out of geometry: a survey of
         ``visibility_grid.SURVEY_DIRECTIONS`` rays per node, to the geometry's far side."""
-        occluders = self.occluders()
-        if not occluders.instances:
+        if not self.occluders().instances:
             return np.zeros_like(positions)
-        directions = visibility_grid.SURVEY_DIRECTIONS
+        distances, backfacing = self._survey(positions, "node_survey")
+        return visibility_grid.node_relocations(
+            backfacing, distances, visibility_grid.node_spacing(self.world_from_grid, refinement),
+            self.settings.validity_threshold)
+
+    def _survey(self, positions, counter):
+        """First hits (distances (n, S), inf for a miss; backfacing (n, S) bool) of the rays along
+        ``visibility_grid.SURVEY_DIRECTIONS`` from ``positions`` (n, 3), counted in ``shadow_rays_cast[counter]``."""
+        occluders, directions = self.occluders(), visibility_grid.SURVEY_DIRECTIONS
+        shape = (len(positions), len(directions))
+        if not occluders.instances:
+            return np.full(shape, np.inf), np.zeros(shape, dtype=bool)
         origins = np.repeat(positions, len(directions), axis=0)
         distances, backfacing = occluders.first_hits(
             origins, np.tile(directions, (len(positions), 1)), np.repeat(occluders.reach(positions), len(directions)))
-        self.shadow_rays_cast["node_survey"] += len(origins)
-        shape = (len(positions), len(directions))
-        return visibility_grid.node_relocations(
-            backfacing.reshape(shape), distances.reshape(shape),
-            visibility_grid.node_spacing(self.world_from_grid, refinement), self.settings.validity_threshold)
+        self.shadow_rays_cast[counter] += len(origins)
+        return distances.reshape(shape), backfacing.reshape(shape)
 
     def _cast(self, lamps, positions, ids, counter):
         """``lamps``' visibility (len(lamps), n) float64 at ``positions`` from shadow rays hashed by ``ids``,
