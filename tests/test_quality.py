@@ -680,6 +680,11 @@ def test_auto_bake_refines_the_visibility_grid_across_a_sun_shadow_edge(blender)
     nodes = volume.visibility_positions().reshape(-1, 3)
     np.testing.assert_allclose(volume.lamp_visibility[0].reshape(-1), nodes[:, 0] < 0.1, atol=1e-6)
     assert any("shadow-visibility grid" in line for line in result.report["auto"]["modelled"])
+    # The edge is judged again at points drawn through the box, each surveyed with 16 rays for geometry
+    # (the floor and the roof lie 0.5 m outside the box, so every point is clear) and casting the sun's 16.
+    edges, rays = section["edges"], result.report["visibility"]["shadow_rays"]
+    assert rays["point_survey"] == 16 * 1024 and edges["points"] == 1024 and rays["points"] == 16 * 1024
+    assert edges["levels"][0]["refinement"] == [k] * 3 and edges["chosen"] == section["chosen"]
 
 
 def card_scene(blender):
