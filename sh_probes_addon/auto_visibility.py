@@ -8,7 +8,7 @@ many points' shadow rays.
 import numpy as np
 
 from . import surface_error, visibility_grid
-from .preview_atlas import MAX_ATLAS_SIDE, AtlasLayout
+from .preview_atlas import AtlasLayout
 from .quality import VISIBILITY_NODES_MAX, refinement_candidates
 
 __all__ = ["EDGE_POINTS", "EDGE_NORMALS", "VisibilityNodes"]
@@ -59,8 +59,7 @@ class VisibilityNodes:
             seen = self.with_nodes(volume, rows, refinement, *read[refinement], node_visibility).visibility_at(
                 points, normals)  # as irradiance reads it
             errors = surface_error.visibility_errors(lamps, seen, exact, checks.points, view.normals, view.truth)
-            trials.append({"refinement": list(refinement), "rms": float(np.sqrt(np.mean(errors**2))),
-                           "p90": float(np.percentile(errors, 90)), "max": float(errors.max()),
+            trials.append({"refinement": list(refinement), **_error_statistics(errors),
                            "nodes_per_lamp": total * int(np.prod(refinement))})
             if trials[-1]["rms"] <= target:
                 break
@@ -103,8 +102,15 @@ class VisibilityNodes:
         with the least RMS is kept: a finer grid is read on the surface's open side, up to a node spacing
         away, so a level may read worse than a coarser one. Returns (volume, the report's ``edges``)."""
         rows, resolution = self.rows(volume), volume.resolution
-        levels = [dict(self._point_errors(volume, points, normals, exact), nodes_cast=0,
-                       refinement=list(volume.visibility_refinement))]
+        # The SH and the points' own rays are the same at every level: only the grid's read changes.
+        reference = surface_error.check_irradiance(volume.sample(points), volume.lamps, exact, points, normals)
+
+        def point_errors(trial):  # the visibility part of the surface error at the points
+            seen = trial.visibility_at(np.broadcast_to(points[:, None], normals.shape), normals)
+            return _error_statistics(surface_error.visibility_errors(trial.lamps, seen, exact, points, normals,
+                                                                     reference))
+
+        levels = [dict(point_errors(volume), nodes_cast=0, refinement=list(volume.visibility_refinement))]
         best, stopped = (levels[0]["rms"], volume), "met"
         while levels[-1]["rms"] > target:
             coarse = tuple(volume.visibility_refinement)
@@ -123,8 +129,7 @@ class VisibilityNodes:
             flat[:, probes, nodes] = np.asarray(node_visibility(probes, nodes, finer, rows))
             volume = volume.replace(lamp_visibility=visibility_grid.fine_from_blocks(flat.reshape(blocks.shape), finer),
                                     visibility_refinement=finer)
-            levels.append(dict(self._point_errors(volume, points, normals, exact), nodes_cast=len(probes),
-                               refinement=list(finer)))
+            levels.append(dict(point_errors(volume), nodes_cast=len(probes), refinement=list(finer)))
             best = min(best, (levels[-1]["rms"], volume), key=lambda entry: entry[0])
         volume = best[1]
         refinement = list(volume.visibility_refinement)
@@ -135,17 +140,7 @@ class VisibilityNodes:
     @staticmethod
     def _fits_atlas(resolution, refinement, lamps):
         """Whether the preview's visibility atlas of ``lamps`` lamps on that grid fits a GPU texture."""
-        layout = AtlasLayout(visibility_grid.fine_resolution(resolution, refinement), 0, False, lamps)
-        return max(layout.width, layout.height) <= MAX_ATLAS_SIDE
-
-    @staticmethod
-    def _point_errors(volume, points, normals, exact):
-        """RMS, p90 and max of the visibility part of ``volume``'s surface error at ``points`` (``sharpen``)."""
-        reference = surface_error.check_irradiance(volume.sample(points), volume.lamps, exact, points, normals)
-        seen = volume.visibility_at(np.broadcast_to(points[:, None], normals.shape), normals)
-        errors = surface_error.visibility_errors(volume.lamps, seen, exact, points, normals, reference)
-        return {"rms": float(np.sqrt(np.mean(errors**2))), "p90": float(np.percentile(errors, 90)),
-                "max": float(errors.max())}
+        return AtlasLayout(visibility_grid.fine_resolution(resolution, refinement), 0, False, lamps).fits
 
     def _field(self, refinement, probes):
         """The entry for ``refinement`` on a grid of ``probes`` probes, made on first use."""
@@ -162,3 +157,10 @@ class VisibilityNodes:
         rows = self.rows(volume)
         every = visibility_grid.block_nodes(np.arange(int(np.prod(volume.resolution))), refinement)
         return self.with_nodes(volume, rows, refinement, *every, node_visibility)
+
+
+def _error_statistics(errors):
+    """RMS, p90 and max of relative surface errors: the RMS decides (a shadow edge touches few points), the
+    others are reported."""
+    return {"rms": float(np.sqrt(np.mean(errors**2))), "p90": float(np.percentile(errors, 90)),
+            "max": float(errors.max())}

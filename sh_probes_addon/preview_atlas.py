@@ -56,6 +56,11 @@ class AtlasLayout:
     def height(self):
         return self.tile_size[1] * self.resolution[2]
 
+    @property
+    def fits(self):
+        """Whether the atlas is within the MAX_ATLAS_SIDE texels a GPU can sample along each side."""
+        return max(self.width, self.height) <= MAX_ATLAS_SIDE
+
     def column(self, name):
         return self._column_of[name]
 
@@ -143,7 +148,7 @@ def visibility_atlas_pixels(volume):
 
 
 def _check_size(layout, advice):
-    if max(layout.width, layout.height) > MAX_ATLAS_SIDE:
+    if not layout.fits:
         raise SHProbesError(
             f"the preview atlas of a {' x '.join(map(str, layout.resolution))} lattice would be {layout.width} x "
             f"{layout.height} texels, over the {MAX_ATLAS_SIDE} a GPU can sample: {advice}"
