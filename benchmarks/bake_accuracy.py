@@ -13,8 +13,9 @@ known. A second table bakes the room, the outdoor scene (benchmarks/scenes/outdo
 and block) and the courtyard (benchmarks/scenes/courtyard: sun, sky, walls, pillars) at the default
 BakeSettings (order 2, 64 samples, capture 16, analytic gradients, lamps AUTO, emissive meshes as area
 lamps, visibility refinement 4) on the grids DEFAULT_GRIDS, scored the same way (``--defaults-only``: this
-table alone; ``--points N`` scores it at N points instead of 40). The truths are cached in ``--cache``
-(shared with accuracy_decomposition.py).
+table alone; ``--points N`` scores it at N points instead of 40), each bake also with its relocated probes
+blended plainly, as before they lit only their own side (docs/accuracy.md, "Relocated probes"). The truths
+are cached in ``--cache`` (shared with accuracy_decomposition.py).
 
 Run: nice .venv/bin/python benchmarks/bake_accuracy.py [--quick]
 """
@@ -161,9 +162,15 @@ def defaults_table(args, truth_samples):
         timing = common.Timing()
         baked = timing.run(bake_volume, scene, volume, BakeSettings(resolution=grid)).volume
         errors = relative_errors(baked.irradiance(points, normals), truth)
+        # The same bake with its relocated probes blended plainly, as before they lit only their own side.
+        plain = relative_errors(baked.replace(relocation=np.zeros_like(baked.relocation)).irradiance(
+            points, normals), truth)
+        moved = int(np.count_nonzero(np.any(baked.relocation != 0.0, axis=-1)))
         rows.append((name, "x".join(map(str, grid)), f"{100 * np.median(errors):.2f} %",
                      f"{100 * np.percentile(errors, 90):.2f} %", f"{100 * errors.max():.2f} %",
-                     *common.sampling_spread(errors), f"{timing.wall:.1f} s", f"{timing.cpu:.1f} s"))
+                     *common.sampling_spread(errors), f"{timing.wall:.1f} s", f"{timing.cpu:.1f} s", moved,
+                     " / ".join(f"{100 * value:.2f}" for value in (np.median(plain), np.percentile(plain, 90),
+                                                                   plain.max()))))
     defaults = BakeSettings()
     print(f"Default settings (order {defaults.lmax}, {defaults.samples} samples, "
           f"capture {defaults.capture_resolution}, "
@@ -173,7 +180,8 @@ def defaults_table(args, truth_samples):
     print("The 5-95% columns: the median's and the p90's range over bootstrap resamples of the points, what "
           "their sampling leaves uncertain.\n")
     print(common.markdown_table(("scene", "grid", "median error", "p90 error", "max error", "median 5-95%",
-                                 "p90 5-95%", "bake wall", "bake CPU"), rows))
+                                 "p90 5-95%", "bake wall", "bake CPU", "relocated probes",
+                                 "blended plainly: median / p90 / max %"), rows))
 
 
 if __name__ == "__main__":

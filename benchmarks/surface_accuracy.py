@@ -16,7 +16,8 @@ seconds of Auto's own decisions (the report's ``timings['auto']``) and of the sh
 the visibility grid's levels at shadow edges (the report's ``visibility.edges``: RMS of the visibility's
 part at Auto's points, nodes cast); with ``--exact-visibility`` each bake's tail
 (the share of points over MAX_AIM, the p99, the max) as interpolated and with the on-the-fly lamps'
-visibility cast at the points. The truth renders at 8192 spp here
+visibility cast at the points; for a bake with relocated probes, its errors blended plainly beside those
+as baked, by side (``side_line``). The truth renders at 8192 spp here
 (``--truth-samples``; surface_tradeoff.py, which shares the points, keeps 1024).
 
 Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
@@ -102,13 +103,27 @@ def tail_line(label, volume, held, interpolated):
     cast = surface_error.removed_in_quadrature(
         exact_visibility_errors(bpy.context.scene, volume, points, normals, truth)[0], truth_noise)
     worst = np.argsort(-interpolated)[:10]
-
-    def tail(errors):
-        return (f"{100 * np.mean(errors > MAX_AIM):.1f} % over {100 * MAX_AIM:g} %, p99 "
-                f"{percent(np.percentile(errors, 99))}, max {percent(errors.max())}")
-
-    return (f"{label}: {tail(interpolated)}; visibility cast at the points: {tail(cast)}; "
+    return (f"{label}: {tail_text(interpolated)}; visibility cast at the points: {tail_text(cast)}; "
             f"{int(np.sum(cast[worst] <= MAX_AIM))} of the 10 worst points fall under {100 * MAX_AIM:g} %")
+
+
+def side_line(label, volume, held, interpolated):
+    """For a bake with relocated probes: how many, and its errors (median, p90, tail) as baked, where each
+    lights only the side it was moved to (``ProbeVolume.corner_weights``), and blended plainly."""
+    plain = point_errors(volume.replace(relocation=np.zeros_like(volume.relocation)), *held)
+    moved = int(np.count_nonzero(np.any(volume.relocation != 0.0, axis=-1)))
+
+    def text(errors):
+        median, p90, _ = summary(errors)
+        return f"{percent(median)} / {percent(p90)}, {tail_text(errors)}"
+    return (f"{label}: {moved} of {volume.probe_state.size} probes relocated; by side (as baked) {text(interpolated)}"
+            f"; blended plainly {text(plain)}")
+
+
+def tail_text(errors):
+    """The share of per-point ``errors`` above MAX_AIM, their p99 and their max, in words."""
+    return (f"{100 * np.mean(errors > MAX_AIM):.1f} % over {100 * MAX_AIM:g} %, p99 "
+            f"{percent(np.percentile(errors, 99))}, max {percent(errors.max())}")
 
 
 def summary(errors):
@@ -199,6 +214,8 @@ def main(argv=None):
                      "-", "-", "-", "-", *times(default, default), "-", "-"))
         if args.exact_visibility:
             print(tail_line(f"{name} default", result.volume, held, errors), flush=True)
+        if result.volume.relocated:
+            print(side_line(f"{name} default", result.volume, held, errors), flush=True)
         for variant in args.variants:
             settings = dataclasses.replace(bench.settings, **parse_variant(variant))
             beside = common.Timing()
@@ -222,6 +239,8 @@ def main(argv=None):
                          f"({len(result.volume.lamps)} on the fly)"))
             if args.exact_visibility:
                 print(tail_line(f"{name} auto {tolerance:g}", result.volume, held, errors), flush=True)
+            if result.volume.relocated:
+                print(side_line(f"{name} auto {tolerance:g}", result.volume, held, errors), flush=True)
             seconds = result.report["timings"]
             rays = result.report["visibility"]["shadow_rays"]
             print(f"{name} auto {tolerance:g}: Auto's own decisions {seconds['auto']:.3f} s of the last bake's "

@@ -349,8 +349,8 @@ class AutoPlan:
         kept = ProbeVolume(
             shape, volume.world_from_grid, order, coefficients.reshape(shape + (count, 3)),
             gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
-            backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, noise=volume.noise,
-            lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
+            backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, relocation=volume.relocation,
+            noise=volume.noise, lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
             visibility_refinement=volume.visibility_refinement,
         )
         if view is not None and kept.lamps and node_visibility is not None:

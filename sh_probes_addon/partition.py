@@ -45,7 +45,8 @@ PARTITION = "round-robin-v1"
 
 # The arrays that hold one value (or block) per probe; lamp_visibility holds each lamp's block of nodes
 # (visibility_grid), kx ky kz values per lamp.
-_PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state", "noise", "lamp_visibility")
+_PROBE_FIELDS = ("coefficients", "gradients", "backface_fraction", "probe_state", "relocation", "noise",
+                 "lamp_visibility")
 
 # Metadata keys that describe a part rather than the bake; a merged volume drops them. "chunk" is
 # the name older versions gave "part".

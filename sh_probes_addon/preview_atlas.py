@@ -10,7 +10,7 @@ its own, laid out the same way at the fine grid's resolution.
 
 import numpy as np
 
-from . import sh
+from . import sh, validity
 from .errors import SHProbesError
 
 __all__ = ["PREVIEW_LMAX", "MAX_ATLAS_SIDE", "TILE_BORDER", "BASIS_POLYNOMIALS", "AtlasLayout", "atlas_layout",
@@ -27,19 +27,24 @@ class AtlasLayout:
 
     ``columns`` names the tile columns left to right: ``("c", k)`` the k-th previewed coefficient
     (``preview_coefficients``), ``("d", k)`` its gradient offset c - h . u_i, ``("g", axis, k)`` h, half its
-    gradient along grid axis 0, 1 or 2, and ``("vis", t)`` the visibility of lamps 3t, 3t+1, 3t+2 in R, G, B.
-    ``resolution`` is the lattice of the tiles: the probes', or the visibility grid's nodes.
+    gradient along grid axis 0, 1 or 2, ``("vis", t)`` the visibility of lamps 3t, 3t+1, 3t+2 in R, G, B, and,
+    for a volume with relocated probes, ``("side", "q")`` and ``("side", "b")`` (in R) the planes of their
+    side factors (``validity.side_planes``). ``resolution`` is the lattice of the tiles: the probes', or the
+    visibility grid's nodes.
     """
 
-    def __init__(self, resolution, coefficient_count, with_gradients, lamp_count):
+    def __init__(self, resolution, coefficient_count, with_gradients, lamp_count, relocated=False):
         self.resolution = tuple(int(n) for n in resolution)
         self.coefficient_count = coefficient_count
         self.with_gradients = with_gradients
+        self.relocated = relocated
         columns = [("c", k) for k in range(coefficient_count)]
         if with_gradients:
             columns += [("d", k) for k in range(coefficient_count)]
             columns += [("g", axis, k) for axis in range(3) for k in range(coefficient_count)]
         columns += [("vis", tile) for tile in range((lamp_count + 2) // 3)]
+        if relocated:
+            columns += [("side", "q"), ("side", "b")]
         self.columns = tuple(columns)
         self._column_of = {name: number for number, name in enumerate(self.columns)}
 
@@ -97,7 +102,7 @@ def atlas_layout(volume, preview_lmax=PREVIEW_LMAX):
     """The AtlasLayout of ``volume`` (a ProbeVolume): the previewed coefficients, gradients if baked, and the
     lamps' visibility unless it has an atlas of its own (``visibility_layout``)."""
     return AtlasLayout(volume.resolution, preview_coefficient_count(volume, preview_lmax),
-                       volume.gradients is not None, 0 if _refined(volume) else len(volume.lamps))
+                       volume.gradients is not None, 0 if _refined(volume) else len(volume.lamps), volume.relocated)
 
 
 def visibility_layout(volume):
@@ -134,6 +139,10 @@ def atlas_pixels(volume, preview_lmax=PREVIEW_LMAX):
             for axis in range(3):
                 tiles[("g", axis, k)] = half_gradients[..., axis, k, :]
     tiles.update(_visibility_tiles(layout, volume.lamp_visibility))
+    if layout.relocated:
+        covectors, offsets = validity.side_planes(volume.relocation, volume.world_from_grid)
+        tiles[("side", "q")] = covectors
+        tiles[("side", "b")] = np.stack([offsets, np.zeros_like(offsets), np.zeros_like(offsets)], axis=-1)
     return layout, _pack(layout, tiles)
 
 

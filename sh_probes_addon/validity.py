@@ -3,19 +3,26 @@
 A probe whose capture rays hit back faces too often sits inside geometry. The bake first tries to
 move it out (``relocation_offsets``, then re-renders it), then fills the probes still invalid from
 valid neighbours (``dilate``), and stores ``probe_states`` (ProbeVolume.probe_state: 0 valid,
-1 relocated, 2 dilated, 3 invalid).
+1 relocated, 2 dilated, 3 invalid) and each relocated probe's move (ProbeVolume.relocation).
+
+A relocated probe holds the light of the side it was moved to, so it lights only that side: its blend
+weight at a point is scaled by ``side_factors``, which ramps from 0 on the plane through its grid position
+(across the move) to 1 on the plane through its capture position (docs/accuracy.md, "Relocated probes").
 """
 
 import numpy as np
 
 from .sh.checks import finite_array, unit_vectors
 
-__all__ = ["VALID", "RELOCATED", "DILATED", "INVALID", "PROBE_STATES", "invalid_mask", "dilate", "probe_states",
-           "relocation_offsets"]
+__all__ = ["VALID", "RELOCATED", "DILATED", "INVALID", "PROBE_STATES", "SIDE_FACTOR_FLOOR", "invalid_mask", "dilate",
+           "probe_states", "relocation_offsets", "side_planes", "side_factors"]
 
 # The probe states stored in ProbeVolume.probe_state (uint8); their one definition.
 VALID, RELOCATED, DILATED, INVALID = 0, 1, 2, 3
 PROBE_STATES = {VALID: "valid", RELOCATED: "relocated", DILATED: "dilated", INVALID: "invalid"}
+# The least side factor: behind its grid position a relocated probe keeps this share of its weight, so the
+# weights never all vanish and a point where only relocated probes weigh reads their plain blend.
+SIDE_FACTOR_FLOOR = 0.01
 
 
 def invalid_mask(backface_fraction, threshold):
@@ -149,3 +156,31 @@ def relocation_offsets(directions, backface, distances, cell_size, max_fraction=
     move = nearest_distance + margin_fraction * cell_size
     reachable = np.isfinite(nearest_distance) & (move <= max_fraction * cell_size)
     return np.where(reachable[..., None], move[..., None] * nearest_direction, 0.0)
+
+
+def side_planes(relocation, world_from_grid):
+    """The planes of ``side_factors``: per probe a grid-space covector q (nx, ny, nz, 3) and an offset b
+    (nx, ny, nz), float64, with side factor clamp(u . q - b, 0, 1) at grid coordinates u.
+
+    relocation (nx, ny, nz, 3): each probe's world move d from its grid position to where it was captured
+    (0 for a probe that was not moved); world_from_grid (4, 4). For a moved probe q = M^T d / |d|^2 (M the
+    linear part of world_from_grid) and b = u_i . q, so u . q - b = (x - x_i) . d / |d|^2: 0 at its grid
+    position, 1 at its capture position. An unmoved probe gets q = 0, b = -1: factor 1 everywhere.
+    """
+    moves = finite_array("relocation", relocation)
+    if moves.ndim != 4 or moves.shape[-1] != 3:
+        raise ValueError(f"relocation must be (nx, ny, nz, 3), got shape {moves.shape}")
+    lengths = np.einsum("...a,...a->...", moves, moves)
+    moved = lengths > 0.0
+    linear = np.asarray(world_from_grid, dtype=np.float64)[:3, :3]
+    covectors = np.where(moved[..., None], moves @ linear / np.where(moved, lengths, 1.0)[..., None], 0.0)
+    grid = np.moveaxis(np.indices(moves.shape[:3], dtype=np.float64), 0, -1)
+    offsets = np.where(moved, np.einsum("...a,...a->...", grid, covectors), -1.0)
+    return covectors, offsets
+
+
+def side_factors(grid, covectors, offsets):
+    """The side factors max(SIDE_FACTOR_FLOOR, clamp(u . q - b, 0, 1)) (N,) of one corner probe per point at
+    grid coordinates ``grid`` (N, 3), the corners' planes ``covectors`` (N, 3) and ``offsets`` (N,)."""
+    along = np.einsum("na,na->n", grid, covectors) - offsets
+    return np.maximum(SIDE_FACTOR_FLOOR, np.clip(along, 0.0, 1.0))

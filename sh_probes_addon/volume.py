@@ -10,7 +10,8 @@ errs by minus the trilinear blend's second-order error, half steps cancel it (do
 the lattice the blend weights clamp to the boundary probes, while the Taylor point clamps to the volume's
 box: gradients extrapolate with whole steps over the half cell between the outer probes and the box faces,
 and beyond the box every value is that of the nearest box point, so there are no black seams and no runaway
-extrapolation far outside.
+extrapolation far outside. A relocated probe (moved out of geometry before its capture) lights only the
+side it was moved to: its blend weight is scaled by ``validity.side_factors`` and the weights renormalised.
 
 The file format (OpenEXR, float32) is documented in docs/file-format.md and read and written by
 ``volume_file``; loading checks every byte of the structure itself before OpenEXR decodes anything, so
@@ -26,10 +27,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from . import sh, visibility_grid, volume_file
+from . import sh, validity, visibility_grid, volume_file
 from .errors import ProbeFileError
 from .sh.checks import band_limit, finite_array, unit_vectors
-from .validity import PROBE_STATES
 
 __all__ = [
     "ProbeVolume",
@@ -131,6 +131,8 @@ class ProbeVolume:
     lamp_visibility   float32 (n_lamps, kx nx, ky ny, kz nz) in [0, 1], default 1: each on-the-fly lamp's
                       visibility on the grid of ``visibility_grid`` (the probes' own when the refinement is 1)
     visibility_refinement  (kx, ky, kz) ints in [1, visibility_grid.MAX_REFINEMENT], default (1, 1, 1)
+    relocation        float32 (nx, ny, nz, 3) world move (metres) from each probe's grid position to where it
+                      was captured, default 0 (not moved)
     settings, metadata  JSON-able dicts (BakeSettings.to_dict(); Blender version, scene, timings, ...)
 
     Arrays are stored as given when they already have the stored dtype, otherwise converted; inconsistent
@@ -154,6 +156,7 @@ class ProbeVolume:
         settings=None,
         metadata=None,
         visibility_refinement=(1, 1, 1),
+        relocation=None,
     ):
         self.resolution = checked_grid_resolution(resolution)
         self.lmax = band_limit("lmax", lmax)
@@ -164,6 +167,8 @@ class ProbeVolume:
         self.gradients = None if gradients is None else _float32_field("gradients", gradients, grid + (3, count, 3))
         self.backface_fraction = _fraction_field("backface_fraction", backface_fraction, grid, 0.0)
         self.probe_state = _probe_state(probe_state, grid)
+        self.relocation = _float32_field("relocation", np.zeros(grid + (3,)) if relocation is None else relocation,
+                                         grid + (3,))
         self.noise = _float32_field("noise", np.zeros(grid) if noise is None else noise, grid)
         if np.any(self.noise < 0.0):
             raise ValueError("noise must be >= 0")
@@ -297,10 +302,29 @@ class ProbeVolume:
             result += weight[:, None, None] * value
         return result
 
+    @property
+    def relocated(self):
+        """Whether any probe was moved before its capture (then the blend weighs probes by side)."""
+        return bool(np.any(self.relocation))
+
+    def corner_weights(self, grid):
+        """The 8 corners of the blend at grid coordinates ``grid`` (n, 3): [(probe indices (n, 3), weight
+        (n,))], the trilinear weights of ``visibility_grid.lattice_corners`` times each relocated probe's
+        side factor (``validity.side_factors``), renormalised to sum to 1."""
+        corners = list(visibility_grid.lattice_corners(grid, self.resolution))
+        if not self.relocated:
+            return corners
+        covectors, offsets = validity.side_planes(self.relocation, self.world_from_grid)
+        scaled = [(index, weight * validity.side_factors(grid, covectors[tuple(index.T)], offsets[tuple(index.T)]))
+                  for index, weight in corners]
+        total = sum(weight for _, weight in scaled)
+        return [(index, weight / total) for index, weight in scaled]
+
     def lattice_corner_values(self, grid, use_gradients=True):
         """For each trilinear corner of the lattice around grid coordinates ``grid`` (n, 3): (its probe
-        indices (n, 3), its weight (n,), its SH extrapolated to the point with its gradient (n, K, 3),
-        float64). The weighted sum is what ``sample`` returns; a caller may weight the corners otherwise."""
+        indices (n, 3), its weight (n,) from ``corner_weights``, its SH extrapolated to the point with its
+        gradient (n, K, 3), float64). The weighted sum is what ``sample`` returns; a caller may weight the
+        corners otherwise."""
         count = sh.coeff_count(self.lmax)
         coefficients = self.coefficients.reshape(-1, count, 3)
         with_gradients = use_gradients and self.gradients is not None
@@ -313,7 +337,7 @@ class ProbeVolume:
             weight_point = np.clip(grid, 0.0, np.asarray(self.resolution) - 1.0)
             step_base = taylor_point - 0.5 * weight_point
             world_from_grid_linear = self.world_from_grid[:3, :3]
-        for index, weight in visibility_grid.lattice_corners(grid, self.resolution):
+        for index, weight in self.corner_weights(grid):
             probe = np.ravel_multi_index(index.T, self.resolution)
             value = coefficients[probe].astype(np.float64)
             if with_gradients:
@@ -334,8 +358,8 @@ class ProbeVolume:
 
         found = [name for name in ("resolution", "lmax", "settings", "metadata", "visibility_refinement")
                  if getattr(self, name) != getattr(other, name)]
-        found += [name for name in ("world_from_grid", "coefficients", "gradients", "backface_fraction", "noise",
-                                    "lamp_visibility") if not close(getattr(self, name), getattr(other, name))]
+        found += [name for name in ("world_from_grid", "coefficients", "gradients", "backface_fraction", "relocation",
+                                    "noise", "lamp_visibility") if not close(getattr(self, name), getattr(other, name))]
         if not np.array_equal(self.probe_state, other.probe_state):
             found.append("probe_state")
         if volume_file.lamp_dicts(self.lamps) != volume_file.lamp_dicts(other.lamps):
@@ -440,8 +464,8 @@ def _probe_state(value, shape):
     array = np.asarray(value)
     if array.shape != tuple(shape):
         raise ValueError(f"probe_state must have shape {tuple(shape)}, got {array.shape}")
-    if not (np.issubdtype(array.dtype, np.number) and np.all(np.isin(array, list(PROBE_STATES)))):
-        states = ", ".join(f"{code} ({name})" for code, name in PROBE_STATES.items())
+    if not (np.issubdtype(array.dtype, np.number) and np.all(np.isin(array, list(validity.PROBE_STATES)))):
+        states = ", ".join(f"{code} ({name})" for code, name in validity.PROBE_STATES.items())
         raise ValueError(f"probe_state must hold the integers {states}")
     return np.ascontiguousarray(array, dtype=np.uint8)
 

@@ -22,7 +22,8 @@ __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_CHANNELS", "MAX_FILE_BYTES", "t
 
 
 FORMAT_NAME = "sh_probes.volume"
-FORMAT_VERSION = 2  # 2: the refined visibility grid (shProbesVisibilityRefinement, a channel per block node)
+FORMAT_VERSION = 3  # 2: the refined visibility grid (shProbesVisibilityRefinement, a channel per block node);
+# 3: version 2 plus each probe's relocation (probe.relocation.x, .y, .z)
 
 # Caps on what a file may declare, checked against the header before anything large is allocated.
 MAX_LMAX = 32
@@ -63,7 +64,8 @@ def lamp_dicts(lamps):
 def _channel_layout(lmax, has_gradients, lamp_count, version=1, refinement=(1, 1, 1)):
     """[(channel name, field, index into the field's per-probe trailing axes)], the one source of names.
     Visibility is per probe (lamp, block entry); version 1 names the one entry ``lamp.{n}.visibility``,
-    version 2 names node (k i + a, k j + b, k l + c) of probe (i, j, l) ``lamp.{n}.visibility.{a}.{b}.{c}``."""
+    versions 2 and 3 name node (k i + a, k j + b, k l + c) of probe (i, j, l) ``lamp.{n}.visibility.{a}.{b}.{c}``.
+    Version 3 adds the probes' relocation, ``probe.relocation.{x,y,z}``."""
     count = sh.coeff_count(lmax)
     layout = [(f"sh.{k}.{color}", "coefficients", (k, c)) for k in range(count) for c, color in enumerate(_COLORS)]
     if has_gradients:
@@ -78,6 +80,8 @@ def _channel_layout(lmax, has_gradients, lamp_count, version=1, refinement=(1, 1
         ("probe.noise", "noise", ()),
         ("probe.state", "probe_state", ()),
     ]
+    if version >= 3:
+        layout += [(f"probe.relocation.{axis}", "relocation", (a,)) for a, axis in enumerate(_AXES)]
     if version == 1:
         layout += [(f"lamp.{n}.visibility", "lamp_visibility", (n, 0)) for n in range(lamp_count)]
     else:
@@ -87,10 +91,12 @@ def _channel_layout(lmax, has_gradients, lamp_count, version=1, refinement=(1, 1
     return layout
 
 
-def channel_count(lmax, has_gradients, lamp_count, refinement):
+def channel_count(lmax, has_gradients, lamp_count, refinement, relocated=False):
     """Channels of the file of a volume of order ``lmax``, with gradients or not, ``lamp_count`` on-the-fly
-    lamps at visibility ``refinement`` (three ints): at most MAX_CHANNELS can be written."""
-    return sh.coeff_count(lmax) * 3 * (4 if has_gradients else 1) + 3 + lamp_count * math.prod(refinement)
+    lamps at visibility ``refinement`` (three ints), with relocated probes or not: at most MAX_CHANNELS can
+    be written."""
+    return (sh.coeff_count(lmax) * 3 * (4 if has_gradients else 1) + 3 + lamp_count * math.prod(refinement)
+            + (3 if relocated else 0))
 
 
 _MAGIC = b"\x76\x2f\x31\x01"
@@ -153,7 +159,7 @@ def _parse_volume(data):
     declared = [channel for channel, _ in attributes["channels"][1]]
     described = f"lmax {lmax}, gradients {bool(has_gradients)}, {lamp_count} lamps" + (
         f", visibility refinement {refinement}" if version > 1 else "")
-    needed = channel_count(lmax, has_gradients, lamp_count, refinement)
+    needed = channel_count(lmax, has_gradients, lamp_count, refinement, version >= 3)
     if needed > MAX_CHANNELS:
         raise _Failure(f"{described} need {needed} channels, more than OpenEXR's {MAX_CHANNELS}")
     layout = _channel_layout(lmax, has_gradients, lamp_count, version, refinement)
@@ -188,6 +194,8 @@ def _parse_volume(data):
     }
     if has_gradients:
         arrays["gradients"] = np.empty(resolution + (3, count, 3), dtype=np.float32)
+    if version >= 3:
+        arrays["relocation"] = np.empty(resolution + (3,), dtype=np.float32)
     blocks = np.empty(resolution + (lamp_count, math.prod(refinement)), dtype=np.float32)
     per_probe = dict(arrays, lamp_visibility=blocks)
     for channel, field, index in layout:
@@ -415,11 +423,11 @@ def _lamps_from_dicts(lamp_dicts):
 
 
 def to_bytes(volume):
-    """``volume`` (a ProbeVolume) as an OpenEXR file (docs/file-format.md), bytes: format version 1 at
-    visibility refinement 1 (what earlier versions wrote), else version 2."""
+    """``volume`` (a ProbeVolume) as an OpenEXR file (docs/file-format.md), bytes: format version 3 with
+    relocated probes, else version 1 at visibility refinement 1 (what earlier versions wrote), else 2."""
     nx, ny, nz = volume.resolution
-    # The lowest version that holds the volume: at refinement 1, byte for byte what version-1 writers wrote.
-    version = 1 if volume.visibility_refinement == (1, 1, 1) else 2
+    # The lowest version that holds the volume: byte for byte what the writers of that version wrote.
+    version = 3 if volume.relocated else 1 if volume.visibility_refinement == (1, 1, 1) else 2
     header = {
         "compression": OpenEXR.NO_COMPRESSION,
         "type": OpenEXR.scanlineimage,
@@ -437,7 +445,8 @@ def to_bytes(volume):
     }
     if version > 1:
         header["shProbesVisibilityRefinement"] = np.array(volume.visibility_refinement, dtype=np.int32)
-    needed = channel_count(volume.lmax, volume.gradients is not None, len(volume.lamps), volume.visibility_refinement)
+    needed = channel_count(volume.lmax, volume.gradients is not None, len(volume.lamps), volume.visibility_refinement,
+                           volume.relocated)
     if needed > MAX_CHANNELS:
         raise ProbeFileError(f"the volume needs {needed} channels, more than the {MAX_CHANNELS} an OpenEXR "
                              "file can hold: store fewer on-the-fly lamps or a lower visibility refinement")
@@ -464,6 +473,7 @@ def _per_probe_fields(volume):
         "backface_fraction": volume.backface_fraction,
         "noise": volume.noise,
         "probe_state": volume.probe_state,
+        "relocation": volume.relocation,
         "lamp_visibility": np.moveaxis(blocks, 0, 3),
     }
     if volume.gradients is not None:

@@ -43,23 +43,44 @@ def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
     parts = [bake_volume(scene, room.volume, dataclasses.replace(settings, part=(index, 2))).volume
              for index in range(2)]
     merged = partition.merge(parts)
-    # The cylinder stands where two probes would be: they are relocated, just off its surface.
-    assert np.count_nonzero(merged.probe_state == validity.RELOCATED) >= 2
+    # The cylinder stands where two probes would be: they are relocated, just off its surface, by at most half
+    # a cell (validity.relocation_offsets), and the volume keeps each move; the others stay put.
+    relocated = merged.probe_state == validity.RELOCATED
+    assert np.count_nonzero(relocated) >= 2
+    moved = np.linalg.norm(merged.relocation, axis=-1)
+    cell = np.min(np.linalg.norm(merged.world_from_grid[:3, :3], axis=0))
+    assert np.all(moved[relocated] > 0.0) and np.all(moved[relocated] <= 0.5 * cell + 1e-6)
+    assert np.all(moved[~relocated] == 0.0)
     raw = ProbeVolume(merged.resolution, merged.world_from_grid, merged.lmax, merged.coefficients,
                       gradients=parts[0].gradients + parts[1].gradients,  # each part is zero off its probes
-                      probe_state=merged.probe_state, lamps=merged.lamps, lamp_visibility=merged.lamp_visibility)
+                      probe_state=merged.probe_state, lamps=merged.lamps, lamp_visibility=merged.lamp_visibility,
+                      relocation=merged.relocation)
 
     points, normals = _surface_points()
     reference = plane_truth(scene, points, normals, samples=256)
-    errors = {name: _relative_error(volume.irradiance(points, normals, use_gradients=use), reference)
-              for name, volume, use in (("none", merged, False), ("raw", raw, True), ("limited", merged, True))}
-    median = {name: float(np.median(error)) for name, error in errors.items()}
-    p90 = {name: float(np.percentile(error, 90)) for name, error in errors.items()}
+
+    def statistics(by_side):
+        """Median and p90 of the errors without gradients, raw and limited, blending the relocated probes by
+        side (as baked) or plainly."""
+        def plainly(volume):
+            return volume if by_side else volume.replace(relocation=np.zeros_like(volume.relocation))
+        errors = {name: _relative_error(plainly(volume).irradiance(points, normals, use_gradients=use), reference)
+                  for name, volume, use in (("none", merged, False), ("raw", raw, True), ("limited", merged, True))}
+        return ({name: float(np.median(error)) for name, error in errors.items()},
+                {name: float(np.percentile(error, 90)) for name, error in errors.items()})
+
     # Measured with the half-step blend and the MC bound (docs/gradients.md), median / p90, before the capture's
     # bounce accounting and with the sun baked: 5.0 none 0.170 / 0.48, raw 0.201 / 1.94, limited 0.163 / 0.49.
     # Since then every lamp is on the fly (evaluated at the point, no gradient) and the gradients carry only
-    # the indirect light: 5.0 none 0.1397, raw 0.1640, limited 0.1402 in the median, so the limited
-    # gradients are neutral there (within 1%) rather than better.
+    # the indirect light. Blended plainly: 5.0 none 0.167 / 0.59, raw 0.190 / 1.72, limited 0.162 / 0.64;
+    # by side (the relocated probes light only their own side): none 0.139 / 0.37, raw 0.129 / 0.36,
+    # limited 0.110 / 0.36.
+    median, p90 = statistics(by_side=False)
     assert p90["raw"] > 1.8 * p90["none"], p90  # the raw gradients spoil the worst points
     assert p90["limited"] < 1.2 * p90["none"], p90  # the neighbour step undoes that
     assert median["limited"] < 1.01 * median["none"] and median["limited"] < 0.95 * median["raw"], (median, p90)
+    side_median, side_p90 = statistics(by_side=True)
+    # By side the relocated probes' light no longer reaches the cylinder's far faces: every statistic falls.
+    assert side_p90["limited"] < 0.75 * p90["limited"] and side_median["limited"] < 0.8 * median["limited"], (
+        side_median, side_p90, median, p90)
+    assert side_p90["raw"] < 1.2 * side_p90["none"], side_p90

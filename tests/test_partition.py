@@ -137,8 +137,10 @@ def test_parts_of_different_visibility_refinement_are_refused(rng):
 
 
 def test_parts_from_before_the_visibility_grid_still_merge(rng):
-    """Part files written before the refinement existed: format version 1, no visibility_refinement setting."""
+    """Part files written before the refinement existed: format version 1, no visibility_refinement setting
+    (and no relocation: version 3)."""
     full = full_volume(rng)
+    full = full.replace(relocation=np.zeros_like(full.relocation))
     parts = split_into_parts(full, 7, 3)
 
     def older(part):

@@ -292,6 +292,49 @@ def test_preview_reads_a_visibility_grid_finer_than_the_probes(blender, tmp_path
         assert error.max() < 0.01, error.max()
 
 
+RELOCATED = {(1, 1, 0): (0.25, -0.1, 0.15), (1, 2, 1): (-0.2, 0.2, -0.3), (2, 0, 1): (0.0, 0.3, 0.1)}
+
+
+def relocated_volume(refinement):
+    """synthetic_volume with three probes moved before their capture (RELOCATED: world moves) and
+    holding three times the field there, so weighing them by side changes the picture."""
+    volume = synthetic_volume(2, refinement=refinement)
+    coefficients, relocation = volume.coefficients.copy(), np.zeros(volume.resolution + (3,))
+    for probe, move in RELOCATED.items():
+        coefficients[probe] *= 3.0
+        relocation[probe] = move
+    return volume.replace(coefficients=coefficients, relocation=relocation)
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("refinement", [(1, 1, 1), (3, 2, 1)])
+@pytest.mark.parametrize("engine", ["CYCLES", pytest.param("EEVEE", marks=pytest.mark.slow)])
+def test_preview_weighs_relocated_probes_by_their_side(blender, tmp_path, engine, refinement):
+    """Both engines show ProbeVolume.irradiance per pixel where relocated probes light only their own side,
+    with the lamps' visibility in the main atlas (refinement 1, trilinear weights) or in its own; the same
+    volume blended plainly differs by far more, so a preview that ignores the sides fails."""
+    from sh_probes_addon.blender import preview
+
+    scene, objects = _scene(blender)
+    volume = relocated_volume(refinement)
+    mask, points, normals = _pixel_hits(blender, scene)
+    preview.apply_preview(objects, volume, "Volume")
+    engine = _eevee(blender) if engine == "EEVEE" else engine
+    image = _render(blender, scene, tmp_path / "relocated.exr", engine)
+    truth = volume.irradiance(points, normals) / math.pi
+    error = _pixel_difference(image[mask], truth)
+    plain = volume.replace(relocation=np.zeros_like(volume.relocation))
+    plain_error = _pixel_difference(plain.irradiance(points, normals) / math.pi, truth)
+    _print_summary(f"{engine} vs irradiance, relocated probes, refinement {refinement}", error,
+                   f"(blended plainly: p90 {np.percentile(plain_error, 90):.2e}, max {plain_error.max():.2e})")
+    assert plain_error.max() > 0.1
+    if engine == "CYCLES":
+        assert error.max() < 1e-4, error.max()
+    else:
+        assert np.percentile(error, 99) < 0.005, np.percentile(error, 99)
+        assert error.max() < 0.01, error.max()
+
+
 def _irradiance_looked_up_at_the_point(volume, points, normals):
     """``volume.irradiance`` with the lamps' visibility read at the points themselves (no normal offset)."""
     lit = np.stack([lamp.direct_irradiance(points, normals) for lamp in volume.lamps])

@@ -192,3 +192,62 @@ def test_relocation_rejects_bad_input(kwargs, name):
     args.update(kwargs)
     with pytest.raises(ValueError, match=name):
         relocation_offsets(**args)
+
+
+# Side factors of relocated probes ----------------------------------------------------------------
+
+SHEARED = np.array([[0.5, 0.1, 0.0, -1.0], [0.0, 0.7, 0.2, 2.0], [0.1, 0.0, 0.9, 0.5], [0.0, 0.0, 0.0, 1.0]])
+
+
+def _factor_at(world_points, probe, move, shape=(3, 3, 3), world_from_grid=SHEARED):
+    """Side factors of probe ``probe`` moved by ``move`` (world) at ``world_points`` (N, 3)."""
+    relocation = np.zeros(shape + (3,))
+    relocation[probe] = move
+    covectors, offsets = validity.side_planes(relocation, world_from_grid)
+    grid = (world_points - world_from_grid[:3, 3]) @ np.linalg.inv(world_from_grid[:3, :3]).T
+    return validity.side_factors(grid, np.broadcast_to(covectors[probe], grid.shape),
+                                 np.broadcast_to(offsets[probe], len(grid)))
+
+
+def test_side_factor_ramps_from_the_grid_position_to_the_capture_position_along_the_move():
+    """On a sheared grid: 0 (the floor) on the plane through the grid position across the move and behind it,
+    (x - x_i) . d / |d|^2 between, 1 from the capture position's plane on; along the plane it is constant."""
+    probe, move = (1, 2, 0), np.array([0.12, -0.3, 0.05])
+    position = SHEARED[:3, :3] @ np.array(probe, dtype=float) + SHEARED[:3, 3]
+    across = np.cross(move, [0.3, 0.7, -0.2])  # a direction in the planes
+    points = position + np.array([t * move for t in (-1.0, -1e-9, 0.0, 0.25, 0.5, 0.999, 1.0, 3.0)])
+    factors = _factor_at(points, probe, move)
+    np.testing.assert_allclose(factors, [validity.SIDE_FACTOR_FLOOR] * 3 + [0.25, 0.5, 0.999, 1.0, 1.0],
+                               rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(_factor_at(points + 5.0 * across, probe, move), factors, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("axis", range(3))
+@pytest.mark.parametrize("sign", (1.0, -1.0))
+def test_side_factor_follows_the_sign_of_the_move_on_each_axis(axis, sign):
+    """On an axis-aligned grid a probe moved by +-0.2 along one axis lights the points 0.1 and 0.3 along the
+    move (factors 0.5 and 1) and not the points 0.1 behind it."""
+    world_from_grid = np.diag([0.8, 1.1, 0.9, 1.0])
+    move = np.zeros(3)
+    move[axis] = 0.2 * sign
+    position = np.diag(world_from_grid)[:3] * 1.0
+    step = np.sign(move)
+    points = np.array([position + 0.5 * move, position + 1.5 * move, position - 0.5 * move])
+    assert step @ (points[0] - position) > 0  # the first point lies the move's way
+    np.testing.assert_allclose(_factor_at(points, (1, 1, 1), move, world_from_grid=world_from_grid),
+                               [0.5, 1.0, validity.SIDE_FACTOR_FLOOR], rtol=0.0, atol=1e-12)
+
+
+def test_probes_that_were_not_moved_have_factor_one_everywhere():
+    relocation = np.zeros((2, 3, 2, 3))
+    covectors, offsets = validity.side_planes(relocation, SHEARED)
+    assert np.all(covectors == 0.0) and np.all(offsets == -1.0)
+    grid = np.random.default_rng(0).uniform(-5.0, 5.0, (50, 3))
+    np.testing.assert_array_equal(validity.side_factors(grid, np.zeros((50, 3)), np.full(50, -1.0)), 1.0)
+
+
+def test_side_planes_reject_bad_input():
+    with pytest.raises(ValueError, match="relocation must be"):
+        validity.side_planes(np.zeros((2, 2, 3)), SHEARED)
+    with pytest.raises(ValueError, match="relocation"):
+        validity.side_planes(np.full((1, 1, 1, 3), np.nan), SHEARED)

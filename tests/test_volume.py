@@ -397,6 +397,66 @@ def test_query_shapes(rng):
 # Irradiance -------------------------------------------------------------------------------------
 
 
+def relocated_volume(move, value=10.0, resolution=(3, 3, 3)):
+    """Order 0 on the skewed grid, every probe 1 but probe (1, 1, 1), which holds ``value`` and was moved by
+    ``move`` (world) before its capture; no gradients."""
+    world_from_grid = skewed_world_from_grid(resolution)
+    coefficients = np.ones(resolution + (1, 3))
+    coefficients[1, 1, 1] = value
+    relocation = np.zeros(resolution + (3,))
+    relocation[1, 1, 1] = move
+    return ProbeVolume(resolution, world_from_grid, 0, coefficients, relocation=relocation)
+
+
+def trilinear_weight_of_centre(vol, points):
+    """Probe (1, 1, 1)'s trilinear weight at ``points``, written out: prod over axes of 1 - |u - 1|."""
+    grid = vol.grid_coordinates(points)
+    return np.prod(np.clip(1.0 - np.abs(grid - 1.0), 0.0, 1.0), axis=1)
+
+
+def test_a_relocated_probe_lights_only_the_side_it_was_moved_to(rng):
+    """Probe (1, 1, 1) holds 10, the others 1. With weight w it adds 9 w f / (1 - w + w f): f = 1 beyond
+    its capture position's plane (the plain blend 1 + 9 w), SIDE_FACTOR_FLOOR behind its grid position's
+    plane, (x - x_i) . d / |d|^2 between."""
+    from sh_probes_addon.validity import SIDE_FACTOR_FLOOR
+
+    move = 0.3 * skewed_world_from_grid((3, 3, 3))[:3, 0] + 0.1 * skewed_world_from_grid((3, 3, 3))[:3, 2]
+    vol = relocated_volume(move)
+    move = vol.relocation[1, 1, 1].astype(np.float64)  # as stored, in float32
+    centre = vol.probe_positions()[1, 1, 1]
+    points = points_in_grid_box(vol, rng, 4000, 0.0, 2.0)
+    along = (points - centre) @ move / (move @ move)
+    factor = np.maximum(SIDE_FACTOR_FLOOR, np.clip(along, 0.0, 1.0))
+    weight = trilinear_weight_of_centre(vol, points)
+    expected = 1.0 + 9.0 * weight * factor / (1.0 - weight + weight * factor)
+    np.testing.assert_allclose(vol.sample(points)[:, 0, 0], expected, rtol=1e-12, atol=0.0)
+    plain = vol.replace(relocation=np.zeros_like(vol.relocation)).sample(points)[:, 0, 0]
+    np.testing.assert_allclose(plain, 1.0 + 9.0 * weight, rtol=1e-12)
+    behind = (along < 0.0) & (weight < 0.5)  # nearer its grid position the floor's share grows
+    assert behind.sum() > 1000 and np.all(np.abs(vol.sample(points[behind])[:, 0, 0] - 1.0) < 0.1)
+    assert np.max(plain[behind] - 1.0) > 4.0  # the plain blend carries the probe's light through
+    beyond = along >= 1.0
+    np.testing.assert_allclose(vol.sample(points[beyond])[:, 0, 0], plain[beyond], rtol=1e-14)
+
+
+def test_side_weights_keep_a_constant_field_exact_and_the_blend_continuous(rng):
+    """Renormalised weights sum to 1, so a constant field stays exact with gradients and lamps' visibility;
+    the side factor is continuous, so is the blend across both planes."""
+    move = np.array([0.0, 0.0, -0.2])
+    vol = relocated_volume(move, value=1.0)
+    points = points_in_grid_box(vol, rng, 500, -0.5, 2.5)
+    np.testing.assert_allclose(vol.sample(points)[..., 0, :], 1.0, rtol=1e-14)
+    assert np.allclose(sum(weight for _, weight in vol.corner_weights(vol.grid_coordinates(points))), 1.0,
+                       rtol=1e-14)
+    bright = relocated_volume(move)
+    centre = bright.probe_positions()[1, 1, 1]
+    for plane in (centre, centre + move):
+        across = plane + rng.uniform(-0.3, 0.3, (200, 3)) * [1.0, 1.0, 0.0]
+        step = 1e-7 * move / np.linalg.norm(move)
+        jump = bright.sample(across + step)[:, 0, 0] - bright.sample(across - step)[:, 0, 0]
+        assert np.max(np.abs(jump)) < 1e-4
+
+
 def test_furnace_volume_gives_pi_times_radiance_everywhere(rng):
     resolution = (3, 2, 2)
     radiance = np.array([0.5, 1.0, 2.0])
@@ -614,6 +674,29 @@ def test_refined_volume_round_trips_bit_for_bit_as_version_2(rng, tmp_path, fake
             vol.lamp_visibility[n, 2 * i + a, 3 * j + b, l]
 
 
+def test_relocated_volume_round_trips_bit_for_bit_as_version_3(rng, tmp_path, fake_lamps_module):
+    """A volume with a relocated probe stores every probe's move as probe.relocation.{x,y,z} (format version
+    3, the visibility channels named per node as in version 2); without one it writes version 1 or 2."""
+    vol = full_volume(rng)
+    relocation = np.zeros(vol.resolution + (3,))
+    relocation[2, 1, 3] = (0.125, -0.25, 0.5)
+    vol = vol.replace(relocation=relocation)
+    vol.save(tmp_path / "relocated.exr")
+    loaded = ProbeVolume.load(tmp_path / "relocated.exr")
+    assert loaded == vol and loaded.relocated and loaded.to_bytes() == vol.to_bytes()
+    image = OpenEXR.File(io.BytesIO(vol.to_bytes()), separate_channels=True)
+    assert image.header()["shProbesVersion"] == 3
+    np.testing.assert_array_equal(image.header()["shProbesVisibilityRefinement"], [1, 1, 1])
+    channels = image.channels()
+    assert len(channels) == volume_file.channel_count(2, True, 2, (1, 1, 1), relocated=True) == 9 * 3 * 4 + 3 + 2 + 3
+    assert {"lamp.0.visibility.0.0.0", "probe.relocation.x"} <= set(channels)
+    assert [channels[f"probe.relocation.{axis}"].pixels[3 * 2 + 1, 2] for axis in "xyz"] == [0.125, -0.25, 0.5]
+    assert channels["probe.relocation.y"].pixels.sum() == -0.25  # every other probe stays put
+    unmoved = vol.replace(relocation=np.zeros_like(relocation))
+    assert OpenEXR.File(io.BytesIO(unmoved.to_bytes())).header()["shProbesVersion"] == 1
+    assert not ProbeVolume.from_bytes(unmoved.to_bytes()).relocated
+
+
 def test_a_version_2_file_may_declare_refinement_1(fake_lamps_module):
     """What the writer stores as version 1 reads the same from version 2's names (another writer's choice)."""
     vol = version_1_reference()
@@ -694,8 +777,9 @@ BAD_FILES = [
     (lambda data: data[:300], "truncated"),
     (lambda data: data + b"junk", "unexpected bytes after"),
     (lambda data: _plain_exr(), "not a sh_probes volume"),
-    (lambda data: patch_int_attribute(data, "shProbesVersion", 3), "unsupported format version 3"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 4), "unsupported format version 4"),
     (lambda data: patch_int_attribute(data, "shProbesVersion", 2), "shProbesVisibilityRefinement is missing"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 3), "shProbesVisibilityRefinement is missing"),
     (lambda data: rewrite(data, {"shProbesVisibilityRefinement": np.array([1, 1, 1], np.int32)}),
      "shProbesVisibilityRefinement is not part of format version 1"),
     (lambda data: patch_int_attribute(data, "shProbesVersion", 0), "invalid format version 0"),
@@ -749,7 +833,9 @@ REFINED_BAD_FILES = [
      "unexpected channels lamp.0.visibility for"),
     (lambda data: patch_int_attribute(data, "shProbesVersion", 1),
      "shProbesVisibilityRefinement is not part of format version 1"),
-    (lambda data: patch_int_attribute(data, "shProbesVersion", 3), "unsupported format version 3"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 4), "unsupported format version 4"),
+    (lambda data: patch_int_attribute(data, "shProbesVersion", 3),
+     "missing channels probe.relocation.x, probe.relocation.y, probe.relocation.z for lmax 1"),
     (lambda data: patch_int_attribute(patch_v3i_attribute(data, "shProbesVisibilityRefinement", (8, 8, 8)),
                                       "shProbesLampCount", 64), "need 32819 channels, more than OpenEXR's 32767"),
     (lambda data: rewrite(data, add={"lamp.0.visibility.1.0.0": np.full((8, 3), 1.5, np.float32)}),

@@ -11,12 +11,13 @@ from sh_probes_addon.volume import ProbeVolume
 
 
 def full_volume(rng, resolution=(4, 3, 5), lmax=2, gradients=True, refinement=(1, 1, 1)):
-    """A raw single-machine bake before the neighbour steps: random data, a few invalid probes, the lamps'
-    visibility random at every node of a grid refined by ``refinement``."""
+    """A raw single-machine bake before the neighbour steps: random data, a few invalid probes, a few relocated
+    ones (random moves), the lamps' visibility random at every node of a grid refined by ``refinement``."""
     shape = tuple(resolution)
     fine = tuple(n * k for n, k in zip(shape, refinement))
     k = (lmax + 1) ** 2
     state = rng.choice([validity.VALID, validity.RELOCATED, validity.INVALID], size=shape, p=[0.7, 0.1, 0.2])
+    relocation = np.where((state == validity.RELOCATED)[..., None], rng.normal(scale=0.2, size=shape + (3,)), 0.0)
     world_from_grid = np.array([[0.5, 0.1, 0.0, -1.0], [0.0, 0.7, 0.2, 2.0], [0.0, 0.0, 0.9, 0.5], [0, 0, 0, 1]])
     lamps = [Lamp("POINT", name="bulb", power=40.0, radius=0.1), Lamp("SUN", name="sun", power=3.0, angle=0.01)]
     settings = BakeSettings(resolution=shape, lmax=lmax, dilation_radius=2, probes_per_render=7,
@@ -29,6 +30,7 @@ def full_volume(rng, resolution=(4, 3, 5), lmax=2, gradients=True, refinement=(1
         gradients=rng.normal(size=shape + (3, k, 3)) if gradients else None,
         backface_fraction=rng.uniform(size=shape),
         probe_state=state,
+        relocation=relocation,
         noise=rng.uniform(0.0, 0.1, size=shape),
         lamps=lamps,
         lamp_visibility=rng.uniform(size=(len(lamps),) + fine),
@@ -67,6 +69,7 @@ def split_into_parts(full, size, count, outside=0.0):
             gradients=None if full.gradients is None else blank(full.gradients, outside),
             backface_fraction=blank(full.backface_fraction, min(abs(outside), 1.0)),
             probe_state=blank(full.probe_state, 0),
+            relocation=blank(full.relocation, outside),
             noise=blank(full.noise, min(abs(outside), 1.0)),
             lamps=full.lamps,
             lamp_visibility=visibility,

@@ -201,6 +201,7 @@ class Bake(AutoRounds, ShadowRays):
         self.backface_fraction = np.zeros(total, dtype=np.float32)
         self.noise = np.zeros(total, dtype=np.float32)
         self.probe_state = np.zeros(total, dtype=np.uint8)
+        self.relocation = np.zeros((total, 3), dtype=np.float32)  # world move to the capture position
         # (on-the-fly lamps, probes, nodes of a probe's block): visibility_grid's block layout
         self.lamp_visibility = np.ones((len(self.on_the_fly), total, int(np.prod(self.stored_refinement))),
                                        dtype=np.float32)
@@ -273,6 +274,7 @@ class Bake(AutoRounds, ShadowRays):
             gradients=None if self.gradients is None else self.gradients.reshape(resolution + self.gradients.shape[1:]),
             backface_fraction=self.backface_fraction.reshape(resolution),
             probe_state=self.probe_state.reshape(resolution),
+            relocation=self.relocation.reshape(resolution + (3,)),
             noise=self.noise.reshape(resolution),
             lamps=self.on_the_fly,
             lamp_visibility=visibility_grid.fine_from_blocks(
@@ -371,7 +373,7 @@ class Bake(AutoRounds, ShadowRays):
     def _batch_arrays(self, flat):
         arrays = {"coefficients": self.coefficients[flat], "noise": self.noise[flat],
                   "backface_fraction": self.backface_fraction[flat], "probe_state": self.probe_state[flat],
-                  "lamp_visibility": self.lamp_visibility[:, flat]}
+                  "relocation": self.relocation[flat], "lamp_visibility": self.lamp_visibility[:, flat]}
         if self.gradients is not None:
             arrays["gradients"] = self.gradients[flat]
         if self.auto is not None:
@@ -395,6 +397,7 @@ class Bake(AutoRounds, ShadowRays):
         self.noise[flat] = arrays["noise"]
         self.backface_fraction[flat] = arrays["backface_fraction"]
         self.probe_state[flat] = arrays["probe_state"]
+        self.relocation[flat] = arrays["relocation"]
         self.lamp_visibility[:, flat] = arrays["lamp_visibility"]
         if self.gradients is not None:
             self.gradients[flat] = arrays["gradients"]
@@ -447,6 +450,7 @@ class Bake(AutoRounds, ShadowRays):
             survey = renderer.survey(positions, seed)
             invalid = validity.invalid_mask(survey.backface_fraction, settings.validity_threshold)
             relocated = np.zeros(len(flat), dtype=bool)
+            moves = np.zeros((len(flat), 3))
             if np.any(invalid):
                 offsets = validity.relocation_offsets(
                     layout.directions, survey.backfacing >= 0.5, survey.distances, self.cell_size)
@@ -457,6 +461,7 @@ class Bake(AutoRounds, ShadowRays):
                     freed = ~validity.invalid_mask(second.backface_fraction, settings.validity_threshold)
                     relocated[movable] = freed
                     positions[relocated] = moved[freed]
+                    moves[relocated] = offsets[relocated]
                     survey = survey.take(relocated, second.subset(freed))
             still_invalid = invalid & ~relocated
             first = renderer.radiance(positions, seed)
@@ -500,6 +505,7 @@ class Bake(AutoRounds, ShadowRays):
         self.noise[flat] = noise
         self.backface_fraction[flat] = survey.backface_fraction
         self.probe_state[flat] = validity.probe_states(~still_invalid, relocated)
+        self.relocation[flat] = moves
         self.invalid_found += int(np.count_nonzero(invalid))
         self.relocated += int(np.count_nonzero(relocated))
         self.timer.add("projection", started)

@@ -28,7 +28,7 @@ import math
 import bpy
 import numpy as np
 
-from .. import sh
+from .. import sh, validity
 from ..preview_atlas import (
     BASIS_POLYNOMIALS,
     PREVIEW_LMAX,
@@ -96,22 +96,37 @@ _PREVIEW_DEFAULTS = {"Normal": (0.0, 0.0, 0.0), "Position": (POSITION_UNSET,) * 
 
 # The two inner groups of a preview (see _lookup_group and _coefficient_group). Each node or link added to
 # a tree costs time proportional to that tree's size, so one flat graph of ~500 nodes took seconds to build.
-_CORNER_SOCKETS = (
-    ("INPUT", "Texel", "NodeSocketVector",
-     "Atlas texel coordinates (not normalised) of the centre of the lower corner probe, tile column 0"),
+_TEXEL_SOCKET = ("INPUT", "Texel", "NodeSocketVector",
+                 "Atlas texel coordinates (not normalised) of the centre of the lower corner probe, tile column 0")
+_AFTER_SOCKET = ("INPUT", "After", "NodeSocketVector", "Fetch only once this is computed (orders Cycles' evaluation)")
+# How a lookup weighs its 8 corners: by the point's fractions in its cell (trilinear), or, in a volume with
+# relocated probes, by 8 weights computed in the main group (corner di + 2 dj + 4 dk, three per socket).
+_FRACTION_SOCKETS = (
     ("INPUT", "Fraction", "NodeSocketVector", "Trilinear weights: the point's position in its cell, 0 to 1 per axis"),
-    ("INPUT", "After", "NodeSocketVector", "Fetch only once this is computed (orders Cycles' evaluation)"),
 )
-_LOOKUP_SOCKETS = _CORNER_SOCKETS + (
-    ("INPUT", "Column", "NodeSocketFloat", "Tile column of the quantity"),
-    ("OUTPUT", "Value", "NodeSocketVector", "Trilinearly filtered RGB"),
-)
-_COEFFICIENT_SOCKETS = _CORNER_SOCKETS + (
-    ("INPUT", "Index", "NodeSocketFloat", "Coefficient index k"),
-    ("INPUT", "Taylor", "NodeSocketVector", "2 u_taylor - u_weights: grid coordinates the half gradients step to"),
-    ("INPUT", "Use Gradients", "NodeSocketFloat", "1: Taylor expansion, 0: plain coefficient"),
-    ("OUTPUT", "Value", "NodeSocketVector", "Interpolated RGB coefficient k"),
-)
+_WEIGHT_NAMES = ("Weights A", "Weights B", "Weights C")
+_WEIGHT_SOCKETS = tuple(("INPUT", name, "NodeSocketVector", f"Weights of corners {3 * n} to {min(3 * n + 2, 7)}")
+                        for n, name in enumerate(_WEIGHT_NAMES))
+
+
+def _corner_sockets(weighted):
+    return (_TEXEL_SOCKET,) + (_WEIGHT_SOCKETS if weighted else _FRACTION_SOCKETS) + (_AFTER_SOCKET,)
+
+
+def _lookup_sockets(weighted):
+    return _corner_sockets(weighted) + (
+        ("INPUT", "Column", "NodeSocketFloat", "Tile column of the quantity"),
+        ("OUTPUT", "Value", "NodeSocketVector", "Trilinearly filtered RGB"),
+    )
+
+
+def _coefficient_sockets(weighted):
+    return _corner_sockets(weighted) + (
+        ("INPUT", "Index", "NodeSocketFloat", "Coefficient index k"),
+        ("INPUT", "Taylor", "NodeSocketVector", "2 u_taylor - u_weights: grid coordinates the half gradients step to"),
+        ("INPUT", "Use Gradients", "NodeSocketFloat", "1: Taylor expansion, 0: plain coefficient"),
+        ("OUTPUT", "Value", "NodeSocketVector", "Interpolated RGB coefficient k"),
+    )
 
 
 def _interface(tree, wanted, defaults=None):
@@ -155,8 +170,8 @@ def build_preview(volume, volume_object_name, preview_lmax=PREVIEW_LMAX):
     layout, pixels = atlas_pixels(volume, preview_lmax)
     fine = visibility_atlas_pixels(volume)
     image = _store_atlas(ATLAS_PREFIX + volume_object_name, pixels)
-    lookup = _lookup_group(LOOKUP_PREFIX + volume_object_name, image, layout)
-    coefficient = _coefficient_group(COEFFICIENT_PREFIX + volume_object_name, lookup, layout)
+    lookup = _lookup_group(LOOKUP_PREFIX + volume_object_name, image, layout, layout.relocated)
+    coefficient = _coefficient_group(COEFFICIENT_PREFIX + volume_object_name, lookup, layout, layout.relocated)
     visibility = (layout, lookup)
     if fine is None:  # at refinement 1 the visibility sits in the main atlas: drop a finer one's datablocks
         _remove(bpy.data.node_groups, VISIBILITY_LOOKUP_PREFIX + volume_object_name)
@@ -164,7 +179,7 @@ def build_preview(volume, volume_object_name, preview_lmax=PREVIEW_LMAX):
     else:
         fine_image = _store_atlas(VISIBILITY_PREFIX + volume_object_name, fine[1])
         visibility = (fine[0], _lookup_group(VISIBILITY_LOOKUP_PREFIX + volume_object_name, fine_image, fine[0]))
-    _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax)
+    _build_graph(tree, volume, (layout, image), coefficient, visibility, preview_lmax)
     bands = preview_bands(volume.lmax, preview_lmax)
     note = f"SH bands {', '.join(map(str, bands))} of a volume of order {volume.lmax}"
     omitted = omitted_bands(volume.lmax, preview_lmax)
@@ -184,57 +199,69 @@ def _remove(collection, name):
         collection.remove(collection[name])
 
 
-def _lookup_group(name, image, layout):
+def _lookup_group(name, image, layout, weighted=False):
     """Group: the trilinear blend of one tile column, written out in float32 arithmetic from the 8 corner
-    probes, each fetched at its texel centre with closest-texel lookups.
+    probes, each fetched at its texel centre with closest-texel lookups; ``weighted``: the blend of the 8
+    with the weights given (``_corner_sockets``).
 
     GPU filtering is not used: EEVEE samples 'Linear' images with mipmaps and anisotropic filtering, off
     the bilinear ramp by up to a tenth of the step between two texels, which broke the blend at cell and slice
     boundaries (docs/preview.md, "EEVEE")."""
-    tree = _group_tree(name, _LOOKUP_SOCKETS)
+    tree = _group_tree(name, _lookup_sockets(weighted))
     nodes = NodeBuilder(tree)
     group_in = nodes.node("NodeGroupInput").outputs
-    tile_width, tile_height = layout.tile_size
-    scale = (1.0 / layout.width, 1.0 / layout.height, 0.0)
     nodes.stage = 1
-    texel = nodes.vector("ADD", nodes.after(group_in["After"], group_in["Texel"]),
-                         nodes.combine(nodes.math("MULTIPLY", group_in["Column"], float(tile_width)), 0.0, 0.0))
-    fraction = nodes.separate(group_in["Fraction"])
-    corners = {}
-    for dk in (0, 1):
-        for dj in (0, 1):
-            for di in (0, 1):
-                nodes.stage = 2
-                offset = (di * scale[0], (dj + dk * tile_height) * scale[1], 0.0)
-                uv = nodes.vector("MULTIPLY_ADD", texel, scale, offset)
-                nodes.stage = 3
-                corners[di, dj, dk] = nodes.texel(image, uv)
+    column = nodes.math("MULTIPLY", group_in["Column"], float(layout.tile_size[0]))
+    texel = nodes.vector("ADD", nodes.after(group_in["After"], group_in["Texel"]), nodes.combine(column, 0.0, 0.0))
+    corners = _corner_texels(nodes, image, layout, texel)
     nodes.stage = 4
-    along_x = {(dj, dk): nodes.mix(corners[0, dj, dk], corners[1, dj, dk], fraction[0])
-               for dj in (0, 1) for dk in (0, 1)}
-    nodes.stage = 5
-    along_y = {dk: nodes.mix(along_x[0, dk], along_x[1, dk], fraction[1]) for dk in (0, 1)}
-    nodes.stage = 6
-    value = nodes.mix(along_y[0], along_y[1], fraction[2])
+    if weighted:
+        weights = [component for name in _WEIGHT_NAMES for component in nodes.separate(group_in[name])]
+        value = nodes.weighted_sum((weights[di + 2 * dj + 4 * dk], corners[di, dj, dk]) for di, dj, dk in corners)
+    else:
+        fraction = nodes.separate(group_in["Fraction"])
+        along_x = {(dj, dk): nodes.mix(corners[0, dj, dk], corners[1, dj, dk], fraction[0])
+                   for dj in (0, 1) for dk in (0, 1)}
+        nodes.stage = 5
+        along_y = {dk: nodes.mix(along_x[0, dk], along_x[1, dk], fraction[1]) for dk in (0, 1)}
+        nodes.stage = 6
+        value = nodes.mix(along_y[0], along_y[1], fraction[2])
     nodes.stage = 7
     nodes.feed(nodes.node("NodeGroupOutput").inputs["Value"], value)
     return tree
 
 
-def _coefficient_group(name, lookup, layout):
-    """Group: coefficient k at the shading point, mix(T(c_k), T(d_k) + Taylor . T(g_k), Use Gradients).
+def _corner_texels(nodes, image, layout, texel):
+    """The 8 corner texels {(di, dj, dk): colour socket} of ``image`` around ``texel``, the lower corner's
+    texel centre in the wanted tile column."""
+    scale = (1.0 / layout.width, 1.0 / layout.height, 0.0)
+    corners = {}
+    for dk in (0, 1):
+        for dj in (0, 1):
+            for di in (0, 1):
+                nodes.stage = 2
+                offset = (di * scale[0], (dj + dk * layout.tile_size[1]) * scale[1], 0.0)
+                uv = nodes.vector("MULTIPLY_ADD", texel, scale, offset)
+                nodes.stage = 3
+                corners[di, dj, dk] = nodes.texel(image, uv)
+    return corners
+
+
+def _coefficient_group(name, lookup, layout, weighted=False):
+    """Group: coefficient k at the shading point, mix(T(c_k), T(d_k) + Taylor . T(g_k), Use Gradients), T the
+    blend of ``lookup`` (by fractions, or ``weighted``).
 
     Column ``("q", k)`` of a quantity q is its column of k = 0 plus k (AtlasLayout lays them out so)."""
-    tree = _group_tree(name, _COEFFICIENT_SOCKETS)
+    tree = _group_tree(name, _coefficient_sockets(weighted))
     nodes = NodeBuilder(tree)
     group_in = nodes.node("NodeGroupInput").outputs
+    corner_inputs = {entry[1]: group_in[entry[1]] for entry in _corner_sockets(weighted)}
 
     def fetch(first_column):
         nodes.stage = 1
         column = nodes.math("ADD", group_in["Index"], float(layout.column(first_column)))
         nodes.stage = 2
-        return nodes.group(lookup, Texel=group_in["Texel"], Fraction=group_in["Fraction"],
-                           After=group_in["After"], Column=column)["Value"]
+        return nodes.group(lookup, Column=column, **corner_inputs)["Value"]
 
     value = fetch(("c", 0))
     if layout.with_gradients:
@@ -249,9 +276,10 @@ def _coefficient_group(name, lookup, layout):
     return tree
 
 
-def _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax):
-    """The main group. ``visibility``: (layout, lookup group) of the lamps' visibility tiles, the main
-    atlas's own or the finer grid's."""
+def _build_graph(tree, volume, atlas, coefficient, visibility, preview_lmax):
+    """The main group. ``atlas``: (layout, image) of the main atlas; ``visibility``: (layout, lookup group)
+    of the lamps' visibility tiles, the main atlas's own or the finer grid's."""
+    layout, image = atlas
     nodes = NodeBuilder(tree)
     group_in = nodes.node("NodeGroupInput").outputs
     geometry = nodes.node("ShaderNodeNewGeometry").outputs
@@ -269,14 +297,21 @@ def _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax):
     # (half a cell further), exactly as ProbeVolume.sample does; the half gradients step to 2 u_taylor - u_weights.
     nodes.stage = 2
     grid_from_world = volume.grid_from_world
-    grid, taylor = [], []
+    grid, taylor, unclamped = [], [], []
     for axis, count in enumerate(layout.resolution):
         row = tuple(float(v) for v in grid_from_world[axis, :3])
         coordinate = nodes.math("ADD", nodes.vector("DOT_PRODUCT", position, row), float(grid_from_world[axis, 3]))
+        unclamped.append(coordinate)
         grid.append(nodes.clamp(coordinate, 0.0, count - 1.0))
         taylor.append(nodes.math("MULTIPLY_ADD", nodes.clamp(coordinate, -0.5, count - 0.5), 2.0,
                                  nodes.math("MULTIPLY", grid[-1], -1.0)))
     corners = _corner_coordinates(nodes, layout, grid)
+    sh_corners = corners
+    if layout.relocated:  # weights for both lookups: by side for the SH, trilinear for the lamps' visibility
+        trilinear = _trilinear_weights(nodes, corners["Fraction"])
+        sh_corners = {"Texel": corners["Texel"],
+                      **_side_weights(nodes, layout, image, corners["Texel"], nodes.combine(*unclamped), trilinear)}
+        corners = {"Texel": corners["Texel"], **_weight_inputs(nodes, trilinear)}
     taylor = nodes.combine(*taylor)
 
     # Each term is accumulated before the next one's lookups start (the After inputs): Cycles' SVM has a
@@ -286,7 +321,7 @@ def _build_graph(tree, volume, layout, coefficient, visibility, preview_lmax):
     irradiance = None
     for k, weight in enumerate(weights):
         value = nodes.group(coefficient, Index=float(k), Taylor=taylor, After=irradiance,
-                            **{"Use Gradients": group_in["Use Gradients"]}, **corners)["Value"]
+                            **{"Use Gradients": group_in["Use Gradients"]}, **sh_corners)["Value"]
         term = nodes.vector("SCALE", value, scale=weight)
         irradiance = term if irradiance is None else nodes.vector("ADD", irradiance, term)
 
@@ -350,6 +385,41 @@ def _corner_coordinates(nodes, layout, grid):
         row = nodes.math("MULTIPLY_ADD", lower[2], float(layout.tile_size[1]), row)
     column = nodes.math("ADD", lower[0], TILE_BORDER + 0.5) if layout.resolution[0] > 1 else TILE_BORDER + 0.5
     return {"Texel": nodes.combine(column, row, 0.0), "Fraction": nodes.combine(*fraction)}
+
+
+def _trilinear_weights(nodes, fraction):
+    """The 8 trilinear weights [corner di + 2 dj + 4 dk] of the fractions socket ``fraction``."""
+    nodes.stage = 4
+    f = nodes.separate(fraction)
+    factors = [(nodes.math("SUBTRACT", 1.0, f[axis]), f[axis]) for axis in range(3)]
+    planar = {(di, dj): nodes.math("MULTIPLY", factors[0][di], factors[1][dj]) for dj in (0, 1) for di in (0, 1)}
+    return [nodes.math("MULTIPLY", planar[di, dj], factors[2][dk]) for dk in (0, 1) for dj in (0, 1) for di in (0, 1)]
+
+
+def _weight_inputs(nodes, weights):
+    """The lookups' weight inputs (``_WEIGHT_NAMES``) holding the 8 ``weights``."""
+    padded = list(weights) + [0.0]
+    return {name: nodes.combine(*padded[3 * n:3 * n + 3]) for n, name in enumerate(_WEIGHT_NAMES)}
+
+
+def _side_weights(nodes, layout, image, texel, grid, trilinear):
+    """The lookups' weight inputs of a volume with relocated probes, as ``ProbeVolume.corner_weights``: each
+    corner's ``trilinear`` weight times its side factor max(floor, clamp(u . q - b, 0, 1)) (planes from the
+    atlas's side tiles, u the unclamped grid coordinates ``grid``), renormalised."""
+    planes = {part: _corner_texels(nodes, image, layout, nodes.vector(
+        "ADD", texel, (float(layout.column(("side", part)) * layout.tile_size[0]), 0.0, 0.0))) for part in ("q", "b")}
+    nodes.stage = 5
+    scaled = []
+    for (di, dj, dk), covector in planes["q"].items():
+        offset = nodes.separate(planes["b"][di, dj, dk])[0]
+        along = nodes.math("SUBTRACT", nodes.vector("DOT_PRODUCT", grid, covector), offset)
+        factor = nodes.math("MAXIMUM", nodes.clamp(along, 0.0, 1.0), validity.SIDE_FACTOR_FLOOR)
+        scaled.append(nodes.math("MULTIPLY", trilinear[di + 2 * dj + 4 * dk], factor))
+    nodes.stage = 6
+    total = scaled[0]
+    for weight in scaled[1:]:
+        total = nodes.math("ADD", total, weight)
+    return _weight_inputs(nodes, [nodes.math("DIVIDE", weight, total) for weight in scaled])
 
 
 def _irradiance_weights(nodes, normal, lmax, preview_lmax):
