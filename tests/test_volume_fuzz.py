@@ -1,7 +1,7 @@
 """Fuzzing the probe-file reader: mutated valid files either load cleanly or raise ProbeFileError.
 
-Valid files of format versions 1 and 2 (a refined visibility grid). Mutations: bit flips, truncations,
-header edits (attribute values, sizes, names, JSON text, channel names), inserted and deleted bytes,
+Valid files of format versions 1, 2 (a refined visibility grid) and 3 (relocated probes). Mutations: bit
+flips, truncations, header edits (attribute values, sizes, names, JSON text, channel names), inserted and deleted bytes,
 appended junk, spliced files and NaN or Inf written over a stored value. Nothing may reach OpenEXR in a
 state it complains about: the C++ library must print nothing. Every kind of mutation must produce
 refusals, and a NaN or Inf anywhere in the pixel data always is one.
@@ -52,9 +52,12 @@ def fake_lamps_module(monkeypatch):
 def valid_files():
     rng = np.random.default_rng(2024)
 
-    def make(resolution, lmax, gradients, lamps, refinement=(1, 1, 1)):
+    def make(resolution, lmax, gradients, lamps, refinement=(1, 1, 1), relocated=False):
         count = (lmax + 1) ** 2
         fine = tuple(n * k for n, k in zip(resolution, refinement))
+        relocation = np.zeros(resolution + (3,))
+        if relocated:
+            relocation[0, 0, 0] = rng.normal(size=3)
         return ProbeVolume(
             resolution,
             local_from_grid(resolution, 1.5),
@@ -69,10 +72,12 @@ def valid_files():
             settings={"lmax": lmax, "samples": 8, "seed": 3},
             metadata={"scene": "fuzz", "chunk": [0, 1]},
             visibility_refinement=refinement,
+            relocation=relocation,
         ).to_bytes()
 
     return [make((3, 2, 4), 1, True, 1), make((1, 1, 1), 0, False, 0), make((8, 8, 1), 2, True, 2),
-            make((3, 2, 2), 1, True, 1, (2, 1, 3)), make((2, 1, 1), 0, False, 2, (2, 2, 2))]
+            make((3, 2, 2), 1, True, 1, (2, 1, 3)), make((2, 1, 1), 0, False, 2, (2, 2, 2)),
+            make((2, 3, 2), 1, False, 1, relocated=True)]
 
 
 def attribute_spans(data):
@@ -179,7 +184,7 @@ def test_mutated_files_load_cleanly_or_raise_probe_file_error(fake_lamps_module,
         again = ProbeVolume(loaded.resolution, loaded.world_from_grid, loaded.lmax, loaded.coefficients,
                             loaded.gradients, loaded.backface_fraction, loaded.probe_state, loaded.noise,
                             loaded.lamps, loaded.lamp_visibility, loaded.settings, loaded.metadata,
-                            loaded.visibility_refinement)
+                            loaded.visibility_refinement, loaded.relocation)
         assert again == loaded
         assert ProbeVolume.from_bytes(loaded.to_bytes()) == loaded
         assert np.all(np.isfinite(loaded.coefficients))
