@@ -18,7 +18,9 @@ error, printed as the noise floor.
 The preview with gradients is also rendered in EEVEE and in Cycles (which evaluates the node group
 exactly) at one sample per pixel centre, and compared per pixel over the pixels with no silhouette or
 crease within two pixels: ``OUT/demo_eevee.png`` shows the EEVEE frame, the Cycles frame and their
-difference (white at EEVEE_SCALE), and the median, p90, p99 and max of the difference are printed.
+difference (white at EEVEE_SCALE), and the median, p90, p99 and max of the difference are printed. The
+Cycles frame is also compared with ``ProbeVolume.irradiance`` at the points the pixel centres see, over the
+flat-shaded pixels: the node group's largest error.
 """
 
 import math
@@ -134,7 +136,7 @@ def run(args):
     errors = {use: _relative_error(previews[use], reference) for use in (True, False)}
     # Halves of independent error s: their difference has s sqrt 2, their mean s / sqrt 2, half the difference.
     noise = _relative_error(references[0], references[1]) / 2.0
-    node_error = _node_group_error(volume, pixels, previews)
+    node_error = _node_group_error(volume, pixels, eevee_frames['CYCLES'][..., :3])
 
     picture_path = os.path.join(args.out, "demo_preview.png")
     exposure = 0.8 / max(float(np.percentile(reference, 99)), 1e-6)  # the same for all four pictures
@@ -165,7 +167,8 @@ def run(args):
     else:
         print("demo: EEVEE vs Cycles, the same preview: no pixel away from edges in this small a picture")
     if node_error is not None:
-        print(f"demo: node group vs ProbeVolume.irradiance on flat faces: max relative error {node_error:.2e}")
+        print(f"demo: node group at the pixel centres vs ProbeVolume.irradiance on flat faces: max relative error "
+              f"{node_error:.2e}")
     print(f"demo: total {time.perf_counter() - started:.1f} s")
     return 0
 
@@ -230,18 +233,17 @@ def _relative_error(image, reference, floor=1e-6):
     return np.max(np.abs(image - reference), axis=-1) / np.maximum(np.max(reference, axis=-1), floor)
 
 
-def _node_group_error(volume, pixels, previews):
-    """Largest relative difference between the rendered preview and ``volume.irradiance() / pi`` over the
-    flat-shaded pixels, with and without gradients; None when the view has none."""
+def _node_group_error(volume, pixels, centred):
+    """Largest relative difference between the preview (with gradients) rendered by Cycles at the pixel
+    centres, ``centred``, and ``volume.irradiance() / pi`` at the points those centres see, over the
+    flat-shaded pixels: the same points, so nothing but the node group's arithmetic differs (an anti-aliased
+    frame would also average each pixel's footprint). None when the view has none."""
     selected = pixels.flat & pixels.full
     inside = selected[pixels.hit]
     if not inside.any():
         return None
-    worst = 0.0
-    for use_gradients, image in previews.items():
-        truth = volume.irradiance(pixels.points[inside], pixels.normals[inside], use_gradients=use_gradients) / math.pi
-        worst = max(worst, float(np.max(_relative_error(image[selected], truth))))
-    return worst
+    truth = volume.irradiance(pixels.points[inside], pixels.normals[inside]) / math.pi
+    return float(np.max(_relative_error(centred[selected], truth)))
 
 
 def _display(linear, exposure):
