@@ -1,13 +1,16 @@
 """What the preview material costs: EEVEE's uniform block, and frame times against a plain diffuse frame.
 
 Run:   .venv-4.5/bin/python benchmarks/preview_cost.py uniforms [--orders 1 2 4] [--lamps 0 1 5 8] [--refinements 1 2]
+           [--relocated]
        .venv/bin/python benchmarks/preview_cost.py frames [--engines CYCLES EEVEE] [--orders 2 4] [--refinements 1 2]
-           [--repeats 5]
+           [--repeats 5] [--relocated]
        .venv/bin/python benchmarks/preview_cost.py build [--orders 1 2 4] [--repeats 5]
 
 Both use a volume of a 3 x 4 x 2 grid with gradients and on-the-fly lamps of every kind in turn (point,
 sphere, spot, sun, rectangle, disc, ...; a round area lamp is 64 edges of node graph): only the graph's
-structure matters, not the values (docs/preview.md, "Cost and structure").
+structure matters, not the values (docs/preview.md, "Cost and structure"). With ``--relocated`` each
+setting is measured again with two of its probes relocated, whose side weights the graph then computes
+(docs/accuracy.md, "Relocated probes").
 
 ``uniforms``: EEVEE keeps a material's node constants in one uniform block, ``node_tree`` (unlinked
 inputs that show their value, image textures' mapping matrices); Blender 4.5's EEVEE refuses to link a
@@ -55,10 +58,11 @@ FRAME_SAMPLES = 4
 TOO_BIG = re.compile(r"Uniform block node_tree too big \((\d+)/(\d+)\)")
 
 
-def volume(lmax, lamp_count, refinement=1):
+def volume(lmax, lamp_count, refinement=1, relocated=False):
     """A ProbeVolume with gradients and ``lamp_count`` on-the-fly lamps (point, sphere, spot, sun,
     rectangle, disc, ...) whose visibility grid is ``refinement`` times finer than the probes' (its own
-    atlas and lookup when above 1); only the graph's structure matters here, not the values."""
+    atlas and lookup when above 1), and, if ``relocated``, two relocated probes; only the graph's structure
+    matters here, not the values."""
     from mathutils import Euler, Matrix
 
     from sh_probes_addon import sh, visibility_grid
@@ -87,9 +91,13 @@ def volume(lmax, lamp_count, refinement=1):
     count = sh.coeff_count(lmax)
     coefficients = np.ones(resolution + (count, 3))
     fine = visibility_grid.fine_resolution(resolution, refinement)
+    relocation = np.zeros(resolution + (3,))
+    if relocated:
+        relocation[1, 1, 0] = (0.05, 0.0, 0.02)
+        relocation[2, 3, 1] = (0.0, -0.04, 0.0)
     return ProbeVolume(resolution, local_from_grid(resolution, 1.0), lmax, coefficients,
                        np.zeros(resolution + (3, count, 3)), lamps=lamps, visibility_refinement=refinement,
-                       lamp_visibility=np.ones((lamp_count,) + fine) if lamps else None)
+                       lamp_visibility=np.ones((lamp_count,) + fine) if lamps else None, relocation=relocation)
 
 
 def _colour_mix(nodes, a, b, factor):
@@ -138,14 +146,14 @@ def top_camera(scene, width):
     scene.camera = camera
 
 
-def measure_one(lmax, lamp_count, refinement):
+def measure_one(lmax, lamp_count, refinement, relocated):
     """In this process: render the padded preview in EEVEE (4 x 4 pixels); EEVEE prints the block size."""
     scene = common.fresh_scene()
     bpy.ops.mesh.primitive_plane_add(size=2.0)
     plane = bpy.context.object
     top_camera(scene, 2.0)
     scene.render.resolution_x = scene.render.resolution_y = 4
-    add_pad(preview.apply_preview([plane], volume(lmax, lamp_count, refinement), "Volume"),
+    add_pad(preview.apply_preview([plane], volume(lmax, lamp_count, refinement, bool(relocated)), "Volume"),
             PAD_TEXTURES)
     scene.render.engine = eevee_engine()
     scene.eevee.taa_render_samples = 1
@@ -153,10 +161,10 @@ def measure_one(lmax, lamp_count, refinement):
     bpy.ops.render.render(write_still=True)
 
 
-def block_size(lmax, lamp_count, refinement):
+def block_size(lmax, lamp_count, refinement, relocated):
     """(block bytes, limit bytes) of the preview of an order-``lmax`` volume with ``lamp_count`` lamps."""
     command = [sys.executable, os.path.abspath(__file__), "uniforms", "--one", str(lmax), str(lamp_count),
-               str(refinement)]
+               str(refinement), str(int(relocated))]
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     sizes = TOO_BIG.findall(result.stdout + result.stderr)
     if not sizes:
@@ -205,7 +213,7 @@ def _medians(seconds):
     return tuple(statistics.median(column) for column in zip(*seconds))
 
 
-def frames(engines, orders, refinements, repeats):
+def frames(engines, orders, refinements, repeats, relocations):
     scene, objects = frames_scene()
     white = plain_material()
     rows = []
@@ -220,18 +228,20 @@ def frames(engines, orders, refinements, repeats):
             plain, plain_cpu = _medians(plain_seconds)
             for lmax in orders:
                 for refinement in refinements:
-                    preview.apply_preview(objects, volume(lmax, 5, refinement), "Volume")
-                    preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
-                    preview.remove_preview(objects)
-                    print(f"{engine}, order {lmax}, refinement {refinement}: preview {preview_first}, "
-                          f"then {previewed}", flush=True)
-                    wall, cpu = _medians(previewed)
-                    rows.append([engine, lmax, refinement, f"{plain_first[0]:.1f} / {preview_first[0]:.1f}",
-                                 f"{plain:.2f} / {plain_cpu:.2f}", f"{wall:.2f} / {cpu:.2f}", f"{wall / plain:.2f}",
-                                 f"{cpu / plain_cpu:.2f}"])
+                    for relocated in relocations:
+                        preview.apply_preview(objects, volume(lmax, 5, refinement, relocated), "Volume")
+                        preview_first, previewed = frame_seconds(scene, engine, repeats, directory)
+                        preview.remove_preview(objects)
+                        print(f"{engine}, order {lmax}, refinement {refinement}, relocated {relocated}: preview "
+                              f"{preview_first}, then {previewed}", flush=True)
+                        wall, cpu = _medians(previewed)
+                        rows.append([engine, lmax, refinement, 2 if relocated else 0,
+                                     f"{plain_first[0]:.1f} / {preview_first[0]:.1f}", f"{plain:.2f} / {plain_cpu:.2f}",
+                                     f"{wall:.2f} / {cpu:.2f}", f"{wall / plain:.2f}", f"{cpu / plain_cpu:.2f}"])
     print(f"\nFrame times, {FRAME_SIZE} x {FRAME_SIZE} px, {FRAME_SAMPLES} samples, 5 lamps, median of {repeats} "
           f"after a first frame, Blender {bpy.app.version_string}")
-    print(common.markdown_table(["engine", "order", "visibility refinement", "first frame wall s (plain / preview)",
+    print(common.markdown_table(["engine", "order", "visibility refinement", "relocated probes",
+                                 "first frame wall s (plain / preview)",
                                  "plain diffuse s (wall / CPU)", "preview s (wall / CPU)", "wall ratio", "CPU ratio"],
                                 rows))
 
@@ -258,18 +268,20 @@ def build(orders, repeats):
                                 rows))
 
 
-def uniforms(orders, lamp_counts, refinements):
+def uniforms(orders, lamp_counts, refinements, relocations):
     rows = []
     for lmax in orders:
         for lamp_count in lamp_counts:
             for refinement in refinements if lamp_count else [1]:
-                size, limit = block_size(lmax, lamp_count, refinement)
-                rows.append([lmax, lamp_count, refinement, size, f"{100.0 * size / limit:.1f}%"])
-                print(f"order {lmax}, {lamp_count} lamps, refinement {refinement}: {size} bytes of {limit}",
-                      flush=True)
+                for relocated in relocations:
+                    size, limit = block_size(lmax, lamp_count, refinement, relocated)
+                    rows.append([lmax, lamp_count, refinement, 2 if relocated else 0, size,
+                                 f"{100.0 * size / limit:.1f}%"])
+                    print(f"order {lmax}, {lamp_count} lamps, refinement {refinement}, relocated {relocated}: "
+                          f"{size} bytes of {limit}", flush=True)
     print(f"\nEEVEE's node_tree uniform block of the preview material (gradients on), Blender {bpy.app.version_string}")
-    print(common.markdown_table(["order", "on-the-fly lamps", "visibility refinement", "block bytes",
-                                 "share of the limit"], rows))
+    print(common.markdown_table(["order", "on-the-fly lamps", "visibility refinement", "relocated probes",
+                                 "block bytes", "share of the limit"], rows))
 
 
 def main(argv=None):
@@ -279,24 +291,27 @@ def main(argv=None):
     uniform_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
     uniform_parser.add_argument("--lamps", nargs="+", type=int, default=[0, 1, 5, 8])
     uniform_parser.add_argument("--refinements", nargs="+", type=int, default=[1, 2])
-    uniform_parser.add_argument("--one", nargs=3, type=int, help=argparse.SUPPRESS)
+    uniform_parser.add_argument("--relocated", action="store_true", help="also with two relocated probes")
+    uniform_parser.add_argument("--one", nargs=4, type=int, help=argparse.SUPPRESS)
     frame_parser = commands.add_parser("frames", help="frame times against a plain diffuse frame")
     frame_parser.add_argument("--engines", nargs="+", choices=["CYCLES", "EEVEE"], default=["CYCLES", "EEVEE"])
     frame_parser.add_argument("--orders", nargs="+", type=int, default=[2, 4])
     frame_parser.add_argument("--refinements", nargs="+", type=int, default=[1])
     frame_parser.add_argument("--repeats", type=int, default=5)
+    frame_parser.add_argument("--relocated", action="store_true", help="also with two relocated probes")
     build_parser = commands.add_parser("build", help="seconds to build the node group per order")
     build_parser.add_argument("--orders", nargs="+", type=int, default=[1, 2, 4])
     build_parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     if args.command == "frames":
-        frames(args.engines, args.orders, args.refinements, args.repeats)
+        frames(args.engines, args.orders, args.refinements, args.repeats,
+               [False, True] if args.relocated else [False])
     elif args.command == "build":
         build(args.orders, args.repeats)
     elif args.one:
         measure_one(*args.one)
     else:
-        uniforms(args.orders, args.lamps, args.refinements)
+        uniforms(args.orders, args.lamps, args.refinements, [False, True] if args.relocated else [False])
 
 
 if __name__ == "__main__":

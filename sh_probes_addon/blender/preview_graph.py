@@ -100,13 +100,14 @@ _TEXEL_SOCKET = ("INPUT", "Texel", "NodeSocketVector",
                  "Atlas texel coordinates (not normalised) of the centre of the lower corner probe, tile column 0")
 _AFTER_SOCKET = ("INPUT", "After", "NodeSocketVector", "Fetch only once this is computed (orders Cycles' evaluation)")
 # How a lookup weighs its 8 corners: by the point's fractions in its cell (trilinear), or, in a volume with
-# relocated probes, by 8 weights computed in the main group (corner di + 2 dj + 4 dk, three per socket).
+# relocated probes, by 8 weights computed in the main group (corner di + 2 dj + 4 dk; float sockets, so the
+# lookup needs no node to split them).
 _FRACTION_SOCKETS = (
     ("INPUT", "Fraction", "NodeSocketVector", "Trilinear weights: the point's position in its cell, 0 to 1 per axis"),
 )
-_WEIGHT_NAMES = ("Weights A", "Weights B", "Weights C")
-_WEIGHT_SOCKETS = tuple(("INPUT", name, "NodeSocketVector", f"Weights of corners {3 * n} to {min(3 * n + 2, 7)}")
-                        for n, name in enumerate(_WEIGHT_NAMES))
+_WEIGHT_NAMES = tuple(f"Weight {corner}" for corner in range(8))
+_WEIGHT_SOCKETS = tuple(("INPUT", name, "NodeSocketFloat", f"Weight of corner {corner} (di + 2 dj + 4 dk)")
+                        for corner, name in enumerate(_WEIGHT_NAMES))
 
 
 def _corner_sockets(weighted):
@@ -215,9 +216,13 @@ def _lookup_group(name, image, layout, weighted=False):
     texel = nodes.vector("ADD", nodes.after(group_in["After"], group_in["Texel"]), nodes.combine(column, 0.0, 0.0))
     corners = _corner_texels(nodes, image, layout, texel)
     nodes.stage = 4
-    if weighted:
-        weights = [component for name in _WEIGHT_NAMES for component in nodes.separate(group_in[name])]
-        value = nodes.weighted_sum((weights[di + 2 * dj + 4 * dk], corners[di, dj, dk]) for di, dj, dk in corners)
+    if weighted:  # one multiply-add per corner (a float input reads as (w, w, w)): as many nodes as 7 mixes
+        weights = [group_in[name] for name in _WEIGHT_NAMES]
+        value = None
+        for di, dj, dk in corners:
+            weight, texel = weights[di + 2 * dj + 4 * dk], corners[di, dj, dk]
+            value = (nodes.vector("SCALE", texel, scale=weight) if value is None
+                     else nodes.vector("MULTIPLY_ADD", texel, weight, value))
     else:
         fraction = nodes.separate(group_in["Fraction"])
         along_x = {(dj, dk): nodes.mix(corners[0, dj, dk], corners[1, dj, dk], fraction[0])
@@ -311,7 +316,7 @@ def _build_graph(tree, volume, atlas, coefficient, visibility, preview_lmax):
         trilinear = _trilinear_weights(nodes, corners["Fraction"])
         sh_corners = {"Texel": corners["Texel"],
                       **_side_weights(nodes, layout, image, corners["Texel"], nodes.combine(*unclamped), trilinear)}
-        corners = {"Texel": corners["Texel"], **_weight_inputs(nodes, trilinear)}
+        corners = {"Texel": corners["Texel"], **_weight_inputs(trilinear)}
     taylor = nodes.combine(*taylor)
 
     # Each term is accumulated before the next one's lookups start (the After inputs): Cycles' SVM has a
@@ -396,10 +401,9 @@ def _trilinear_weights(nodes, fraction):
     return [nodes.math("MULTIPLY", planar[di, dj], factors[2][dk]) for dk in (0, 1) for dj in (0, 1) for di in (0, 1)]
 
 
-def _weight_inputs(nodes, weights):
+def _weight_inputs(weights):
     """The lookups' weight inputs (``_WEIGHT_NAMES``) holding the 8 ``weights``."""
-    padded = list(weights) + [0.0]
-    return {name: nodes.combine(*padded[3 * n:3 * n + 3]) for n, name in enumerate(_WEIGHT_NAMES)}
+    return dict(zip(_WEIGHT_NAMES, weights, strict=True))
 
 
 def _side_weights(nodes, layout, image, texel, grid, trilinear):
@@ -419,7 +423,7 @@ def _side_weights(nodes, layout, image, texel, grid, trilinear):
     total = scaled[0]
     for weight in scaled[1:]:
         total = nodes.math("ADD", total, weight)
-    return _weight_inputs(nodes, [nodes.math("DIVIDE", weight, total) for weight in scaled])
+    return _weight_inputs([nodes.math("DIVIDE", weight, total) for weight in scaled])
 
 
 def _irradiance_weights(nodes, normal, lmax, preview_lmax):
