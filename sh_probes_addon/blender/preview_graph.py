@@ -216,13 +216,13 @@ def _lookup_group(name, image, layout, weighted=False):
     texel = nodes.vector("ADD", nodes.after(group_in["After"], group_in["Texel"]), nodes.combine(column, 0.0, 0.0))
     corners = _corner_texels(nodes, image, layout, texel)
     nodes.stage = 4
-    if weighted:  # one multiply-add per corner (a float input reads as (w, w, w)): as many nodes as 7 mixes
+    if weighted:  # a multiply-add per corner after the first (a float input reads as (w, w, w)): 8 nodes
         weights = [group_in[name] for name in _WEIGHT_NAMES]
         value = None
         for di, dj, dk in corners:
-            weight, texel = weights[di + 2 * dj + 4 * dk], corners[di, dj, dk]
-            value = (nodes.vector("SCALE", texel, scale=weight) if value is None
-                     else nodes.vector("MULTIPLY_ADD", texel, weight, value))
+            weight, colour = weights[di + 2 * dj + 4 * dk], corners[di, dj, dk]
+            value = (nodes.vector("SCALE", colour, scale=weight) if value is None
+                     else nodes.vector("MULTIPLY_ADD", colour, weight, value))
     else:
         fraction = nodes.separate(group_in["Fraction"])
         along_x = {(dj, dk): nodes.mix(corners[0, dj, dk], corners[1, dj, dk], fraction[0])
