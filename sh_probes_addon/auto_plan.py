@@ -45,7 +45,6 @@ from .quality import (
     zonal_fit,
 )
 from .settings import BakeSettings
-from .volume import ProbeVolume
 
 __all__ = ["CheckView", "AutoPlan"]
 
@@ -346,13 +345,10 @@ class AutoPlan:
         coefficients, gradients = self._window(coefficients, gradients)
         kept_settings = dict(settings.to_dict(), lmax=order, visibility_refinement=list(volume.visibility_refinement),
                              gradient_mode=self.working_settings.gradient_mode if gradients is not None else "NONE")
-        kept = ProbeVolume(
-            shape, volume.world_from_grid, order, coefficients.reshape(shape + (count, 3)),
+        kept = volume.replace(  # every other field, per probe or not, carries over
+            lmax=order, coefficients=coefficients.reshape(shape + (count, 3)),
             gradients=None if gradients is None else gradients.reshape(shape + (3, count, 3)),
-            backface_fraction=volume.backface_fraction, probe_state=volume.probe_state, relocation=volume.relocation,
-            noise=volume.noise, lamps=volume.lamps, lamp_visibility=volume.lamp_visibility, settings=kept_settings,
-            visibility_refinement=volume.visibility_refinement,
-        )
+            settings=kept_settings)
         if view is not None and kept.lamps and node_visibility is not None:
             rows = np.flatnonzero(~baked) if baked is not None else np.arange(len(view.lamps))
             kept = self.choose_visibility(kept, view, rows, node_visibility)
