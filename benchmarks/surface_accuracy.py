@@ -22,6 +22,9 @@ as baked, by side (``side_line``). The truth renders at 8192 spp here
 
 Run: nice .venv/bin/python benchmarks/surface_accuracy.py [--scenes room outdoor courtyard] [--tolerances 0.03]
      [--repeats 5] (the median times of that many bakes per row, each after a default bake) [--points 480]
+     [--addon-defaults] (the default row is the add-on's defaults, 64 spp at capture 16, on issue 11's grids,
+     bake_accuracy.DEFAULT_GRIDS, instead of the scene's own settings; Auto starts from those too)
+     [--full-cast] (each Auto bake again with its visibility grid cast at every node, not coarse to fine)
 """
 
 import argparse
@@ -37,9 +40,11 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import scenes  # noqa: E402
-from sh_probes_addon import surface_error  # noqa: E402
+from benchmarks.bake_accuracy import DEFAULT_GRIDS  # noqa: E402
+from sh_probes_addon import auto_visibility, surface_error, visibility_grid  # noqa: E402
 from sh_probes_addon.blender.bake import bake_volume  # noqa: E402
 from sh_probes_truth.plane import plane_truth  # noqa: E402
+from sh_probes_addon.settings import BakeSettings  # noqa: E402
 from sh_probes_addon.volume import local_from_grid  # noqa: E402
 
 POINTS = 120
@@ -105,6 +110,28 @@ def tail_line(label, volume, held, interpolated):
     worst = np.argsort(-interpolated)[:10]
     return (f"{label}: {tail_text(interpolated)}; visibility cast at the points: {tail_text(cast)}; "
             f"{int(np.sum(cast[worst] <= MAX_AIM))} of the 10 worst points fall under {100 * MAX_AIM:g} %")
+
+
+def full_cast_line(label, bench, settings, held, result, errors):
+    """``--full-cast``'s line for one Auto bake (``result``, its ``point_errors`` ``errors``): the same bake
+    with the visibility grid cast at every node (``auto_visibility.COARSE_TO_FINE`` out of reach), its errors
+    at ``held``, how many nodes read otherwise, and both bakes' shadow-ray seconds and rays."""
+    saved = auto_visibility.COARSE_TO_FINE
+    auto_visibility.COARSE_TO_FINE = 2 * visibility_grid.MAX_REFINEMENT
+    try:
+        full = bake_volume(bpy.context.scene, bench.volume, settings)
+    finally:
+        auto_visibility.COARSE_TO_FINE = saved
+    ours, theirs = result.volume.lamp_visibility, full.volume.lamp_visibility
+    differing = int(np.count_nonzero(np.abs(ours - theirs) > 0.01)) if ours.shape == theirs.shape else "-"
+
+    def cost(run):
+        rays = run.report["visibility"]["shadow_rays"]
+        return f"{run.report['timings']['lamps']:.2f} s, {rays['nodes']:,} node and {rays['node_survey']:,} survey rays"
+    def text(values):
+        return " / ".join(map(percent, summary(values)))
+    return (f"{label}: cast at every node: {text(point_errors(full.volume, *held))} (coarse to fine: {text(errors)}); "
+            f"{differing} of {ours.size:,} nodes off by over 0.01; shadow rays {cost(full)} -> {cost(result)}")
 
 
 def side_line(label, volume, held, interpolated):
@@ -199,6 +226,12 @@ def main(argv=None):
     parser.add_argument("--exact-visibility", action="store_true",
                         help="also print each bake's tail (share over 12 %%, p99, max) with the on-the-fly lamps' "
                              "visibility cast at the points")
+    parser.add_argument("--addon-defaults", action="store_true",
+                        help="bake the add-on's default settings on bake_accuracy.py's grid of each scene (issue "
+                             "11's), not the scene's own, as the default row and Auto's start")
+    parser.add_argument("--full-cast", action="store_true",
+                        help="bake each Auto row again with its visibility grid cast at every node, not coarse to "
+                             "fine, and print what that changes")
     parser.add_argument("--variants", nargs="*", default=[],
                         help="hand-picked FIXED settings to measure too, e.g. resolution=8,8,6:lamp_mode=ON_THE_FLY")
     args = parser.parse_args(argv)
@@ -209,6 +242,8 @@ def main(argv=None):
     rows = []
     for name in args.scenes:
         bench, held, margin = scene_with_truth(name, args)
+        if args.addon_defaults:
+            bench = bench._replace(settings=BakeSettings(resolution=DEFAULT_GRIDS[name]))
         result, default, errors = timed_bake(bench, bench.settings, held, args.repeats)
         measured_row(rows, (name, "default", *error_cells(errors),
                      "-", "-", "-", "-", *times(default, default), "-", "-"))
@@ -239,6 +274,8 @@ def main(argv=None):
                          f"({len(result.volume.lamps)} on the fly)"))
             if args.exact_visibility:
                 print(tail_line(f"{name} auto {tolerance:g}", result.volume, held, errors), flush=True)
+            if args.full_cast:
+                print(full_cast_line(f"{name} auto {tolerance:g}", bench, settings, held, result, errors), flush=True)
             if result.volume.relocated:
                 print(side_line(f"{name} auto {tolerance:g}", result.volume, held, errors), flush=True)
             seconds = result.report["timings"]

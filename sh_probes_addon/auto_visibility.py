@@ -11,10 +11,11 @@ from . import surface_error, visibility_grid
 from .preview_atlas import AtlasLayout
 from .quality import VISIBILITY_NODES_MAX, refinement_candidates
 
-__all__ = ["EDGE_POINTS", "EDGE_NORMALS", "VisibilityNodes"]
+__all__ = ["EDGE_POINTS", "EDGE_NORMALS", "COARSE_TO_FINE", "VisibilityNodes"]
 
 EDGE_POINTS = 1024  # points drawn in the box to judge the shadow edges: shadow rays only, no render
 EDGE_NORMALS = 4  # random normals per such point
+COARSE_TO_FINE = 4  # from this refinement on, the grid kept is cast coarse to fine (``everywhere``)
 
 
 class VisibilityNodes:
@@ -75,15 +76,24 @@ class VisibilityNodes:
         """``volume`` (its lamps the rows ``rows`` of ``lamps``) at visibility ``refinement``, with the nodes
         ``nodes`` of probes ``probes``' blocks cast by ``node_visibility`` unless cast before; nodes never
         cast read 1."""
-        count = int(np.prod(refinement))
+        field = self._cast(volume, rows, refinement, probes, nodes, node_visibility)[0][rows]
+        return self._with_field(volume, refinement, field)
+
+    def _cast(self, volume, rows, refinement, probes, nodes, node_visibility):
+        """The entry (field, cast) of ``refinement`` on ``volume``'s grid with the nodes ``nodes`` of probes
+        ``probes``' blocks cast by ``node_visibility`` for the lamps ``rows``, those not cast before."""
         field, cast = self._field(refinement, int(np.prod(volume.resolution)))
         needed = ~np.all(cast[rows[:, None], probes, nodes], axis=0)
         if np.any(needed):
             probes, nodes = probes[needed], nodes[needed]
             field[rows[:, None], probes, nodes] = np.asarray(node_visibility(probes, nodes, refinement, rows))
             cast[rows[:, None], probes, nodes] = True
-        fine = visibility_grid.fine_from_blocks(field[rows].reshape((len(rows),) + volume.resolution + (count,)),
-                                                refinement)
+        return field, cast
+
+    @staticmethod
+    def _with_field(volume, refinement, blocks):
+        """``volume`` with the visibility grid of ``refinement`` whose blocks are ``blocks`` (lamps, probes, K)."""
+        fine = visibility_grid.fine_from_blocks(blocks.reshape((len(blocks),) + volume.resolution + (-1,)), refinement)
         return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
 
     def rows(self, volume):
@@ -148,15 +158,29 @@ class VisibilityNodes:
         return self._blocks.setdefault(refinement, (np.ones(shape), np.zeros(shape, bool)))
 
     def everywhere(self, volume, node_visibility):
-        """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility cast at every node of
-        its refinement (``choose`` casts the nodes its check points read only, so a grid Auto refines again
-        costs no more shadow rays than those)."""
+        """``volume``, the one ``decide`` kept, with its on-the-fly lamps' visibility at every node of its
+        refinement (``choose`` casts the nodes its check points read only, so a grid Auto refines again
+        costs no more shadow rays than those). From refinement ``COARSE_TO_FINE`` on, the grid of half the
+        refinement is cast at every node, and the finer grid only in its node cells whose corners differ for
+        some lamp (``visibility_grid.uneven_cells``); every other node reads the coarser grid, the one value
+        of its cell's corners. What that misses is a shadow no node of the coarser grid sees (docs/quality.md)."""
         refinement = tuple(volume.visibility_refinement)
         if not volume.lamps or refinement not in self._blocks:
             return volume  # no refinement chosen: the probes' own rays, cast at every probe
-        rows = self.rows(volume)
-        every = visibility_grid.block_nodes(np.arange(int(np.prod(volume.resolution))), refinement)
-        return self.with_nodes(volume, rows, refinement, *every, node_visibility)
+        rows, resolution = self.rows(volume), volume.resolution
+        probes = np.arange(int(np.prod(resolution)))
+        if min(refinement) < COARSE_TO_FINE:
+            return self.with_nodes(volume, rows, refinement, *visibility_grid.block_nodes(probes, refinement),
+                                   node_visibility)
+        coarse = tuple(k // 2 for k in refinement)
+        base = self.with_nodes(volume, rows, coarse, *visibility_grid.block_nodes(probes, coarse), node_visibility)
+        finer = visibility_grid.nodes_in_cells(visibility_grid.uneven_cells(base.lamp_visibility), resolution, coarse,
+                                               refinement)
+        field, cast = self._cast(volume, rows, refinement, *finer, node_visibility)
+        filled = visibility_grid.blocks_from_fine(
+            visibility_grid.refined_field(base.lamp_visibility, resolution, coarse, refinement), refinement)
+        return self._with_field(volume, refinement,
+                                np.where(cast[rows], field[rows], filled.reshape(len(rows), len(probes), -1)))
 
 
 def _error_statistics(errors):

@@ -22,6 +22,8 @@ finer grid existed (``reads_open_side``).
 
 A grid of twice the refinement can be cast at shadow edges only (``edge_cells``, ``nodes_in_cells``) and
 filled elsewhere from the coarser grid (``refined_field``): Auto's edge grid (docs/quality.md, "Shadow edges").
+Auto casts its chosen grid the same way, in the coarser grid's cells whose corners differ at all
+(``uneven_cells``), where the fill would not be exact.
 """
 
 import math
@@ -33,7 +35,7 @@ from .validity import relocation_offsets
 __all__ = ["MAX_REFINEMENT", "checked_refinement", "fine_resolution", "fine_from_grid", "grid_from_fine",
            "block_offsets", "block_nodes", "blocks_from_fine", "fine_from_blocks", "lattice_corners", "interpolate",
            "reads_open_side", "open_side_coordinates", "read_nodes",
-           "EDGE_BEND", "bent_nodes", "edge_cells", "nodes_in_cells", "refined_field",
+           "EDGE_BEND", "bent_nodes", "edge_cells", "uneven_cells", "nodes_in_cells", "refined_field",
            "SURVEY_DIRECTIONS", "node_spacing", "node_relocations"]
 
 MAX_REFINEMENT = 8  # nodes per probe cell and axis; 8 already casts 512 nodes' shadow rays per probe
@@ -207,18 +209,31 @@ def edge_cells(field, bend=EDGE_BEND):
     (``bent_nodes``). A cell of a straight ramp does not count, nor one beside the edge, whose corners
     agree: interpolating the coarser grid is exact there."""
     field = np.asarray(field, dtype=np.float64)
-    bent = bent_nodes(field, bend)
+    spread, bent = _cell_spread(field, bent_nodes(field, bend))
+    return bent & np.any(spread > bend, axis=0)
+
+
+def uneven_cells(field):
+    """The node cells (as ``edge_cells``) of a visibility grid ``field`` whose corners differ at all for some
+    lamp: every cell but those where interpolating the grid gives each finer node the corners' one value."""
+    return np.any(_cell_spread(np.asarray(field, dtype=np.float64))[0] > 0.0, axis=0)
+
+
+def _cell_spread(field, marked=None):
+    """Per node cell of ``field`` (F, mx, my, mz): each lamp's largest minus smallest corner value
+    (F, cells...), and whether a corner is ``marked`` (nodes (mx, my, mz) bool; None when not given)."""
     shape = field.shape[1:]
     cells = tuple(max(m - 1, 1) for m in shape)
     high = np.full((len(field),) + cells, -np.inf)
     low = np.full((len(field),) + cells, np.inf)
-    crossed_bend = np.zeros(cells, dtype=bool)
+    any_marked = None if marked is None else np.zeros(cells, dtype=bool)
     for corner in np.ndindex(2, 2, 2):
         index = np.ix_(*(np.minimum(np.arange(c) + a, m - 1) for c, a, m in zip(cells, corner, shape)))
         values = field[(slice(None),) + index]
         high, low = np.maximum(high, values), np.minimum(low, values)
-        crossed_bend |= bent[index]
-    return crossed_bend & np.any(high - low > bend, axis=0)
+        if marked is not None:
+            any_marked |= marked[index]
+    return high - low, any_marked
 
 
 def nodes_in_cells(cells, resolution, refinement, finer):

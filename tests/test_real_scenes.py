@@ -376,7 +376,7 @@ def test_shadow_geometry_is_read_in_render_form_and_the_scene_put_back(blender):
     # Rays up, down and sideways through where the render puts each cube (the moved one at the origin).
     origins = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [6.0, 0.0, 1.0]])
     directions = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-    assert occluders.occluded(origins, directions, np.full(4, 2.0)).tolist() == [True, True, True, False]
+    assert occluders.occluded(origins, directions, np.full(4, 2.0))[0].tolist() == [True, True, True, False]
     assert {obj.name for obj in depsgraph.objects} == {"point", "moved", "probe volume"}
 
 

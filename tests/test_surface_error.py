@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sh_probes_addon import auto_plan, environment, quality, sh, surface_error, visibility_grid
+from sh_probes_addon import auto_plan, auto_visibility, environment, quality, sh, surface_error, visibility_grid
 from sh_probes_addon.grid_refinement import GRID_FACTOR_MAX, axis_disagreement, refined_grid, surface_misses
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
@@ -314,7 +314,8 @@ def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_ed
     """The sun's shadow edge at x = 0.1 (visible for x < 0.1) crosses a cell of the probe grid: trilinear
     visibility between probes blurs it over the cell, which at the check points adds far more than the
     tolerance. Auto refines the visibility grid to the cheapest k that meets VISIBILITY_SHARE x T there,
-    and the kept volume, cast everywhere, holds the step itself at every node of that grid."""
+    and the kept volume, cast everywhere coarse to fine (the grid of k / 2 at every node, k's own nodes in
+    the cells the step crosses), holds the step itself at every node of that grid."""
     def step(points):
         return (np.asarray(points)[:, 0] < 0.1).astype(np.float64)
 
@@ -338,8 +339,10 @@ def test_auto_refines_the_visibility_grid_where_interpolation_misses_a_shadow_ed
     assert trial["rms"] == pytest.approx(np.sqrt(np.mean(errors**2)), rel=1e-3)
     assert trial["rms"] <= quality.VISIBILITY_SHARE * 0.03 < section["trials"][0]["rms"]
     assert all(earlier["rms"] > section["target_rms"] for earlier in section["trials"][:-1])
-    assert len(set(asked)) == len(asked)  # each node's rays are cast once, the kept refinement's at every node
-    assert sum(chosen == refinement for chosen, _, _ in asked) == 16 * int(np.prod(refinement))
+    assert len(set(asked)) == len(asked)  # each node's rays are cast once
+    assert refinement == (4, 4, 4) and auto_visibility.COARSE_TO_FINE == 4
+    assert sum(chosen == (2, 2, 2) for chosen, _, _ in asked) == 16 * 8  # the coarser grid at every node
+    assert 0 < sum(chosen == refinement for chosen, _, _ in asked) < 16 * 64 / 2  # the finer at the step
     assert any("shadow-visibility grid" in line for line in plan.report["modelled"])
 
 

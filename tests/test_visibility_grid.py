@@ -178,6 +178,18 @@ def test_edge_cells_are_the_cells_a_step_crosses_not_a_ramps():
     np.testing.assert_array_equal(np.flatnonzero(visibility_grid.edge_cells(soft[None]).any(axis=(1, 2))), [2, 3])
 
 
+def test_uneven_cells_are_every_cell_whose_corners_differ_for_some_lamp():
+    """A ramp's cells are uneven (the fill would be exact there, but not by the corners' one value), a step's
+    only where it steps, and a uniform lamp's none: a lamp uneven in a cell makes the cell uneven."""
+    x = np.arange(8, dtype=np.float64)[:, None, None] * np.ones((8, 3, 1))
+    step, ramp, lit = (x < 3.5).astype(np.float64), x / 7.0, np.ones_like(x)
+    assert visibility_grid.uneven_cells(ramp[None]).all()
+    assert not visibility_grid.uneven_cells(lit[None]).any()
+    np.testing.assert_array_equal(np.flatnonzero(visibility_grid.uneven_cells(np.stack([lit, step])).any(axis=(1, 2))),
+                                  [3])
+    assert visibility_grid.uneven_cells(np.stack([lit, step])).shape == (7, 2, 1)
+
+
 def test_nodes_in_cells_are_the_finer_nodes_inside_the_coarse_cells():
     """The finer nodes of an edge cell of refinement 2 at refinement 4 are those whose coordinates on the
     coarse lattice lie inside it: 2 per axis; a cell at the lattice's start also holds the finer nodes

@@ -63,3 +63,28 @@ def test_first_hits_report_distance_and_facing(blender):
         directions = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
         distances, backfacing = occluders.first_hits(origins, directions, np.full(4, 10.0))
         assert np.allclose(distances, [0.3, 1.5, np.inf, 2.0]) and backfacing.tolist() == [True, False, False, False]
+
+
+def test_occluded_rays_say_whether_they_may_leave_a_solid(blender):
+    """A ray from inside a closed slab first hits its back face: it may leave a solid. A ray from outside
+    hits a front face, or nothing. With one BVH per object the first hit is unknown, so every hit counts."""
+    from sh_probes_addon.blender import scene_building
+    from sh_probes_addon.blender.lamps import Occluders
+
+    material = scene_building.diffuse_material("grey", (0.5, 0.5, 0.5))
+    collection = blender.context.scene.collection
+    scene_building.slab(collection, "slab", (-1.0, -1.0, -0.5), (1.0, 1.0, 0.5), material)
+    scene_building.slab(collection, "roof", (-1.0, -1.0, 2.0), (1.0, 1.0, 2.2), material)
+    depsgraph = blender.context.evaluated_depsgraph_get()
+    # Inside the slab up and down, outside under the roof, outside seeing nothing, outside onto the slab.
+    origins = np.array([[0.0, 0.0, 0.2], [0.0, 0.0, 0.2], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [3.0, 0.0, 0.0]])
+    directions = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    merged = Occluders(blender.context.scene, depsgraph)
+    assert len(merged.instances) == 1
+    hit, leaving = merged.occluded(origins, directions, np.full(5, 10.0))
+    assert hit.tolist() == [True, True, True, False, True]
+    assert leaving.tolist() == [True, True, False, False, False]
+    separate = Occluders(blender.context.scene, depsgraph, merge_budget=0)
+    assert len(separate.instances) == 2
+    hit, leaving = separate.occluded(origins, directions, np.full(5, 10.0))
+    assert hit.tolist() == leaving.tolist() == [True, True, True, False, True]

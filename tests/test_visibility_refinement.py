@@ -103,9 +103,9 @@ def test_a_refined_grid_puts_the_shadow_edge_where_it_is(blender, monkeypatch):
                                            "node_seconds": 0.0}
     refined = fine.report["visibility"]
     assert refined["refinement"] == [4, 2, 3] and refined["nodes"] == 72
-    # Only the 36 nodes in the roof's shadow (x < 0) survey their 16 directions: a node that sees the sun
-    # fully is not inside anything. The roof faces the probes, so none moves and none casts again.
-    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 72 * SHADOW_RAYS, "node_survey": 36 * 16,
+    # No node surveys its 16 directions: the 36 in the roof's shadow (x < 0) hit its front face, so none
+    # can be inside anything (a ray from inside a solid first hits a back face), and none casts again.
+    assert refined["shadow_rays"] == {"probes": 3 * SHADOW_RAYS, "nodes": 72 * SHADOW_RAYS, "node_survey": 0,
                                       "points": 0, "point_survey": 0}
     assert 0.0 < refined["node_seconds"] == fine.report["timings"]["visibility"] < fine.report["timings"]["total"]
 
@@ -173,7 +173,8 @@ def test_nodes_inside_a_solid_move_out_so_its_lit_top_stays_lit(blender):
     nodes_z = result.volume.visibility_positions()[0, 0, :, 2]
     assert nodes_z[3] == pytest.approx(0.875)  # the grid keeps its positions; only the rays start elsewhere
     assert result.volume.lamp_visibility[0, 0, 0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-    # The 4 dark nodes are surveyed, not the 4 lit ones; the one that moves casts its ray again.
+    # The 4 nodes inside the floor are surveyed (their rays leave it through its top's back face), not the 4
+    # lit ones; the one that moves casts its ray again.
     assert result.report["visibility"]["shadow_rays"]["node_survey"] == 4 * 16
     assert result.report["visibility"]["shadow_rays"]["nodes"] == 8 + 1
 

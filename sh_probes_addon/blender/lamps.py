@@ -295,13 +295,20 @@ class Occluders:
         return np.linalg.norm(points - centre, axis=-1) + radius + 1.0
 
     def occluded(self, origins, directions, lengths):
-        """(R,) bool: whether each segment origin + t direction, 0 < t < length (unit directions), hits geometry."""
+        """(hit, leaving), each (R,) bool: whether each segment origin + t direction, 0 < t < length (unit
+        directions), hits geometry, and whether it may leave a solid there: its first hit is a back face. Only
+        one BVH knows which hit is first, so with several every hit counts as leaving."""
         hit = np.zeros(len(origins), dtype=bool)
+        leaving = np.zeros(len(origins), dtype=bool)
+        first_known = len(self.instances) == 1
         for tree, candidates, start, step, local_length in self._segments(origins, directions, lengths, hit):
             for index, o, d, t in zip(candidates.tolist(), _rows(start), _rows(step), local_length.tolist()):
-                if t > 0.0 and tree.ray_cast(o, d, t)[0] is not None:
-                    hit[index] = True
-        return hit
+                if t > 0.0:
+                    location, normal, _, _ = tree.ray_cast(o, d, t)
+                    if location is not None:
+                        hit[index] = True
+                        leaving[index] = not first_known or normal.dot(d) > 0.0
+        return hit, leaving
 
     def first_hits(self, origins, directions, lengths):
         """Each segment's nearest hit, as in ``occluded``: (distances (R,) in metres, inf for a miss;
@@ -463,8 +470,9 @@ def _lamp_rays_per_point(lamp, rays):
     return 0 if not lamp.cast_shadow else 1 if _is_hard(lamp) else int(rays)
 
 
-def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None, occluders=None):
-    """Fraction of unoccluded shadow rays from each point to each lamp: (n_lamps, P) float32.
+def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None, occluders=None, leaving=False):
+    """Fraction of unoccluded shadow rays from each point to each lamp: (n_lamps, P) float32; with
+    ``leaving``, also whether some ray of the point may leave a solid (``Occluders.occluded``): (n_lamps, P) bool.
 
     ``points`` (P, 3) world positions; ``rays`` shadow rays per point across a soft source (a Hammersley
     set over the sun's cone, the disc of radius r facing the point, or the area lamp's surface), 1 for a
@@ -480,11 +488,13 @@ def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None,
     if rays < 1:
         raise ValueError(f"rays must be >= 1, got {rays}")
     visibility = np.ones((len(lamps), len(points)), dtype=np.float32)
+    leaves_solid = np.zeros(visibility.shape, dtype=bool)
+    result = (visibility, leaves_solid) if leaving else visibility  # filled in place below
     if not lamps or not len(points):
-        return visibility
+        return result
     occluders = occluders if occluders is not None else Occluders(scene, depsgraph)
     if not occluders.instances:
-        return visibility
+        return result
     reach = occluders.reach(points)
     for number, lamp in enumerate(lamps):
         count = _lamp_rays_per_point(lamp, rays)
@@ -498,6 +508,7 @@ def lamp_visibility(scene, depsgraph, lamps, points, rays, seed, probe_ids=None,
         offset = _RAY_OFFSET + _RAY_OFFSET_RELATIVE * np.max(np.abs(points), axis=-1)
         origins = points[:, None, :] + offset[:, None, None] * directions
         span = np.maximum(lengths - 2.0 * offset[:, None], 0.0)
-        blocked = occluders.occluded(origins.reshape(-1, 3), directions.reshape(-1, 3), span.reshape(-1))
+        blocked, leaves = occluders.occluded(origins.reshape(-1, 3), directions.reshape(-1, 3), span.reshape(-1))
         visibility[number] = 1.0 - blocked.reshape(len(points), count).mean(axis=1)
-    return visibility
+        leaves_solid[number] = leaves.reshape(len(points), count).any(axis=1)
+    return result

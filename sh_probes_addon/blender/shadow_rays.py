@@ -45,9 +45,10 @@ class ShadowRays:
         reads the same whatever else is cast with it. A node stands at its grid position (a relocated probe
         moves its capture, not the field's nodes) unless it is inside geometry, where it would read 0 and
         darken the lit surface next to it: then it moves out past the nearest enclosing surface
-        (``visibility_grid.node_relocations``) and its rays are cast again from there. A lamp every shadow
-        ray of which reaches it from the grid position sees no enclosing surface, so only the nodes some
-        lamp does not see fully are surveyed, and only those lamps read the moved node."""
+        (``visibility_grid.node_relocations``) and its rays are cast again from there. A ray from inside a
+        closed solid first hits the solid's back face, so only the nodes where some shadow ray's first hit is
+        a back face are surveyed (``Occluders.occluded``: with geometry in several BVHs, every node some lamp
+        does not see fully), and only the lamps a node does not see fully read it moved."""
         lamps = self.on_the_fly if rows is None else [self.on_the_fly[row] for row in rows]
         probes, nodes = np.asarray(probes, dtype=np.int64), np.asarray(nodes, dtype=np.int64)
         if not lamps:
@@ -57,9 +58,9 @@ class ShadowRays:
         positions = capture.grid_positions(self.world_from_grid, grid)
         # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
         node_ids = 2 * int(np.prod(self.settings.resolution)) + probes * len(offsets) + nodes
-        visibility = self._cast(lamps, positions, node_ids, "nodes")
+        visibility, leaving = self._cast(lamps, positions, node_ids, "nodes", leaving=True)
         dark = visibility < 1.0
-        surveyed = np.flatnonzero(dark.any(axis=0))
+        surveyed = np.flatnonzero(leaving.any(axis=0))
         moves = self._node_moves(positions[surveyed], refinement)
         moving = np.any(moves != 0.0, axis=1)
         moved = surveyed[moving]
@@ -117,13 +118,17 @@ class ShadowRays:
         self.shadow_rays_cast[counter] += len(origins)
         return distances.reshape(shape), backfacing.reshape(shape)
 
-    def _cast(self, lamps, positions, ids, counter):
+    def _cast(self, lamps, positions, ids, counter, leaving=False):
         """``lamps``' visibility (len(lamps), n) float64 at ``positions`` from shadow rays hashed by ``ids``,
-        the rays counted in ``shadow_rays_cast[counter]``."""
+        the rays counted in ``shadow_rays_cast[counter]``; with ``leaving``, also whether some ray of each
+        point may leave a solid ((len(lamps), n) bool, ``lamp_visibility``)."""
         occluders = self.occluders()
         if occluders.instances:  # nothing to hit: no ray is cast
             self.shadow_rays_cast[counter] += blender_lamps.rays_per_point(lamps, self.settings.shadow_rays) * len(
                 positions)
-        return np.asarray(blender_lamps.lamp_visibility(
+        cast = blender_lamps.lamp_visibility(
             self.scene, self.depsgraph(), lamps, positions, self.settings.shadow_rays, self.settings.seed,
-            probe_ids=ids, occluders=occluders), dtype=np.float64)
+            probe_ids=ids, occluders=occluders, leaving=leaving)
+        if leaving:
+            return np.asarray(cast[0], dtype=np.float64), cast[1]
+        return np.asarray(cast, dtype=np.float64)
