@@ -474,7 +474,8 @@ class AutoPlan:
             return volume
         section = self.report["visibility"]
         section["edges"] = None
-        if not np.any(visibility_grid.edge_cells(volume.lamp_visibility)):
+        cells = visibility_grid.edge_cells(volume.lamp_visibility)
+        if not np.any(cells):
             return volume
         rng = np.random.default_rng([self.settings.seed, 1])  # apart from the check probes' normals
         points = surface_error.check_positions(volume.world_from_grid, volume.resolution, EDGE_POINTS, rng)[0]
@@ -485,7 +486,7 @@ class AutoPlan:
             return volume
         normals = surface_error.random_normals(len(points) * EDGE_NORMALS, rng).reshape(len(points), -1, 3)
         volume, section["edges"] = self._nodes.sharpen(volume, node_visibility, points, normals, exact,
-                                                       VISIBILITY_SHARE * self.settings.tolerance)
+                                                       VISIBILITY_SHARE * self.settings.tolerance, cells)
         return volume
 
     def check_surfaces(self, volume, view, baked=None):

@@ -101,7 +101,7 @@ class VisibilityNodes:
         return np.array([next(row for row, lamp in enumerate(self.lamps) if lamp is kept_lamp)
                          for kept_lamp in volume.lamps], dtype=np.int64)
 
-    def sharpen(self, volume, node_visibility, points, normals, exact, target):
+    def sharpen(self, volume, node_visibility, points, normals, exact, target, cells=None):
         """``volume`` (cast everywhere) with its visibility grid refined twice over, and again, while the
         visibility part of the surface error (``surface_error.visibility_errors``, against the volume's own
         irradiance with ``exact`` visibility) at ``points`` (n, 3) facing ``normals`` (n, M, 3) has an RMS
@@ -110,7 +110,8 @@ class VisibilityNodes:
         at most VISIBILITY_NODES_MAX per lamp, and reads every other node from the coarser grid, which is
         exact where the visibility is uniform or a straight ramp. The level
         with the least RMS is kept: a finer grid is read on the surface's open side, up to a node spacing
-        away, so a level may read worse than a coarser one. Returns (volume, the report's ``edges``)."""
+        away, so a level may read worse than a coarser one. ``cells`` are ``volume``'s edge cells when the
+        caller has them. Returns (volume, the report's ``edges``)."""
         rows, resolution = self.rows(volume), volume.resolution
         # The SH and the points' own rays are the same at every level: only the grid's read changes.
         reference = surface_error.check_irradiance(volume.sample(points), volume.lamps, exact, points, normals)
@@ -128,8 +129,9 @@ class VisibilityNodes:
             if max(finer) > visibility_grid.MAX_REFINEMENT or not self._fits_atlas(resolution, finer, len(rows)):
                 stopped = "finest"
                 break
-            probes, nodes = visibility_grid.nodes_in_cells(visibility_grid.edge_cells(volume.lamp_visibility),
-                                                           resolution, coarse, finer)
+            if cells is None:
+                cells = visibility_grid.edge_cells(volume.lamp_visibility)
+            probes, nodes = visibility_grid.nodes_in_cells(cells, resolution, coarse, finer)
             if not len(probes) or len(probes) > VISIBILITY_NODES_MAX:
                 stopped = "budget" if len(probes) else "no edge"
                 break
@@ -139,6 +141,7 @@ class VisibilityNodes:
             flat[:, probes, nodes] = np.asarray(node_visibility(probes, nodes, finer, rows))
             volume = volume.replace(lamp_visibility=visibility_grid.fine_from_blocks(flat.reshape(blocks.shape), finer),
                                     visibility_refinement=finer)
+            cells = None  # the next level's, from this one's grid
             levels.append(dict(point_errors(volume), nodes_cast=len(probes), refinement=list(finer)))
             best = min(best, (levels[-1]["rms"], volume), key=lambda entry: entry[0])
         volume = best[1]

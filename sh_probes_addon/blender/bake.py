@@ -483,7 +483,7 @@ class Bake(AutoRounds, ShadowRays):
         started = self.timer.add("projection", started)
 
         if self.lamps:
-            visibility = self.shadowed(flat, positions)
+            visibility = self.shadowed(self.ray_ids("probes", flat), positions)
             if not self.refined_visibility:  # the probes' own rays are the on-the-fly lamps' visibility grid
                 self.lamp_visibility[:, flat, 0] = visibility[self.on_the_fly_rows]
             coefficients, gradient = probe_batch.add_baked_lamps(

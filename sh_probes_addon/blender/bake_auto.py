@@ -11,7 +11,7 @@ when ``settings.quality`` is 'AUTO'. ``AutoRounds`` is a base of ``Bake`` and wo
   grid laid out for the next steps.
 
 They use Bake's public helpers only (``assemble``, ``lay_out``, ``allocate``, ``estimate_memory``,
-``report_progress``, ``prepared_renderer``, ``shadowed``, ``on_the_fly_rows``, ``visibility_at_nodes``,
+``report_progress``, ``prepared_renderer``, ``shadowed``, ``ray_ids``, ``on_the_fly_rows``, ``visibility_at_nodes``,
 ``visibility_at_points``).
 """
 
@@ -168,7 +168,6 @@ class AutoRounds:
         A distant-light volume's are projected from the world, with nothing rendered. An empty set
         when none fits."""
         settings, auto = self.settings, self.auto
-        total = int(np.prod(settings.resolution))
         if auto.distant is not None:  # nothing to render, nothing to keep clear of
             positions = self._check_candidates(probes)[1][0]
             coefficients, _ = auto.distant_light(positions, self.lamps, False)  # baked lamps included
@@ -186,7 +185,7 @@ class AutoRounds:
             [(np.arange(len(positions)), layout, survey, captured)], len(positions), settings.lmax, False)
         self.timer.add("projection", started)
         started = time.perf_counter()
-        visibility = self.shadowed(total + np.arange(len(positions)), positions)
+        visibility = self.shadowed(self.ray_ids("checks", np.arange(len(positions))), positions)
         coefficients, _ = probe_batch.add_baked_lamps(coefficients, None, self.lamps, visibility, positions,
                                                       settings.lmax)
         self.timer.add("lamps", started)

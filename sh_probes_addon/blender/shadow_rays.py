@@ -56,8 +56,7 @@ class ShadowRays:
         offsets = visibility_grid.block_offsets(refinement)
         grid = capture.grid_indices(self.settings.resolution, probes) + offsets[nodes]
         positions = capture.grid_positions(self.world_from_grid, grid)
-        # Node ids apart from the probes' and the check probes' own, so their ray patterns differ.
-        node_ids = 2 * int(np.prod(self.settings.resolution)) + probes * len(offsets) + nodes
+        node_ids = self.ray_ids("nodes", probes * len(offsets) + nodes)
         visibility, leaving = self._cast(lamps, positions, node_ids, "nodes", leaving=True)
         dark = visibility < 1.0
         surveyed = np.flatnonzero(leaving.any(axis=0))
@@ -78,9 +77,18 @@ class ShadowRays:
         distances, backfacing = self._survey(points, "point_survey")
         clear = (distances.min(axis=1) >= margin) & ~validity.invalid_mask(
             backfacing.mean(axis=1), self.settings.validity_threshold)
-        total = int(np.prod(self.settings.resolution))
-        ids = (2 + visibility_grid.MAX_REFINEMENT**3) * total + np.flatnonzero(clear)
+        ids = self.ray_ids("points", np.flatnonzero(clear))
         return clear, self._cast([self.on_the_fly[row] for row in rows], points[clear], ids, "points")
+
+    def ray_ids(self, kind, numbers):
+        """The shadow-ray pattern ids (``lamp_visibility``'s ``probe_ids``) of ``numbers`` (int (n,)) of one
+        ``kind``, apart between kinds so that their ray patterns differ, T being the grid's probes:
+        "probes" (probe numbers) from 0, "checks" (check probe numbers) from T, "nodes" (p K + n for node n
+        of probe p's block of K) from 2 T, "points" (Auto's shadow-edge points) from (2 + 8^3) T."""
+        total = int(np.prod(self.settings.resolution))
+        start = {"probes": 0, "checks": total, "nodes": 2 * total,
+                 "points": (2 + visibility_grid.MAX_REFINEMENT**3) * total}[kind]
+        return start + np.asarray(numbers, dtype=np.int64)
 
     def shadowed(self, probe_ids, positions):
         """Every lamp's visibility (len(lamps), n) at ``positions`` (n, 3) from shadow rays hashed by
