@@ -163,7 +163,7 @@ def defaults_table(args, truth_samples):
         baked = timing.run(bake_volume, scene, volume, BakeSettings(resolution=grid)).volume
         errors = relative_errors(baked.irradiance(points, normals), truth)
         # The same bake with its relocated probes blended plainly, as before they lit only their own side.
-        plain = relative_errors(baked.replace(relocation=np.zeros_like(baked.relocation)).irradiance(
+        plain = relative_errors(baked.blended_plainly().irradiance(
             points, normals), truth)
         moved = int(np.count_nonzero(np.any(baked.relocation != 0.0, axis=-1)))
         rows.append((name, "x".join(map(str, grid)), f"{100 * np.median(errors):.2f} %",

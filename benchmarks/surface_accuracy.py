@@ -137,7 +137,7 @@ def full_cast_line(label, bench, settings, held, result, errors):
 def side_line(label, volume, held, interpolated):
     """For a bake with relocated probes: how many, and its errors (median, p90, tail) as baked, where each
     lights only the side it was moved to (``ProbeVolume.corner_weights``), and blended plainly."""
-    plain = point_errors(volume.replace(relocation=np.zeros_like(volume.relocation)), *held)
+    plain = point_errors(volume.blended_plainly(), *held)
     moved = int(np.count_nonzero(np.any(volume.relocation != 0.0, axis=-1)))
 
     def text(errors):

@@ -307,6 +307,11 @@ class ProbeVolume:
         """Whether any probe was moved before its capture (then the blend weighs probes by side)."""
         return bool(np.any(self.relocation))
 
+    def blended_plainly(self):
+        """This volume with no probe's move kept: every corner weighed by its trilinear weight alone, as
+        before relocated probes lit only their own side, and as the three.js export blends."""
+        return self.replace(relocation=np.zeros_like(self.relocation))
+
     def corner_weights(self, grid):
         """The 8 corners of the blend at grid coordinates ``grid`` (n, 3): [(probe indices (n, 3), weight
         (n,))], the trilinear weights of ``visibility_grid.lattice_corners`` times each relocated probe's

@@ -63,7 +63,7 @@ def test_gradients_next_to_geometry_no_longer_spoil_the_irradiance(addon):
         """Median and p90 of the errors without gradients, raw and limited, blending the relocated probes by
         side (as baked) or plainly."""
         def plainly(volume):
-            return volume if by_side else volume.replace(relocation=np.zeros_like(volume.relocation))
+            return volume if by_side else volume.blended_plainly()
         errors = {name: _relative_error(plainly(volume).irradiance(points, normals, use_gradients=use), reference)
                   for name, volume, use in (("none", merged, False), ("raw", raw, True), ("limited", merged, True))}
         return ({name: float(np.median(error)) for name, error in errors.items()},

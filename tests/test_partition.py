@@ -140,7 +140,7 @@ def test_parts_from_before_the_visibility_grid_still_merge(rng):
     """Part files written before the refinement existed: format version 1, no visibility_refinement setting
     (and no relocation: version 3)."""
     full = full_volume(rng)
-    full = full.replace(relocation=np.zeros_like(full.relocation))
+    full = full.blended_plainly()
     parts = split_into_parts(full, 7, 3)
 
     def older(part):

@@ -323,7 +323,7 @@ def test_preview_weighs_relocated_probes_by_their_side(blender, tmp_path, engine
     image = _render(blender, scene, tmp_path / "relocated.exr", engine)
     truth = volume.irradiance(points, normals) / math.pi
     error = _pixel_difference(image[mask], truth)
-    plain = volume.replace(relocation=np.zeros_like(volume.relocation))
+    plain = volume.blended_plainly()
     plain_error = _pixel_difference(plain.irradiance(points, normals) / math.pi, truth)
     _print_summary(f"{engine} vs irradiance, relocated probes, refinement {refinement}", error,
                    f"(blended plainly: p90 {np.percentile(plain_error, 90):.2e}, max {plain_error.max():.2e})")

@@ -430,7 +430,7 @@ def test_a_relocated_probe_lights_only_the_side_it_was_moved_to(rng):
     weight = trilinear_weight_of_centre(vol, points)
     expected = 1.0 + 9.0 * weight * factor / (1.0 - weight + weight * factor)
     np.testing.assert_allclose(vol.sample(points)[:, 0, 0], expected, rtol=1e-12, atol=0.0)
-    plain = vol.replace(relocation=np.zeros_like(vol.relocation)).sample(points)[:, 0, 0]
+    plain = vol.blended_plainly().sample(points)[:, 0, 0]
     np.testing.assert_allclose(plain, 1.0 + 9.0 * weight, rtol=1e-12)
     behind = (along < 0.0) & (weight < 0.5)  # nearer its grid position the floor's share grows
     assert behind.sum() > 1000 and np.all(np.abs(vol.sample(points[behind])[:, 0, 0] - 1.0) < 0.1)
@@ -692,7 +692,7 @@ def test_relocated_volume_round_trips_bit_for_bit_as_version_3(rng, tmp_path, fa
     assert {"lamp.0.visibility.0.0.0", "probe.relocation.x"} <= set(channels)
     assert [channels[f"probe.relocation.{axis}"].pixels[3 * 2 + 1, 2] for axis in "xyz"] == [0.125, -0.25, 0.5]
     assert channels["probe.relocation.y"].pixels.sum() == -0.25  # every other probe stays put
-    unmoved = vol.replace(relocation=np.zeros_like(relocation))
+    unmoved = vol.blended_plainly()
     assert OpenEXR.File(io.BytesIO(unmoved.to_bytes())).header()["shProbesVersion"] == 1
     assert not ProbeVolume.from_bytes(unmoved.to_bytes()).relocated
 
