@@ -96,6 +96,14 @@ class VisibilityNodes:
         fine = visibility_grid.fine_from_blocks(blocks.reshape((len(blocks),) + volume.resolution + (-1,)), refinement)
         return volume.replace(lamp_visibility=fine, visibility_refinement=refinement)
 
+    @staticmethod
+    def _filled_blocks(volume, finer):
+        """``volume``'s visibility grid read (``visibility_grid.refined_field``) at every node of the grid of
+        refinement ``finer``, as blocks (lamps, probes, K): what a finer grid holds where it casts nothing."""
+        resolution = volume.resolution
+        field = visibility_grid.refined_field(volume.lamp_visibility, resolution, volume.visibility_refinement, finer)
+        return visibility_grid.blocks_from_fine(field, finer).reshape(len(field), int(np.prod(resolution)), -1)
+
     def rows(self, volume):
         """``volume.lamps`` as rows of ``lamps`` (int64)."""
         return np.array([next(row for row, lamp in enumerate(self.lamps) if lamp is kept_lamp)
@@ -135,12 +143,9 @@ class VisibilityNodes:
             if not len(probes) or len(probes) > VISIBILITY_NODES_MAX:
                 stopped = "budget" if len(probes) else "no edge"
                 break
-            blocks = visibility_grid.blocks_from_fine(
-                visibility_grid.refined_field(volume.lamp_visibility, resolution, coarse, finer), finer)
-            flat = blocks.reshape(len(rows), int(np.prod(resolution)), -1)
-            flat[:, probes, nodes] = np.asarray(node_visibility(probes, nodes, finer, rows))
-            volume = volume.replace(lamp_visibility=visibility_grid.fine_from_blocks(flat.reshape(blocks.shape), finer),
-                                    visibility_refinement=finer)
+            blocks = self._filled_blocks(volume, finer)
+            blocks[:, probes, nodes] = np.asarray(node_visibility(probes, nodes, finer, rows))
+            volume = self._with_field(volume, finer, blocks)
             cells = None  # the next level's, from this one's grid
             levels.append(dict(point_errors(volume), nodes_cast=len(probes), refinement=list(finer)))
             best = min(best, (levels[-1]["rms"], volume), key=lambda entry: entry[0])
@@ -180,10 +185,8 @@ class VisibilityNodes:
         finer = visibility_grid.nodes_in_cells(visibility_grid.uneven_cells(base.lamp_visibility), resolution, coarse,
                                                refinement)
         field, cast = self._cast(volume, rows, refinement, *finer, node_visibility)
-        filled = visibility_grid.blocks_from_fine(
-            visibility_grid.refined_field(base.lamp_visibility, resolution, coarse, refinement), refinement)
         return self._with_field(volume, refinement,
-                                np.where(cast[rows], field[rows], filled.reshape(len(rows), len(probes), -1)))
+                                np.where(cast[rows], field[rows], self._filled_blocks(base, refinement)))
 
 
 def _error_statistics(errors):
