@@ -100,8 +100,7 @@ def auto_bake_with_checks(bench, tolerance, pool, extra):
 
 def corrected(view, volume):
     """Per check point and normal (n, M): the estimate's errors with the check's own noise taken out."""
-    errors = view.errors(volume)
-    return surface_error.removed_in_quadrature(errors, view.noise[:, None])
+    return surface_error.split_half_errors(view.irradiance(volume), view.halves)
 
 
 def spread(values):

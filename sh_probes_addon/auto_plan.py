@@ -52,13 +52,20 @@ __all__ = ["CheckView", "AutoPlan"]
 class CheckView(NamedTuple):
     """The check probes (``surface_error.CheckProbes``) as Auto compares volumes with them: the working
     volume's on-the-fly ``lamps`` (their visibility rows in ``checks``), random ``normals`` (n, M, 3), the
-    ``truth`` there (n, M, 3) and each check probe's relative irradiance ``noise`` (n,)."""
+    ``truth`` there (n, M, 3), each check probe's relative irradiance ``noise`` (n,) and the truth as its
+    capture's two halves see it, ``halves`` (2, n, M, 3), whose mean ``truth`` is."""
 
     checks: object
     lamps: list
     normals: np.ndarray
     truth: np.ndarray
     noise: np.ndarray
+    halves: np.ndarray
+
+    def estimate(self, predicted):
+        """``surface_error.surface_estimate`` of the irradiance ``predicted`` (n, M, 3) at the check
+        points and normals (``irradiance``): the check probes' own noise taken out."""
+        return surface_error.surface_estimate(predicted, self.halves, self.noise)
 
     def irradiance(self, volume):
         """``volume``'s irradiance (n, M, 3) at the check points and normals, as ``ProbeVolume.irradiance``
@@ -67,10 +74,6 @@ class CheckView(NamedTuple):
         seen = volume.visibility_at(np.broadcast_to(points[:, None], normals.shape), normals) if volume.lamps \
             else np.zeros((0,) + normals.shape[:2])
         return surface_error.check_irradiance(volume.sample(points), volume.lamps, seen, points, normals)
-
-    def errors(self, volume):
-        """Relative irradiance errors (n, M) of ``volume`` at the check points and normals."""
-        return surface_error.surface_errors(self.irradiance(volume), self.truth)
 
     def change_rms(self, predicted, reference):
         """The RMS over the check points and normals of |E_predicted - E_reference| / |truth|, both
@@ -362,7 +365,7 @@ class AutoPlan:
         paired). A gradient costs storage and preview reads, not renders (analytic gradients come from
         the capture), so it stays wherever it helps."""
         def statistic(trial):
-            estimate = surface_error.surface_estimate(view.errors(trial), view.noise)
+            estimate = view.estimate(view.irradiance(trial))
             return estimate["median"], estimate["p90"], max(estimate["median"], estimate["p90"] / SURFACE_P90_AIM)
 
         with_them, without = statistic(volume), statistic(volume.replace(gradients=None))
@@ -395,8 +398,11 @@ class AutoPlan:
         normals = surface_error.random_normals(count * surface_error.CHECK_NORMALS, rng).reshape(count, -1, 3)
         truth = surface_error.check_irradiance(checks.coefficients, volume.lamps, checks.visibility, checks.points,
                                                normals)
+        halves = np.stack([truth, truth]) if checks.halves is None else np.stack([
+            surface_error.check_irradiance(half, volume.lamps, checks.visibility, checks.points, normals)
+            for half in checks.halves])
         noise = irradiance_noise_gain(AUTO_REFERENCE_ORDER) * np.asarray(checks.noise, dtype=np.float64)
-        return CheckView(checks, list(volume.lamps), normals, truth, noise)
+        return CheckView(checks, list(volume.lamps), normals, truth, noise, halves)
 
     def choose_lamp_storage(self, volume, view, at_probes):
         """Each on-the-fly lamp of ``volume`` (working settings, every lamp on the fly) baked into the SH
@@ -417,8 +423,7 @@ class AutoPlan:
         slack = LAMP_BAKE_SLACK * self.settings.tolerance
 
         def median_and_p90(predicted):  # the check probes' own noise taken out, as in the surface estimate
-            errors = surface_error.surface_errors(predicted, view.truth)
-            estimate = surface_error.surface_estimate(errors, view.noise)
+            estimate = view.estimate(predicted)
             return estimate["median"], estimate["p90"]
 
         on_the_fly = view.irradiance(truncated(volume, AUTO_MAX_ORDER))  # read once, the reference of every lamp
@@ -499,8 +504,8 @@ class AutoPlan:
             self.report["surface"] = None
             return
         checks = view.checks
-        errors = view.errors(volume)
-        estimate = surface_error.surface_estimate(errors, view.noise)
+        predicted = view.irradiance(volume)
+        estimate = view.estimate(predicted)
         # The part a probe at the check point itself would have (the volume's order): what no grid removes.
         baked = np.zeros(len(view.lamps), dtype=bool) if baked is None else baked
         own = checks.coefficients.copy()
@@ -509,7 +514,8 @@ class AutoPlan:
         at_probe = surface_error.surface_errors(surface_error.check_irradiance(
             own[:, :sh.coeff_count(volume.lmax)], volume.lamps, checks.visibility[~baked], checks.points,
             view.normals), view.truth)
-        interpolation = surface_error.removed_in_quadrature(errors, at_probe, view.noise[:, None])
+        interpolation = surface_error.removed_in_quadrature(surface_error.split_half_errors(predicted, view.halves),
+                                                            at_probe)
         estimate.update(at_probe_median=float(np.median(at_probe)), at_probe_p90=float(np.percentile(at_probe, 90)),
                         interpolation_median=float(np.median(interpolation)),
                         interpolation_p90=float(np.percentile(interpolation, 90)))

@@ -10,9 +10,10 @@ Auto estimates it from the bake itself: ``check_count`` check probes (16 to 32, 
 random point of each stratum of a partition of the box and of each slab along each axis (multi-jittered:
 ``check_strata``, ``check_positions``, ``choose_checks``), are captured like any probe, and the volume's
 irradiance there (``ProbeVolume.irradiance``) is compared with the check probe's own (``check_irradiance``) over
-``CHECK_NORMALS`` random normals each (``surface_errors``). The check probe's own noise adds in
-quadrature and is taken out (``surface_estimate``). ``visibility_errors`` is the part the on-the-fly
-lamps' interpolated visibility adds, from which Auto chooses the visibility grid's refinement.
+``CHECK_NORMALS`` random normals each (``surface_errors``). The check probe's own noise is taken out
+through its capture's two independent halves (``split_half_errors``, ``surface_estimate``).
+``visibility_errors`` is the part the on-the-fly lamps' interpolated visibility adds, from which Auto
+chooses the visibility grid's refinement.
 """
 
 from typing import NamedTuple
@@ -40,6 +41,7 @@ __all__ = [
     "random_normals",
     "check_irradiance",
     "surface_errors",
+    "split_half_errors",
     "surface_estimate",
     "removed_in_quadrature",
     "visibility_errors",
@@ -50,20 +52,22 @@ CHECK_PROBES_MAX = 32  # and at most (98-100%)
 CHECK_GRID_SHARE = 8  # grid probes per check probe between the two: each costs a capture
 CHECK_CANDIDATES = 3  # candidates drawn per stratum: the ones too close to geometry are dropped
 CHECK_NORMALS = 64  # random normals per check probe (they cost no render)
-CHECK_NOISE_SHARE = 0.5  # check probes are sampled to this x the probes' noise target: their noise is taken out
-# of the estimate in quadrature, which holds only well under the error it is taken from
+CHECK_NOISE_SHARE = 0.5  # check probes are sampled to this x the probes' noise target (docs/quality.md)
 SURFACE_MARGIN_FRACTION = 0.05  # points keep this fraction of the box's shortest side from geometry
 
 
 class CheckProbes(NamedTuple):
     """What a bake captured at its check probes: world ``points`` (n, 3), SH ``coefficients`` (n, K, 3)
-    with the baked lamps in, each on-the-fly lamp's ``visibility`` (lamps, n) there and the relative
-    L00 ``noise`` (n,) of the capture."""
+    with the baked lamps in, each on-the-fly lamp's ``visibility`` (lamps, n) there, the relative L00
+    ``noise`` (n,) of the capture and the SH of its two independent copies, ``halves`` (2, n, K, 3), whose
+    mean ``coefficients`` is (baked lamps in each); None where the capture has no noise (projected from
+    the world): then both halves are ``coefficients``."""
 
     points: np.ndarray
     coefficients: np.ndarray
     visibility: np.ndarray
     noise: np.ndarray
+    halves: np.ndarray = None
 
 
 def surface_margin(world_from_grid, resolution):
@@ -183,13 +187,32 @@ def removed_in_quadrature(errors, *parts):
     return np.sqrt(np.maximum(0.0, left))
 
 
-def surface_estimate(errors, own_noise):
-    """Median, p90 and max of the pooled (point, normal) relative ``errors`` (n, M), with the check
-    probes' own relative irradiance noise ``own_noise`` (n,) taken out in quadrature, point by point:
-    sqrt(max(0, e^2 - noise^2)). Returns a dict (also the raw median and the noise's RMS)."""
-    errors = finite_array("errors", errors)
-    noise = np.asarray(own_noise, dtype=np.float64).reshape(-1, 1)
-    corrected = removed_in_quadrature(errors, noise).ravel()
+def split_half_errors(predicted, halves):
+    """Relative errors (...) of ``predicted`` (..., 3) against a truth seen only through two independent
+    noisy estimates ``halves`` (2, ..., 3) of it, the two copies of a check probe's capture:
+    sqrt(max(0, (P - A) . (P - B))) / |(A + B) / 2|, with ``surface_errors``' conventions where that truth
+    is black. The halves' noise is independent and of mean 0, so (P - A) . (P - B) is an unbiased estimate
+    of |P - truth|^2 whose own noise is symmetric about it: its median follows the error's median however
+    large the noise. Against the mean of the halves, |P - (A + B) / 2|^2 is too large by the noise's
+    variance, and taking a probe's noise variance out of each sample in quadrature is not enough: where
+    the error is as large as the noise, sqrt(max(0, e^2 - noise^2)) falls to 0 at about half the samples."""
+    predicted, halves = finite_array("predicted", predicted), finite_array("halves", halves)
+    if halves.shape != (2,) + predicted.shape:
+        raise ValueError(f"halves must be (2,) + predicted's shape {predicted.shape}, got {halves.shape}")
+    product = np.sum((predicted - halves[0]) * (predicted - halves[1]), axis=-1)
+    difference = np.sqrt(np.maximum(product, 0.0))
+    scale = np.linalg.norm(0.5 * (halves[0] + halves[1]), axis=-1)
+    return np.where(scale > 0.0, difference / np.where(scale > 0.0, scale, 1.0), np.minimum(difference, 1.0))
+
+
+def surface_estimate(predicted, halves, own_noise):
+    """Median, p90 and max of the pooled (point, normal) relative errors of the irradiance ``predicted``
+    (n, M, 3) at the check probes, their own noise taken out through their two halves' irradiance
+    ``halves`` (2, n, M, 3) (``split_half_errors``). Returns a dict: also the raw median, against the
+    halves' mean, and the RMS of the check probes' relative irradiance noise ``own_noise`` (n,)."""
+    corrected = split_half_errors(predicted, halves).ravel()
+    errors = surface_errors(predicted, 0.5 * (halves[0] + halves[1]))
+    noise = np.asarray(own_noise, dtype=np.float64)
     if corrected.size == 0:
         return {"points": 0, "median": 0.0, "p90": 0.0, "max": 0.0, "median_raw": 0.0, "check_noise_rms": 0.0}
     return {

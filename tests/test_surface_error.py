@@ -118,7 +118,7 @@ def test_check_view_reads_the_volume_as_its_irradiance_does_at_every_normal(rng)
     points = rng.uniform(-1.5, 1.5, size=(5, 3))
     normals = surface_error.random_normals(5 * 7, rng).reshape(5, 7, 3)
     checks = surface_error.CheckProbes(points, np.zeros((5, count, 3)), np.ones((1, 5)), np.zeros(5))
-    view = auto_plan.CheckView(checks, [lamp], normals, np.ones((5, 7, 3)), np.zeros(5))
+    view = auto_plan.CheckView(checks, [lamp], normals, np.ones((5, 7, 3)), np.zeros(5), np.ones((2, 5, 7, 3)))
     expected = volume.irradiance(np.repeat(points, 7, axis=0), normals.reshape(-1, 3)).reshape(5, 7, 3)
     seen = volume.visibility_at(np.repeat(points, 7, axis=0), normals.reshape(-1, 3)).reshape(5, 7)
     assert np.ptp(seen, axis=1).max() > 0.05  # the normals do read different visibility at one point
@@ -128,14 +128,49 @@ def test_check_view_reads_the_volume_as_its_irradiance_does_at_every_normal(rng)
                                                  include_lamps=False).reshape(5, 7, 3), rtol=1e-12, atol=1e-12)
 
 
-def test_estimate_takes_the_check_probes_own_noise_out_in_quadrature(rng):
-    errors = rng.uniform(0.0, 0.1, size=(20, 8))
-    noise = rng.uniform(0.0, 0.02, size=20)
-    estimate = surface_error.surface_estimate(np.sqrt(errors**2 + noise[:, None] ** 2), noise)
-    assert estimate["median"] == pytest.approx(np.median(errors))
-    assert estimate["p90"] == pytest.approx(np.percentile(errors, 90))
-    assert estimate["max"] == pytest.approx(errors.max())
-    assert estimate["median_raw"] > estimate["median"] and estimate["points"] == 20
+def test_estimate_of_noise_free_checks_is_their_plain_error(rng):
+    """With both halves the truth itself (no noise) the estimate is the plain relative error's median,
+    p90 and max, and so is its raw median."""
+    truth = rng.uniform(0.5, 2.0, size=(20, 8, 3))
+    predicted = truth * (1.0 + rng.uniform(-0.1, 0.1, size=(20, 8, 1)))
+    errors = surface_error.surface_errors(predicted, truth)
+    estimate = surface_error.surface_estimate(predicted, np.stack([truth, truth]), np.zeros(20))
+    assert estimate["median"] == pytest.approx(np.median(errors), rel=1e-12)
+    assert estimate["p90"] == pytest.approx(np.percentile(errors, 90), rel=1e-12)
+    assert estimate["max"] == pytest.approx(errors.max(), rel=1e-12)
+    assert estimate["median_raw"] == estimate["median"] and estimate["points"] == 20
+
+
+def test_split_half_errors_follow_the_error_where_quadrature_removal_collapses(rng):
+    """Errors of median 1 % in random directions, seen through two halves whose mean has a noise RMS of
+    2 %, uneven as a capture's is over the normals (a quarter of the samples carry most of it): the
+    split-half estimate's median and p90 are the errors' (within their sampling), while removing the RMS
+    noise in quadrature, sample by sample, leaves 0 at most samples."""
+    count, noise = 40000, 0.02
+    truth = rng.uniform(0.5, 2.0, size=(count, 3))
+    size = 0.01 * np.abs(rng.normal(size=(count, 1))) / 0.6745  # half-normal, median 1 %
+    predicted = truth + size * np.linalg.norm(truth, axis=1, keepdims=True) * surface_error.random_normals(count, rng)
+    uneven = np.where(rng.uniform(size=(count, 1)) < 0.25, 1.8, 0.4)
+    uneven *= noise / np.sqrt(np.mean(uneven**2))
+    # Each half has twice the mean's variance; noise per RGB component, relative to |truth|.
+    halves = truth + uneven * math.sqrt(2.0 / 3.0) * np.linalg.norm(truth, axis=1, keepdims=True) * rng.normal(
+        size=(2, count, 3))
+    errors = surface_error.surface_errors(predicted, truth)
+    split = surface_error.split_half_errors(predicted, halves)
+    assert np.median(split) == pytest.approx(np.median(errors), rel=0.1)
+    assert np.percentile(split, 90) == pytest.approx(np.percentile(errors, 90), rel=0.35)
+    raw = surface_error.surface_errors(predicted, halves.mean(axis=0))
+    assert np.median(raw) > 1.4 * np.median(errors)
+    assert np.median(surface_error.removed_in_quadrature(raw, noise)) < 0.5 * np.median(errors)
+
+
+def test_split_half_errors_check_shapes_and_black_truth():
+    """The halves carry one more leading axis of 2; a black truth gives 0 for a black prediction and at most 1."""
+    with pytest.raises(ValueError, match="halves"):
+        surface_error.split_half_errors(np.ones((4, 3)), np.ones((4, 3)))
+    black = np.zeros((2, 2, 3))
+    np.testing.assert_array_equal(surface_error.split_half_errors(np.array([[0.0, 0, 0], [5.0, 0, 0]]), black),
+                                  [0.0, 1.0])
 
 
 def test_auto_estimates_the_interpolation_error_of_a_known_field(rng):

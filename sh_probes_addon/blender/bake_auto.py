@@ -183,10 +183,12 @@ class AutoRounds:
         started = time.perf_counter()
         coefficients, noise, _ = probe_batch.project_captures(
             [(np.arange(len(positions)), layout, survey, captured)], len(positions), settings.lmax, False)
+        halves = [capture.project(copy, layout.basis) for copy in captured[1:]]  # the capture's two copies
         self.timer.add("projection", started)
         started = time.perf_counter()
         visibility = self.shadowed(self.ray_ids("checks", np.arange(len(positions))), positions)
-        coefficients, _ = probe_batch.add_baked_lamps(coefficients, None, self.lamps, visibility, positions,
-                                                      settings.lmax)
+        coefficients, *halves = (probe_batch.add_baked_lamps(values, None, self.lamps, visibility, positions,
+                                                             settings.lmax)[0] for values in [coefficients] + halves)
         self.timer.add("lamps", started)
-        return surface_error.CheckProbes(positions, coefficients, visibility[self.on_the_fly_rows], noise)
+        return surface_error.CheckProbes(positions, coefficients, visibility[self.on_the_fly_rows], noise,
+                                         np.stack(halves))
