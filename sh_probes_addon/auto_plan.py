@@ -35,6 +35,7 @@ from .quality import (
     resolution_errors,
     resolution_for,
     resolution_step_up,
+    resolved_budget,
     sample_to_target,
     samples_at_resolution,
     shared_budget,
@@ -159,6 +160,12 @@ class AutoPlan:
         self.resolution_error[flat] = errors
         counted = errors[valid]
         level = budget_statistic(counted)
+        if not self.captures and np.any(valid) and level <= self.resolution_target:
+            before = self.noise_target
+            self._set_budget(*resolved_budget(self.settings.tolerance, self.truncation_target, self.noise_target,
+                                              self.resolution_target, level))
+            if self.noise_target != before:
+                self.report["budget"]["resolution_measured_first_pass"] = level
         limit = again_limit(counted, self.resolution_target)
         again = valid & (errors > limit)
         worst = float(counted.max()) if counted.size else 0.0

@@ -10,6 +10,7 @@ from .quality import (
     MAX_CAPTURE_RESOLUTION,
     MAX_RESOLUTION_FACTOR,
     MAX_SAMPLE_FACTOR,
+    RESOLUTION_MARGIN,
     SURFACE_P90_AIM,
     TRUNCATION_FLOOR,
     TRUNCATION_MARGIN,
@@ -18,7 +19,7 @@ from .quality import (
     resolution_cap,
 )
 
-__all__ = ["auto_sentences"]
+__all__ = ["auto_sentences", "budget_sentence"]
 
 
 def auto_sentences(report, settings, distant_only=False):
@@ -58,12 +59,7 @@ def auto_sentences(report, settings, distant_only=False):
                 f"{samples['noise_level']:.3g} (median, or p90 / {SURFACE_P90_AIM:g}); raise Samples to reach "
                 f"{samples['noise_target_l00']:.3g}")
     if "budget" in report:
-        modelled.append(
-            f"error budget at the probes: {AT_PROBE_SHARE:g}x the tolerance in the median over probes (the p90 within "
-            f"{SURFACE_P90_AIM:g}x that; interpolation keeps the rest), truncation {report['truncation_target']:.3g} "
-            f"(order {AUTO_MAX_ORDER} leaves {report['budget']['truncation_needed_first_pass']:.3g} on the first "
-            f"pass; truncation keeps {TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the probes' share), "
-            f"noise and resolution {report['noise_target']:.3g} each")
+        modelled.append(budget_sentence(report))
     section = report["order"]
     order = section["chosen"]
     level = (f"median {section['truncation_median']:.3g}, p90 {section['truncation_p90']:.3g} against "
@@ -211,3 +207,17 @@ def _grid_sentences(grid, surface, tolerance, modelled, skipped):
         f"surface error missed its aim (median {tolerance:g}, p90 {SURFACE_P90_AIM * tolerance:.3g}), so the "
         f"spacing shrank along the axes whose neighbours disagree most (surface-error median / p90 per grid: "
         f"{history})")
+
+
+def budget_sentence(report):
+    """The sentence of Auto's error budget, from the report's ``budget`` section and its targets."""
+    budget = report["budget"]
+    split = (f"noise and resolution {report['noise_target']:.3g} each" if "resolution_measured_first_pass" not in budget
+             else f"resolution {report['resolution_target']:.3g} (the first pass's capture left "
+                  f"{budget['resolution_measured_first_pass']:.3g}; resolution keeps {RESOLUTION_MARGIN:g}x that, at "
+                  f"most an equal share), noise the rest, {report['noise_target']:.3g}")
+    return (f"error budget at the probes: {AT_PROBE_SHARE:g}x the tolerance in the median over probes (the p90 "
+            f"within {SURFACE_P90_AIM:g}x that; interpolation keeps the rest), truncation "
+            f"{report['truncation_target']:.3g} (order {AUTO_MAX_ORDER} leaves "
+            f"{budget['truncation_needed_first_pass']:.3g} on the first pass; truncation keeps "
+            f"{TRUNCATION_MARGIN:g}x that, at least {TRUNCATION_FLOOR:g}x the probes' share), {split}")

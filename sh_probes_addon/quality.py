@@ -37,6 +37,8 @@ __all__ = [
     "NOISE_SHARE",
     "RESOLUTION_SHARE",
     "TRUNCATION_MARGIN",
+    "RESOLUTION_MARGIN",
+    "NOISE_GAIN_MIN",
     "TRUNCATION_FLOOR",
     "MAX_RESOLUTION_FACTOR",
     "MAX_CAPTURE_RESOLUTION",
@@ -59,6 +61,7 @@ __all__ = [
     "at_probe_target",
     "error_budget",
     "shared_budget",
+    "resolved_budget",
     "relative_irradiance_error",
     "truncation_errors",
     "binned",
@@ -91,6 +94,8 @@ INTERPOLATED_NOISE = (2.0 / 3.0) ** 1.5  # RMS of a probe's independent noise le
 NOISE_SHARE = 0.5  # noise may use this fraction of the at-probe target
 RESOLUTION_SHARE = 0.5  # the capture's discretisation may use this fraction (docs/quality.md, "Error budget")
 TRUNCATION_MARGIN = 1.5  # after the first pass truncation keeps this times what AUTO_MAX_ORDER leaves ...
+RESOLUTION_MARGIN = 1.5  # ... resolution this times what the first pass's capture left, noise the rest ...
+NOISE_GAIN_MIN = 1.1  # ... when that raises the noise target by this factor at least
 TRUNCATION_FLOOR = 0.25  # ... and at least this fraction of the tolerance
 MAX_RESOLUTION_FACTOR = 4  # Auto captures at most this many times the requested resolution ...
 MAX_CAPTURE_RESOLUTION = 48  # ... and at most this (unless the request is finer)
@@ -159,6 +164,18 @@ def shared_budget(tolerance, truncation_needed):
     truncation = min(fixed, max(TRUNCATION_FLOOR * at_probe, TRUNCATION_MARGIN * float(truncation_needed)))
     rest = math.sqrt((at_probe**2 - truncation**2) / 2.0)
     return truncation, rest, rest
+
+
+def resolved_budget(tolerance, truncation, noise, resolution, resolution_level):
+    """(truncation, noise, resolution) targets once the first render batch's capture is measured, from
+    ``shared_budget``'s and the ``budget_statistic`` of that batch's resolution errors, ``resolution_level``:
+    resolution keeps RESOLUTION_MARGIN times it (at most its target) and noise takes the rest of the
+    at-probe target in quadrature, since samples are what the renders then cost; unless that raises the
+    noise target by less than NOISE_GAIN_MIN, which saves few samples and would change every one drawn."""
+    at_probe = at_probe_target(tolerance)
+    kept = min(float(resolution), RESOLUTION_MARGIN * float(resolution_level))
+    freed = math.sqrt(max(at_probe**2 - truncation**2 - kept**2, 0.0))
+    return (truncation, freed, kept) if freed >= NOISE_GAIN_MIN * noise else (truncation, noise, resolution)
 
 
 def relative_irradiance_error(delta, reference):

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from sh_probes_addon import auto_plan, capture, environment, grid_refinement, quality, sh
+from sh_probes_addon import auto_plan, auto_sentences, capture, environment, grid_refinement, quality, sh
 from sh_probes_addon.errors import BakeError
 from sh_probes_addon.lamps import Lamp
 from sh_probes_addon.settings import BakeSettings
@@ -129,6 +129,23 @@ def test_shared_budget_gives_truncation_only_what_the_highest_order_needs():
         assert math.sqrt(sum(value**2 for value in shares)) == pytest.approx(share)
     np.testing.assert_allclose(quality.shared_budget(t, 1.0), fixed)  # the cap is the fixed split itself
     assert quality.shared_budget(t, 0.006)[1] == pytest.approx(math.sqrt((share**2 - 0.009**2) / 2))
+
+
+def test_resolved_budget_gives_noise_what_the_capture_left():
+    """Once the first render batch's capture is measured under its share, resolution keeps 1.5x that and
+    noise takes the rest of the probes' share a in quadrature; a capture that frees too little to raise
+    the noise target by 10% (or nothing: at 2/3 of its share and above) keeps the split as it was."""
+    t = 0.03
+    share = quality.AT_PROBE_SHARE * t
+    shared = quality.shared_budget(t, 0.001)
+    truncation, noise, resolution = shared
+    kept = quality.resolved_budget(t, *shared, 0.004)
+    assert kept[0] == truncation and kept[2] == pytest.approx(0.006)
+    assert kept[1] == pytest.approx(math.sqrt(share**2 - truncation**2 - 0.006**2)) and kept[1] > 1.1 * noise
+    assert math.sqrt(sum(value**2 for value in kept)) == pytest.approx(share)
+    # Resolution keeping 0.95 of its share frees under 10% more noise: nothing moves.
+    assert quality.resolved_budget(t, *shared, 0.95 * resolution / 1.5) == shared
+    assert quality.resolved_budget(t, *shared, resolution) == shared
 
 
 CAP_AXIS = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
@@ -336,6 +353,27 @@ def test_auto_plan_captures_again_only_the_probes_the_median_and_the_p90_need():
                                          [True] * 10, 16)
     assert not again.any() and kept == 12 and plan.captures[2]["again"] == 0
     assert plan.resolution_error[17] == pytest.approx(expected[0]) and expected[0] > target
+
+
+def test_auto_plan_gives_noise_the_budget_a_fine_enough_capture_leaves():
+    """A first render batch of smooth skies at 12 px leaves no resolution error: resolution keeps 0 and
+    noise takes the whole rest of the probes' share besides truncation, sqrt(2) times the equal split; the
+    report records the measured level and the budget's sentence says so."""
+    settings = BakeSettings(resolution=(4, 1, 1), quality="AUTO", tolerance=0.03, samples=32, capture_resolution=12)
+    plan = auto_plan.AutoPlan(settings)
+    skies = np.full((4, 144, 3), CAP_SKY)
+    basis = capture.pixel_basis(12, quality.AUTO_REFERENCE_ORDER)
+    solid_angles = np.full(144, capture.pixel_solid_angle(12))
+    again, _, _ = plan.choose_capture(np.arange(4), (skies, skies, skies), 12, 12, basis, solid_angles, [True] * 4, 4)
+    truncation, shared_noise, _ = quality.shared_budget(0.03, plan.report["budget"]["truncation_needed_first_pass"])
+    assert not again.any() and plan.resolution_target == 0.0
+    assert plan.noise_target == pytest.approx(math.sqrt(quality.at_probe_target(0.03) ** 2 - truncation**2))
+    assert plan.noise_target == pytest.approx(math.sqrt(2.0) * shared_noise)
+    assert plan.report["budget"]["resolution_measured_first_pass"] == 0.0
+    plan.report.update(truncation_target=plan.truncation_target, noise_target=plan.noise_target,
+                       resolution_target=plan.resolution_target)
+    sentence = auto_sentences.budget_sentence(plan.report)
+    assert "noise the rest" in sentence and f"{plan.noise_target:.3g}" in sentence
 
 
 def test_irradiance_noise_gain_matches_monte_carlo_on_a_tile(rng):
