@@ -175,7 +175,7 @@ def surface_errors(predicted, truth):
     predicted, truth = finite_array("predicted", predicted), finite_array("truth", truth)
     difference = np.linalg.norm(predicted - truth, axis=-1)
     scale = np.linalg.norm(truth, axis=-1)
-    return np.where(scale > 0.0, difference / np.where(scale > 0.0, scale, 1.0), np.minimum(difference, 1.0))
+    return _relative(difference, scale)
 
 
 def removed_in_quadrature(errors, *parts):
@@ -202,6 +202,12 @@ def split_half_errors(predicted, halves):
     product = np.sum((predicted - halves[0]) * (predicted - halves[1]), axis=-1)
     difference = np.sqrt(np.maximum(product, 0.0))
     scale = np.linalg.norm(0.5 * (halves[0] + halves[1]), axis=-1)
+    return _relative(difference, scale)
+
+
+def _relative(difference, scale):
+    """``difference`` / ``scale`` (both (...,), norms of RGB vectors); where the truth is black (``scale`` 0),
+    the difference capped at 1: 0 for a black prediction too."""
     return np.where(scale > 0.0, difference / np.where(scale > 0.0, scale, 1.0), np.minimum(difference, 1.0))
 
 
